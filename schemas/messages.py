@@ -1,0 +1,236 @@
+"""Message types of the topic map, contract v1 (ARCHITECTURE.md).
+
+msgspec Structs, JSON on the wire and in MCAP.  Units are in each field's
+description, which the exported JSON Schemas carry (``schemas/jsonschema``).
+Times ``t`` are seconds of rig time; positions metres ``[x, y, z]`` with z up
+and x forward; angles degrees; knee flexion and ankle dorsiflexion positive.
+"""
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+import msgspec
+
+S = msgspec.Meta  # short alias for field metadata
+
+
+def _f(desc: str, **kw) -> S:
+    return msgspec.Meta(description=desc, **kw)
+
+
+T = Annotated[float, _f("rig time, s")]
+Vec3 = Annotated[list[float], _f("position [x, y, z], m", min_length=3, max_length=3)]
+Controller = Literal["minjerk", "reactive", "none"]
+
+
+class Msg(msgspec.Struct, kw_only=True, forbid_unknown_fields=False):
+    """Base of every message."""
+
+
+# ---------------------------------------------------------------- sensors
+class Imu(Msg):
+    """sensors/imu, 1 kHz: thigh IMU in its own frame."""
+    t: T
+    gyro: Annotated[list[float], _f("angular rate [x, y, z] in the IMU frame, rad/s", min_length=3, max_length=3)]
+    accel: Annotated[list[float], _f("specific force [x, y, z] in the IMU frame, m/s²", min_length=3, max_length=3)]
+    saturated: Annotated[bool, _f("any axis at its range limit")] = False
+
+
+class Lidar(Msg):
+    """sensors/lidar, 1 kHz: 1-D LIDAR on the thigh."""
+    t: T
+    range_m: Annotated[float, _f("measured beam length, m (NaN when not valid)")]
+    valid: Annotated[bool, _f("false on dropout or out of range")]
+
+
+class Joints(Msg):
+    """sensors/joints, 1 kHz: prosthesis encoders."""
+    t: T
+    knee_deg: Annotated[float, _f("knee angle, deg, flexion positive")]
+    knee_vel_dps: Annotated[float, _f("knee velocity, deg/s")]
+    ankle_deg: Annotated[float, _f("ankle angle, deg, dorsiflexion positive")]
+    ankle_vel_dps: Annotated[float, _f("ankle velocity, deg/s")]
+
+
+class Load(Msg):
+    """sensors/load, 1 kHz: prosthesis load cell (ground reaction force)."""
+    t: T
+    force_n: Annotated[list[float], _f("force [x, y, z] on the foot from the ground, N", min_length=3, max_length=3)]
+
+
+# ---------------------------------------------------------------- gait and truth
+GaitEventKind = Literal["toe_off", "heel_strike", "toe_strike", "stance_anchor"]
+
+
+class GaitEvent(Msg):
+    """gait/events, on event."""
+    t: T
+    kind: Annotated[GaitEventKind, _f("event kind")]
+    swing: Annotated[int, _f("swing index (the swing that starts at toe_off / ends at strike)")]
+    controller: Annotated[Controller, _f("controller of that swing")]
+
+
+class TruthLeg(Msg):
+    """truth/leg, 1 kHz: simulator ground truth, world frame, ground at z = 0 (the paper's Vicon)."""
+    t: T
+    phase: Annotated[Literal["stance", "swing"], _f("gait phase")]
+    swing: Annotated[int, _f("current or last swing index")]
+    controller: Controller
+    hip: Vec3
+    knee: Vec3
+    ankle: Vec3
+    heel: Vec3
+    toe: Vec3
+    thigh_angle_deg: Annotated[float, _f("global thigh angle, deg, flexion positive")]
+    hip_height_m: Annotated[float, _f("hip joint height above ground, m")]
+    knee_deg: Annotated[float, _f("true knee angle, deg")]
+    ankle_deg: Annotated[float, _f("true ankle angle, deg")]
+    grf_n: Annotated[list[float], _f("true ground reaction force on the foot, N", min_length=3, max_length=3)]
+    q: Annotated[list[float], _f("true thigh IMU orientation (w, x, y, z)", min_length=4, max_length=4)] = msgspec.field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0])
+
+
+class TruthTrip(Msg):
+    """truth/trips, on event: a premature ground contact in swing, by the controller-independent detector."""
+    t: T
+    swing: int
+    controller: Controller
+    kind: Annotated[Literal["scuff", "toe_strike"], _f("scuff in swing, or landing on the toe")]
+    point: Annotated[Literal["toe", "heel"], _f("the foot point that touched")]
+    impulse_ns: Annotated[float, _f("contact impulse, N·s")]
+    position: Annotated[list[float], _f("where it happened, world frame, m")] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+# ---------------------------------------------------------------- estimate
+class EstimateLeg(Msg):
+    """estimate/leg, 1 kHz: EKF pose in the estimator's step frame (toe of the last stance at the origin)."""
+    t: T
+    q: Annotated[list[float], _f("IMU orientation (w, x, y, z)", min_length=4, max_length=4)]
+    p: Annotated[list[float], _f("IMU position, m", min_length=3, max_length=3)]
+    v: Annotated[list[float], _f("IMU velocity, m/s", min_length=3, max_length=3)]
+    hip: Vec3
+    knee: Vec3
+    ankle: Vec3
+    heel: Vec3
+    toe: Vec3
+    thigh_angle_deg: Annotated[float, _f("global thigh angle, deg, flexion positive")]
+    hip_height_m: Annotated[float, _f("hip height above ground, m")]
+    cov_diag: Annotated[list[float], _f("diagonal of the state covariance [q(4), p(3) m², v(3) (m/s)²]", min_length=10, max_length=10)]
+    phase: Annotated[Literal["stance", "swing"], _f("phase the estimator uses")] = "swing"
+    knee_deg: Annotated[float, _f("encoder knee angle used, deg")] = 0.0
+    ankle_deg: Annotated[float, _f("encoder ankle angle used, deg")] = 0.0
+    lidar_used: Annotated[bool, _f("the LIDAR update was applied at this step")] = False
+    sensor_t: Annotated[float, _f("rig time of the newest sensor sample used, s")] = 0.0
+
+
+# ---------------------------------------------------------------- prediction
+class PredictHip(Msg):
+    """predict/hip, 100 Hz in swing: conditioned GP forecast over the rest of the swing."""
+    t: T
+    swing_time: Annotated[float, _f("time since toe-off, s")]
+    horizon_s: Annotated[list[float], _f("forecast sample times, swing time, s")]
+    thigh_angle_deg: Annotated[list[float], _f("forecast mean thigh angle, deg")]
+    thigh_angle_std: Annotated[list[float], _f("forecast std of thigh angle, deg")]
+    hip_height_m: Annotated[list[float], _f("forecast mean hip height, m")]
+    hip_height_std: Annotated[list[float], _f("forecast std of hip height, m")]
+    swing: Annotated[int, _f("swing index")] = 0
+    n_conditioning: Annotated[int, _f("measured samples conditioned on (at most 10)")] = 0
+    cond_time_s: Annotated[list[float], _f("swing times of the conditioning samples, s")] = msgspec.field(default_factory=list)
+    cond_thigh_angle_deg: Annotated[list[float], _f("conditioning thigh angles, deg")] = msgspec.field(default_factory=list)
+    cond_hip_height_m: Annotated[list[float], _f("conditioning hip heights, m")] = msgspec.field(default_factory=list)
+    stale: Annotated[bool, _f("the pose feeding this forecast was late")] = False
+    note: Annotated[str, _f("why the forecast is degraded, if it is")] = ""
+    sensor_t: Annotated[float, _f("rig time of the newest sensor sample behind it, s")] = 0.0
+
+
+# ---------------------------------------------------------------- planning
+class Spline(Msg):
+    """A piecewise quintic in swing time: on [knots[i], knots[i+1]] with τ = (t − knots[i]) / (knots[i+1] − knots[i]),
+    angle = Σ_k coeffs[i][k] τ^k, deg."""
+    knots_s: Annotated[list[float], _f("segment boundaries, swing time, s")]
+    coeffs: Annotated[list[list[float]], _f("per segment, 6 coefficients of τ^0..τ^5, deg")]
+
+
+PlanStatus = Literal["ok", "reused", "soft", "fallback_minjerk", "stale_pose", "minjerk"]
+
+
+class PlanTrajectory(Msg):
+    """plan/trajectory, 100 Hz in swing."""
+    t: T
+    swing: int
+    controller: Controller
+    status: Annotated[PlanStatus, _f("ok, reused (QP failed, last valid kept), soft (slack used), "
+                                     "fallback_minjerk / stale_pose (safety fallback), minjerk (baseline)")]
+    knee: Spline
+    ankle: Spline
+    solve_ms: Annotated[float, _f("planner cycle time, ms")]
+    swing_time: Annotated[float, _f("swing time at which this plan starts, s")] = 0.0
+    swing_duration_s: Annotated[float, _f("planned swing duration, s")] = 0.0
+    qp_failures: Annotated[int, _f("cumulative QP failures")] = 0
+    fallbacks: Annotated[int, _f("cumulative safety fallbacks")] = 0
+    sensor_t: Annotated[float, _f("rig time of the newest sensor sample behind it, s")] = 0.0
+    mode: Annotated[str, _f("planner mode")] = ""
+
+
+class JointBounds(Msg):
+    """Bounds and regions of one joint at the planner's sample times, deg."""
+    toe_lower: list[float]
+    toe_upper: list[float]
+    heel_lower: list[float]
+    heel_upper: list[float]
+    region_lower: Annotated[list[list[float]], _f("per region, lower bound at each sample (NaN outside)")]
+    region_upper: Annotated[list[list[float]], _f("per region, upper bound at each sample (NaN outside)")]
+    path: Annotated[list[int], _f("indices of the regions on the Dijkstra path")]
+    lower: Annotated[list[float], _f("bound applied in the QP, lower, deg")]
+    upper: Annotated[list[float], _f("bound applied in the QP, upper, deg")]
+
+
+class PlanBounds(Msg):
+    """plan/bounds, 100 Hz in swing: what the planner saw, for the dashboard (Fig. 4)."""
+    t: T
+    sample_s: Annotated[list[float], _f("sample times, swing time, s")]
+    knee: JointBounds
+    ankle: JointBounds
+    swing: int = 0
+    minjerk_knee_deg: Annotated[list[float], _f("minimum-jerk reference at the samples, deg")] = msgspec.field(default_factory=list)
+    minjerk_ankle_deg: Annotated[list[float], _f("minimum-jerk reference at the samples, deg")] = msgspec.field(default_factory=list)
+
+
+# ---------------------------------------------------------------- params and status
+class ParamSet(Msg):
+    """params/{service}/set: a request to change one key (from an authorised dashboard session)."""
+    request_id: str
+    key: str
+    value: Annotated[Any, _f("new value in configuration units")]
+    issued_at: Annotated[float, _f("wall-clock time of the request, s since epoch")]
+    session: Annotated[str, _f("dashboard session id")] = ""
+    signature: Annotated[str, _f("hex HMAC-SHA256 of the request by the lab secret")] = ""
+
+
+class ParamAck(Msg):
+    request_id: str
+    key: str
+    ok: bool
+    reason: str = ""
+    value: Any = None
+
+
+class ParamState(Msg):
+    """params/{service}: the values in force, published on change; the queryable returns the same."""
+    service: str
+    values: Annotated[dict[str, Any], _f("every key the service owns, value in force")]
+    ack: ParamAck | None = None
+    wall_time: float = 0.0
+
+
+class Status(Msg):
+    """status/{service}, 2 Hz heartbeat."""
+    service: str
+    t: Annotated[float, _f("rig time of the newest input, s (NaN if none)")]
+    wall_time: Annotated[float, _f("wall clock, s since epoch")]
+    rate_hz: Annotated[float, _f("achieved loop or message rate, Hz")]
+    lateness_ms: Annotated[float, _f("loop lateness p99 over the last heartbeat period, ms")]
+    drops: Annotated[int, _f("payloads dropped (undecodable or invalid), cumulative")]
+    last_error: str = ""
+    state: Annotated[str, _f("ok, degraded, fallback, error")] = "ok"
+    counters: Annotated[dict[str, float], _f("service-specific counters (published counts per topic, rejections, …)")] = msgspec.field(default_factory=dict)
+    pid: int = 0

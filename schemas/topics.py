@@ -1,0 +1,81 @@
+"""The topic map as code: the one place that builds key expressions ``swingsafe/{rig}/{group}/{name}``."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from schemas import messages as m
+
+ROOT = "swingsafe"
+DEFAULT_RIG = "sim0"
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str          # after swingsafe/{rig}/, e.g. "sensors/imu"
+    type: type         # the msgspec Struct it carries
+    rate_hz: float     # nominal rate; 0 = on event
+    reliable: bool     # control topics: reliable, blocking congestion control
+
+    def key(self, rig: str = DEFAULT_RIG) -> str:
+        return key(rig, self.name)
+
+
+TOPICS: dict[str, Topic] = {t.name: t for t in [
+    Topic("sensors/imu", m.Imu, 1000, True),
+    Topic("sensors/lidar", m.Lidar, 1000, True),
+    Topic("sensors/joints", m.Joints, 1000, True),
+    Topic("sensors/load", m.Load, 1000, True),
+    Topic("gait/events", m.GaitEvent, 0, True),
+    Topic("truth/leg", m.TruthLeg, 1000, True),
+    Topic("truth/trips", m.TruthTrip, 0, True),
+    Topic("estimate/leg", m.EstimateLeg, 1000, True),
+    Topic("predict/hip", m.PredictHip, 100, True),
+    Topic("plan/trajectory", m.PlanTrajectory, 100, True),
+    Topic("plan/bounds", m.PlanBounds, 100, False),
+]}
+
+SERVICES = ("acquisition", "estimation", "prediction", "planning", "recorder", "dashboard")
+
+
+def key(rig: str, name: str) -> str:
+    """``swingsafe/{rig}/{name}``; rig ``*`` matches every rig."""
+    if not rig or "/" in rig:
+        raise ValueError(f"bad rig name {rig!r}")
+    return f"{ROOT}/{rig}/{name}"
+
+
+def status_key(rig: str, service: str) -> str:
+    return key(rig, f"status/{service}")
+
+
+def params_key(rig: str, service: str) -> str:
+    return key(rig, f"params/{service}")
+
+
+def params_set_key(rig: str, service: str) -> str:
+    return key(rig, f"params/{service}/set")
+
+
+def liveliness_key(rig: str, service: str) -> str:
+    return key(rig, f"alive/{service}")
+
+
+def split_key(k: str) -> tuple[str, str]:
+    """``swingsafe/sim0/sensors/imu`` → (``sim0``, ``sensors/imu``)."""
+    parts = k.split("/", 2)
+    if len(parts) < 3 or parts[0] != ROOT:
+        raise ValueError(f"not a swingsafe key: {k!r}")
+    return parts[1], parts[2]
+
+
+def type_for(name: str) -> type:
+    """Message type for a topic name (including status/* and params/*)."""
+    if name in TOPICS:
+        return TOPICS[name].type
+    if name.startswith("status/"):
+        return m.Status
+    if name.startswith("params/") and name.endswith("/set"):
+        return m.ParamSet
+    if name.startswith("params/"):
+        return m.ParamState
+    raise KeyError(f"no topic {name!r} in the topic map")

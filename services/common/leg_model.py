@@ -1,0 +1,288 @@
+"""The one leg model of SwingSafe (paper Fig. 1).
+
+Every consumer — the pybullet rig (through :mod:`services.common.urdf`), the EKF,
+the IK bounds and the dashboard — computes the hip H, knee K, ankle A, heel L,
+toe T, IMU point I and LIDAR origin Lid0 / beam direction from one
+:class:`LegParams`.
+
+Conventions (ARCHITECTURE.md): world x forward, y left, z up, ground at z = 0.
+Inside the algorithms angles are radians.  In the sagittal plane an angle that
+is "positive in flexion" for a segment is a rotation ``R_y(-angle)``:
+
+* thigh angle θh > 0: the knee is ahead of the hip;
+* knee flexion θk > 0: the shank rotates backwards from the thigh, ``R_y(+θk)``;
+* ankle dorsiflexion θa > 0: the toe rotates up, ``R_y(-θa)``.
+
+So the shank's global angle is θs = θh − θk and the foot's global pitch is
+φ = θh − θk + θa (0 = foot flat when the shank is vertical).
+
+Frames.  The *thigh frame* has its origin at the hip joint; at θh = 0 its axes
+are the world's, with the femur along −z.  The *IMU frame* I is fixed to the
+thigh at ``imu_offset_m`` with mounting rotation ``imu_rpy_deg``; the EKF state
+(q, p) is that frame's orientation R_OI (IMU → world) and origin.  Every point
+of the leg is then ``p + R_OI(q) c(θk, θa)`` with ``c`` in IMU coordinates,
+which makes the Jacobians the EKF needs (eqs. 8, 10, 12, 18–20) simple.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Mapping
+
+import numpy as np
+
+POINTS = ("hip", "knee", "ankle", "heel", "toe", "imu", "lidar")
+
+
+@dataclass(frozen=True)
+class LegParams:
+    """Segment lengths and sensor mountings, SI units (metres, degrees for mountings)."""
+
+    thigh_length_m: float = 0.43
+    shank_length_m: float = 0.43
+    ankle_height_m: float = 0.08
+    heel_back_m: float = 0.06
+    toe_forward_m: float = 0.17
+    # IMU on the front of the prosthesis' thigh socket, in the thigh frame.
+    imu_offset_m: tuple[float, float, float] = (0.05, 0.0, -0.15)
+    imu_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # LIDAR origin Lid0 on the thigh, and its mounting rotation; its beam is the
+    # LIDAR frame's −z axis (a positive pitch here tilts the beam forward).
+    lidar_offset_m: tuple[float, float, float] = (0.07, 0.0, -0.30)
+    lidar_rpy_deg: tuple[float, float, float] = (0.0, -15.0, 0.0)
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, object]) -> "LegParams":
+        """Build from configuration keys ``leg.<field>``."""
+        kw = {}
+        for f in fields(cls):
+            key = f"leg.{f.name}"
+            if key in cfg:
+                v = cfg[key]
+                kw[f.name] = tuple(float(x) for x in v) if isinstance(v, (list, tuple)) else float(v)
+        return cls(**kw)
+
+    def replace(self, **kw) -> "LegParams":
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d.update(kw)
+        return LegParams(**d)
+
+
+# ---------------------------------------------------------------- rotations
+
+def rot_y(angle: np.ndarray | float) -> np.ndarray:
+    """R_y(angle), vectorised: shape (..., 3, 3)."""
+    a = np.asarray(angle, dtype=float)
+    c, s = np.cos(a), np.sin(a)
+    out = np.zeros(a.shape + (3, 3))
+    out[..., 0, 0] = c
+    out[..., 0, 2] = s
+    out[..., 1, 1] = 1.0
+    out[..., 2, 0] = -s
+    out[..., 2, 2] = c
+    return out
+
+
+def rpy_matrix(rpy_deg) -> np.ndarray:
+    """Rotation from roll-pitch-yaw (degrees, applied x then y then z): Rz Ry Rx."""
+    r, p, y = np.radians(np.asarray(rpy_deg, dtype=float))
+    cx, sx, cy, sy, cz, sz = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def quat_to_rot(q: np.ndarray) -> np.ndarray:
+    """R(q) for q = (w, x, y, z), homogeneous quadratic form, vectorised (..., 4) → (..., 3, 3).
+
+    The homogeneous form ``(w² − u·u) I + 2 u uᵀ + 2 w [u]×`` equals the rotation
+    for unit q and has the simple derivative of :func:`drot_vec_dq`.
+    """
+    q = np.asarray(q, dtype=float)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    out = np.empty(q.shape[:-1] + (3, 3))
+    ww, xx, yy, zz = w * w, x * x, y * y, z * z
+    out[..., 0, 0] = ww + xx - yy - zz
+    out[..., 0, 1] = 2 * (x * y - w * z)
+    out[..., 0, 2] = 2 * (x * z + w * y)
+    out[..., 1, 0] = 2 * (x * y + w * z)
+    out[..., 1, 1] = ww - xx + yy - zz
+    out[..., 1, 2] = 2 * (y * z - w * x)
+    out[..., 2, 0] = 2 * (x * z - w * y)
+    out[..., 2, 1] = 2 * (y * z + w * x)
+    out[..., 2, 2] = ww - xx - yy + zz
+    return out
+
+
+def rot_to_quat(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) with w ≥ 0 from a rotation matrix (3, 3)."""
+    R = np.asarray(R, dtype=float)
+    tr = np.trace(R)
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
+        q = np.empty(4)
+        q[0] = (R[k, j] - R[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (R[j, i] + R[i, j]) / s
+        q[1 + k] = (R[k, i] + R[i, k]) / s
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def drot_vec_dq(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """∂(R(q) v)/∂q, shape (3, 4), for the homogeneous R of :func:`quat_to_rot`."""
+    w, u = q[0], q[1:]
+    J = np.empty((3, 4))
+    J[:, 0] = 2 * (w * v + np.cross(u, v))
+    uv = u @ v
+    # ∂/∂u of [(w² − u·u) v + 2 u (u·v) + 2 w u × v]
+    J[:, 1:] = -2 * np.outer(v, u) + 2 * uv * np.eye(3) + 2 * np.outer(u, v) - 2 * w * _skew(v)
+    return J
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def thigh_angle_from_rot(R_thigh: np.ndarray) -> np.ndarray:
+    """Global (sagittal) thigh angle, rad, positive in flexion, from thigh rotation(s)."""
+    axis = -np.asarray(R_thigh)[..., :, 2]  # femur direction, hip → knee
+    return np.arctan2(axis[..., 0], -axis[..., 2])
+
+
+# ---------------------------------------------------------------- the model
+
+@dataclass
+class LegModel:
+    """Kinematics of Fig. 1 from one :class:`LegParams`."""
+
+    params: LegParams = field(default_factory=LegParams)
+
+    def __post_init__(self) -> None:
+        p = self.params
+        self.R_TI = rpy_matrix(p.imu_rpy_deg)          # IMU frame → thigh frame
+        self.R_TL = rpy_matrix(p.lidar_rpy_deg)        # LIDAR frame → thigh frame
+        self.r_I = np.asarray(p.imu_offset_m, float)  # IMU origin in thigh frame
+        self.r_L = np.asarray(p.lidar_offset_m, float)
+        self.beam_thigh = self.R_TL @ np.array([0.0, 0.0, -1.0])
+        # Lid0 and beam in IMU coordinates: constant, so eq. 10 is cheap.
+        self.lidar_in_imu = self.R_TI.T @ (self.r_L - self.r_I)
+        self.beam_in_imu = self.R_TI.T @ self.beam_thigh
+        self.hip_in_imu = self.R_TI.T @ (-self.r_I)
+
+    # -- points below the hip, in the thigh frame, vectorised over knee/ankle
+    def thigh_frame_points(self, knee: np.ndarray, ankle: np.ndarray) -> dict[str, np.ndarray]:
+        """Knee, ankle, heel and toe in the thigh frame (origin at the hip), (..., 3)."""
+        p = self.params
+        knee = np.asarray(knee, float)
+        ankle = np.asarray(ankle, float)
+        shape = np.broadcast(knee, ankle).shape
+        Rk = rot_y(np.broadcast_to(knee, shape))                 # shank in thigh
+        Rf = Rk @ rot_y(-np.broadcast_to(ankle, shape))          # foot in thigh
+        K = np.broadcast_to(np.array([0.0, 0.0, -p.thigh_length_m]), shape + (3,))
+        A = K + Rk @ np.array([0.0, 0.0, -p.shank_length_m])
+        T = A + Rf @ np.array([p.toe_forward_m, 0.0, -p.ankle_height_m])
+        L = A + Rf @ np.array([-p.heel_back_m, 0.0, -p.ankle_height_m])
+        return {"knee": np.array(K), "ankle": A, "heel": L, "toe": T}
+
+    def forward(self, hip: np.ndarray, R_thigh: np.ndarray, knee, ankle) -> dict[str, np.ndarray]:
+        """World positions of every Fig. 1 point, vectorised over time.
+
+        hip (N, 3) m; R_thigh (N, 3, 3) thigh → world; knee, ankle (N,) rad.
+        Returns a dict of (N, 3) arrays for ``POINTS`` plus ``beam`` (N, 3), the
+        unit beam direction in the world.
+        """
+        hip = np.asarray(hip, float)
+        R_thigh = np.asarray(R_thigh, float)
+        local = self.thigh_frame_points(knee, ankle)
+        out = {"hip": hip}
+        for k, v in local.items():
+            out[k] = hip + np.einsum("...ij,...j->...i", R_thigh, v)
+        out["imu"] = hip + R_thigh @ self.r_I
+        out["lidar"] = hip + R_thigh @ self.r_L
+        out["beam"] = R_thigh @ self.beam_thigh
+        return out
+
+    def forward_from_imu(self, q: np.ndarray, p_imu: np.ndarray, knee, ankle) -> dict[str, np.ndarray]:
+        """Every point from the EKF state (q (N,4) IMU → world, IMU position (N,3))."""
+        R_OI = quat_to_rot(np.asarray(q, float))
+        R_thigh = R_OI @ self.R_TI.T
+        hip = np.asarray(p_imu, float) - np.einsum("...ij,j->...i", R_thigh, self.r_I)
+        return self.forward(hip, R_thigh, knee, ankle)
+
+    def planar(self, thigh_angle, hip_height, knee, ankle, hip_x=0.0) -> dict[str, np.ndarray]:
+        """Sagittal-plane forward kinematics: every point as (..., 3) with y = 0."""
+        th = np.asarray(thigh_angle, float)
+        hip = np.stack(np.broadcast_arrays(np.asarray(hip_x, float) + 0 * th, 0 * th,
+                                           np.asarray(hip_height, float) + 0 * th), axis=-1)
+        return self.forward(hip, rot_y(-th), knee, ankle)
+
+    def imu_pose_from_hip(self, hip: np.ndarray, R_thigh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """EKF state (q, p) for a thigh pose: inverse of :meth:`forward_from_imu`."""
+        R_OI = R_thigh @ self.R_TI
+        return rot_to_quat(R_OI), hip + R_thigh @ self.r_I
+
+    # -- IMU-frame point offsets c(θk, θa), so that point = p + R_OI c
+    def imu_frame_point(self, name: str, knee: float, ankle: float) -> np.ndarray:
+        """Offset of a point from the IMU origin, in IMU coordinates."""
+        if name == "hip":
+            return self.hip_in_imu
+        if name == "lidar":
+            return self.lidar_in_imu
+        if name == "imu":
+            return np.zeros(3)
+        local = self.thigh_frame_points(knee, ankle)[name]
+        return self.R_TI.T @ (local - self.r_I)
+
+    def point_and_jacobian(self, name: str, q: np.ndarray, p_imu: np.ndarray, knee: float, ankle: float):
+        """World point and its Jacobian (3, 10) w.r.t. the EKF state [q, p, v] (eqs. 12, 18–20)."""
+        c = self.imu_frame_point(name, knee, ankle)
+        R = quat_to_rot(q)
+        J = np.zeros((3, 10))
+        J[:, 0:4] = drot_vec_dq(q, c)
+        J[:, 4:7] = np.eye(3)
+        return p_imu + R @ c, J
+
+    def gravity_direction(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """h1 of eq. 8: the third row of R_OI(q) (world up in IMU coordinates), and ∂/∂x (3, 10)."""
+        R = quat_to_rot(q)
+        w, x, y, z = q
+        # third row = [2(xz − wy), 2(yz + wx), w² − x² − y² + z²]
+        J = np.zeros((3, 10))
+        J[0, 0:4] = 2 * np.array([-y, z, -w, x])
+        J[1, 0:4] = 2 * np.array([x, w, z, y])
+        J[2, 0:4] = 2 * np.array([w, -x, -y, z])
+        return R[2].copy(), J
+
+    def lidar_length(self, q: np.ndarray, p_imu: np.ndarray) -> tuple[float, np.ndarray]:
+        """h2 of eq. 10: beam length ℓ to the ground plane z = 0, and ∂ℓ/∂x (10,).
+
+        ℓ solves (Lid0 + ℓ d)_z = 0, so ℓ = −Lid0_z / d_z.  Returns ``inf`` and a
+        zero Jacobian when the beam does not point down.
+        """
+        R = quat_to_rot(q)
+        lid0_z = p_imu[2] + R[2] @ self.lidar_in_imu
+        d_z = R[2] @ self.beam_in_imu
+        J = np.zeros(10)
+        if d_z >= -1e-6:
+            return float("inf"), J
+        ell = -lid0_z / d_z
+        dlid0 = drot_vec_dq(q, self.lidar_in_imu)[2]
+        dd = drot_vec_dq(q, self.beam_in_imu)[2]
+        J[0:4] = -dlid0 / d_z + lid0_z / d_z ** 2 * dd
+        J[6] = -1.0 / d_z
+        return float(ell), J
+
+    def lidar_length_world(self, lid0: np.ndarray, beam: np.ndarray) -> np.ndarray:
+        """Beam length to the ground from world Lid0 and unit beam (vectorised); inf if it points up."""
+        lid0 = np.asarray(lid0, float)
+        beam = np.asarray(beam, float)
+        dz = beam[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ell = np.where(dz < -1e-6, -lid0[..., 2] / dz, np.inf)
+        return ell
