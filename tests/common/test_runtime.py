@@ -1,0 +1,129 @@
+"""Node runtime: periodic loop and heartbeat live, signed parameters, lockstep batch composition."""
+import signal
+import sys
+import time
+
+import pytest
+import zenoh
+
+from schemas.messages import Joints, ParamSet, Status
+from services.common import auth
+from services.common.bus import Bus, zenoh_config
+from services.common.config import Config, Param, registry
+from services.common.lockstep import LocalBus, run_batch
+from services.common.runtime import Node
+from tests.conftest import ROOT, Proc
+
+
+@pytest.mark.integration
+def test_live_node_rate_heartbeat_liveliness_and_clean_sigterm(router):
+    statuses, joints, alive = [], [], []
+    with Bus(zenoh.open(zenoh_config("client", connect=router)), "sim0", "t") as bus:
+        bus.subscribe("status/acquisition", statuses.append)
+        bus.subscribe("sensors/joints", joints.append)
+        tok = bus.session.liveliness().declare_subscriber("swingsafe/sim0/alive/*", lambda s: alive.append(s.kind))
+        node = Proc([sys.executable, "-m", "tests.common.runtime_nodes", router], cwd=ROOT)
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end:
+            bus.poll(0.05)
+        t0 = time.monotonic()
+        rc = node.stop(signal.SIGTERM)
+        stop_s = time.monotonic() - t0
+        t_end = time.monotonic() + 0.5
+        while time.monotonic() < t_end:
+            bus.poll(0.05)
+        tok.undeclare()
+    assert rc == 0, node.output()
+    assert stop_s < 3.0
+    assert len(statuses) >= 3, "2 Hz heartbeat"
+    st = statuses[-1]
+    assert isinstance(st, Status) and st.service == "acquisition"
+    assert 150 < st.rate_hz < 230, st.rate_hz
+    ts = [j.t for j in joints]
+    assert ts == sorted(ts) and len(ts) > 300
+    assert zenoh.SampleKind.PUT in alive and zenoh.SampleKind.DELETE in alive, "liveliness token declared then dropped"
+
+
+class _Gain(Node):
+    name = "testsvc"
+
+
+@pytest.fixture
+def tunable_key():
+    reg = registry()
+    reg["testsvc.gain"] = Param("testsvc.gain", 1.0, "-", "test gain", 0.0, 10.0, tunable=True)
+    yield "testsvc.gain"
+    del reg["testsvc.gain"]
+
+
+def _node(secret=b"s3cret"):
+    bus = LocalBus()
+    n = _Gain(bus, Config(), verifier=auth.RequestVerifier(secret))
+    acks = []
+    bus.subscribe("params/testsvc", acks.append)
+    n.start_params()
+    bus.drain()
+    return n, bus, acks
+
+
+def test_signed_param_applied_and_acknowledged(tunable_key):
+    n, bus, acks = _node()
+    ack = n.handle_param_set(auth.make_request(tunable_key, 2.5, b"s3cret"))
+    bus.drain()
+    assert ack.ok and n.cfg[tunable_key] == 2.5
+    assert acks[-1].values[tunable_key] == 2.5 and acks[-1].ack.ok
+
+
+@pytest.mark.parametrize("case", ["unsigned", "wrong_secret", "stale", "replay", "out_of_range", "not_tunable"])
+def test_unauthorised_or_invalid_param_changes_nothing(tunable_key, case):
+    n, bus, acks = _node()
+    good = auth.make_request(tunable_key, 3.0, b"s3cret")
+    req = {
+        "unsigned": ParamSet(request_id="x", key=tunable_key, value=3.0, issued_at=time.time()),
+        "wrong_secret": auth.make_request(tunable_key, 3.0, b"guess"),
+        "stale": auth.make_request(tunable_key, 3.0, b"s3cret", now=time.time() - 120),
+        "replay": good,
+        "out_of_range": auth.make_request(tunable_key, 99.0, b"s3cret"),
+        "not_tunable": auth.make_request("leg.thigh_length_m", 0.4, b"s3cret"),
+    }[case]
+    if case == "replay":
+        n.handle_param_set(good)
+        n.cfg.set(tunable_key, 1.0)
+    ack = n.handle_param_set(req)
+    assert not ack.ok and ack.reason
+    assert n.cfg[tunable_key] == 1.0 and n.cfg["leg.thigh_length_m"] == 0.43
+
+
+def test_no_secret_refuses_everything(tunable_key):
+    n, bus, acks = _node(secret=None)
+    ack = n.handle_param_set(auth.make_request(tunable_key, 2.0, b"anything"))
+    assert not ack.ok and "no lab secret" in ack.reason
+
+
+class _Rig(Node):
+    name = "acquisition"
+    tick_hz = 1000.0
+
+    def setup(self):
+        self.pub = self.publisher("sensors/joints")
+        self.k = 0
+
+    def tick(self):
+        self.k += 1
+        self.pub.put(Joints(t=self.k * 1e-3, knee_deg=float(self.k), knee_vel_dps=0, ankle_deg=0, ankle_vel_dps=0))
+
+
+class _Doubler(Node):
+    name = "estimation"
+
+    def setup(self):
+        self.out = []
+        self.subscribe("sensors/joints", lambda m: self.out.append(2 * m.knee_deg))
+
+
+def test_lockstep_batch_is_synchronous_and_deterministic():
+    seen = []
+    nodes = run_batch([_Rig, _Doubler], Config(), until=lambda ns: ns[0].k >= 1500,
+                      on_message=lambda k, m: seen.append(k))
+    assert nodes[1].out == [2.0 * i for i in range(1, 1501)], "each step fully delivered before the next"
+    assert seen.count("swingsafe/sim0/status/estimation") == 3, "heartbeats every 0.5 s of sim time"
