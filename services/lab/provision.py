@@ -1,0 +1,159 @@
+"""Lab secrets: a CA, the router's TLS certificate, one password per service, the lab secret.
+
+``python -m services.lab.provision OUT_DIR [--hosts router,localhost,127.0.0.1]
+[--prefix /etc/swingsafe/secrets] [--router tls/router:7447] [--keep-existing]``
+
+writes into OUT_DIR (mode 0700):
+
+* ``ca.pem`` / ``ca.key``: the lab CA (keep ``ca.key`` off the service hosts);
+* ``router.pem`` / ``router.key``: the router certificate, valid for ``--hosts``;
+* ``users.txt``: the router's ``<user>:<password>`` dictionary (one user per service);
+* ``zenoh-lab-router.json5`` and ``zenoh-lab-client-<user>.json5``: the templates of
+  ``deploy/`` rendered with those paths and passwords;
+* ``lab-secret``: the HMAC key of signed parameter requests (``SWINGSAFE_LAB_SECRET``);
+* ``passcode``: the clinician passcode of the dashboard.
+
+Nothing here is committed: run it per deployment.  It needs the ``openssl`` CLI.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import secrets
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+# Users of the lab router: one per service, plus ``lab`` (the supervisor of ``swingsafe up``).
+USERS = ("acquisition", "estimation", "prediction", "planning", "recorder", "dashboard", "lab")
+TEMPLATE_PREFIX = "/etc/swingsafe/secrets"
+TEMPLATE_ROUTER = "tls/router:7447"
+PASSWORD_PLACEHOLDER = "@PASSWORD@"
+DEPLOY_DIR = Path(__file__).resolve().parents[2] / "deploy"
+
+
+class ProvisionError(RuntimeError):
+    pass
+
+
+def _openssl(*args: str, cwd: Path) -> None:
+    exe = shutil.which("openssl")
+    if exe is None:
+        raise ProvisionError("the openssl command is needed to make the lab certificates")
+    r = subprocess.run([exe, *args], cwd=cwd, capture_output=True, text=True, timeout=60)
+    if r.returncode != 0:
+        raise ProvisionError(f"openssl {args[0]} failed: {r.stderr.strip()[:400]}")
+
+
+def _san(hosts: list[str]) -> str:
+    out = []
+    for h in hosts:
+        parts = h.split(".")
+        is_ip = (len(parts) == 4 and all(p.isdigit() for p in parts)) or ":" in h
+        out.append(("IP:" if is_ip else "DNS:") + h)
+    return ",".join(out)
+
+
+def make_certs(out: Path, hosts: list[str], days: int = 825) -> None:
+    """A P-256 lab CA and a router certificate signed by it, valid for ``hosts``."""
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+    _openssl("req", "-x509", *ec, "-keyout", "ca.key", "-out", "ca.pem", "-days", str(days),
+             "-subj", "/CN=SwingSafe lab CA", "-addext", "basicConstraints=critical,CA:TRUE",
+             "-addext", "keyUsage=critical,keyCertSign,cRLSign", cwd=out)
+    _openssl("req", *ec, "-keyout", "router.key", "-out", "router.csr", "-subj", f"/CN={hosts[0]}", cwd=out)
+    (out / "router.ext").write_text(
+        "basicConstraints=critical,CA:FALSE\n"
+        "keyUsage=critical,digitalSignature,keyEncipherment\n"
+        "extendedKeyUsage=serverAuth\n"
+        f"subjectAltName={_san(hosts)}\n")
+    _openssl("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+             "-CAcreateserial", "-out", "router.pem", "-days", str(days), "-extfile", "router.ext", cwd=out)
+    for f in ("router.csr", "router.ext", "ca.srl"):
+        (out / f).unlink(missing_ok=True)
+
+
+def render(template: str, prefix: str, password: str | None = None, router: str | None = None) -> str:
+    """A deploy/ template with the secrets directory, the password and the router endpoint filled in."""
+    text = template.replace(TEMPLATE_PREFIX, prefix.rstrip("/"))
+    if password is not None:
+        text = text.replace(PASSWORD_PLACEHOLDER, password)
+    if router is not None:
+        text = text.replace(f'"{TEMPLATE_ROUTER}"', f'"{router}"')
+    return text
+
+
+def _write(path: Path, text: str, mode: int = 0o600) -> None:
+    path.write_text(text)
+    os.chmod(path, mode)
+
+
+def provision(out_dir: str | Path, hosts: list[str] | tuple[str, ...] = ("router", "localhost", "127.0.0.1"),
+              prefix: str | None = None, router: str | None = None, keep_existing: bool = False,
+              users: tuple[str, ...] = USERS, listen: str | None = None) -> dict:
+    """Write every lab secret into ``out_dir``; return {"dir", "passwords", "lab_secret", "passcode"}.
+
+    ``prefix`` is where the directory is seen by the processes that read it (default:
+    ``out_dir`` itself); ``router`` replaces the clients' ``tls/router:7447``; ``listen``
+    replaces the router's listen endpoint.  With ``keep_existing``, a directory that was
+    already provisioned is left as it is (the compose ``provision`` service).
+    """
+    out = Path(out_dir).resolve()
+    if keep_existing and (out / "users.txt").exists() and (out / "lab-secret").exists():
+        return load(out)
+    out.mkdir(parents=True, exist_ok=True)
+    os.chmod(out, 0o700)
+    make_certs(out, list(hosts))
+    prefix = prefix or str(out)
+    passwords = {u: secrets.token_urlsafe(24) for u in users}
+    _write(out / "users.txt", "".join(f"{u}:{p}\n" for u, p in passwords.items()))
+    router_t = (DEPLOY_DIR / "zenoh-lab-router.json5").read_text()
+    rt = render(router_t, prefix)
+    if listen:
+        rt = rt.replace('"tls/[::]:7447"', f'"{listen}"')
+    _write(out / "zenoh-lab-router.json5", rt)
+    for u in users:
+        t = (DEPLOY_DIR / f"zenoh-lab-client-{u}.json5").read_text()
+        _write(out / f"zenoh-lab-client-{u}.json5", render(t, prefix, passwords[u], router))
+    _write(out / "lab-secret", secrets.token_hex(32) + "\n")
+    _write(out / "passcode", secrets.token_urlsafe(9) + "\n")
+    for f in ("ca.key", "router.key"):
+        os.chmod(out / f, 0o600)
+    for f in ("ca.pem", "router.pem"):
+        os.chmod(out / f, 0o644)
+    return load(out)
+
+
+def load(out_dir: str | Path) -> dict:
+    out = Path(out_dir).resolve()
+    pw = {}
+    for line in (out / "users.txt").read_text().splitlines():
+        if ":" in line:
+            u, p = line.split(":", 1)
+            pw[u] = p
+    return {"dir": out, "passwords": pw,
+            "lab_secret": (out / "lab-secret").read_text().strip(),
+            "passcode": (out / "passcode").read_text().strip()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m services.lab.provision", description=__doc__.split("\n")[0])
+    ap.add_argument("out_dir")
+    ap.add_argument("--hosts", default="router,localhost,127.0.0.1",
+                    help="comma-separated names/IPs the router certificate is valid for (first = CN)")
+    ap.add_argument("--prefix", default=None, help="where the services see OUT_DIR (default: OUT_DIR)")
+    ap.add_argument("--router", default=None, help="router endpoint for the clients (default tls/router:7447)")
+    ap.add_argument("--keep-existing", action="store_true", help="do nothing if OUT_DIR is provisioned")
+    a = ap.parse_args(argv)
+    try:
+        info = provision(a.out_dir, [h.strip() for h in a.hosts.split(",") if h.strip()], a.prefix,
+                         a.router, a.keep_existing)
+    except (ProvisionError, OSError) as e:
+        print(f"provision: {e}", file=sys.stderr)
+        return 2
+    print(f"lab secrets in {info['dir']} (keep ca.key offline; copy only what each host needs)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
