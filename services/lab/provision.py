@@ -10,6 +10,8 @@ writes into OUT_DIR (mode 0700):
 * ``users.txt``: the router's ``<user>:<password>`` dictionary (one user per service);
 * ``zenoh-lab-router.json5`` and ``zenoh-lab-client-<user>.json5``: the templates of
   ``deploy/`` rendered with those paths and passwords;
+* ``dashboard.pem`` / ``dashboard.key``, ``proxy-htpasswd`` (user ``lab``) and
+  ``proxy-password``: for the TLS + basic-auth reverse proxy in front of the dashboard;
 * ``lab-secret``: the HMAC key of signed parameter requests (``SWINGSAFE_LAB_SECRET``);
 * ``passcode``: the clinician passcode of the dashboard.
 
@@ -55,22 +57,46 @@ def _san(hosts: list[str]) -> str:
     return ",".join(out)
 
 
-def make_certs(out: Path, hosts: list[str], days: int = 825) -> None:
-    """A P-256 lab CA and a router certificate signed by it, valid for ``hosts``."""
-    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
-    _openssl("req", "-x509", *ec, "-keyout", "ca.key", "-out", "ca.pem", "-days", str(days),
+_EC = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+
+
+def make_ca(out: Path, days: int = 825) -> None:
+    """A P-256 lab CA: ``ca.pem`` / ``ca.key``."""
+    _openssl("req", "-x509", *_EC, "-keyout", "ca.key", "-out", "ca.pem", "-days", str(days),
              "-subj", "/CN=SwingSafe lab CA", "-addext", "basicConstraints=critical,CA:TRUE",
              "-addext", "keyUsage=critical,keyCertSign,cRLSign", cwd=out)
-    _openssl("req", *ec, "-keyout", "router.key", "-out", "router.csr", "-subj", f"/CN={hosts[0]}", cwd=out)
-    (out / "router.ext").write_text(
+
+
+def make_server_cert(out: Path, name: str, hosts: list[str], days: int = 825) -> None:
+    """``{name}.pem`` / ``{name}.key``: a TLS server certificate signed by the lab CA, valid for ``hosts``."""
+    _openssl("req", *_EC, "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={hosts[0]}", cwd=out)
+    (out / f"{name}.ext").write_text(
         "basicConstraints=critical,CA:FALSE\n"
         "keyUsage=critical,digitalSignature,keyEncipherment\n"
         "extendedKeyUsage=serverAuth\n"
         f"subjectAltName={_san(hosts)}\n")
-    _openssl("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
-             "-CAcreateserial", "-out", "router.pem", "-days", str(days), "-extfile", "router.ext", cwd=out)
-    for f in ("router.csr", "router.ext", "ca.srl"):
+    _openssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+             "-CAcreateserial", "-out", f"{name}.pem", "-days", str(days), "-extfile", f"{name}.ext", cwd=out)
+    for f in (f"{name}.csr", f"{name}.ext", "ca.srl"):
         (out / f).unlink(missing_ok=True)
+
+
+def make_certs(out: Path, hosts: list[str], dashboard_hosts: list[str] | None = None) -> None:
+    make_ca(out)
+    make_server_cert(out, "router", hosts)
+    make_server_cert(out, "dashboard", dashboard_hosts or ["localhost", "127.0.0.1"])
+
+
+def htpasswd_line(user: str, password: str) -> str:
+    """An nginx ``auth_basic_user_file`` line (apr1-MD5 via ``openssl passwd``)."""
+    exe = shutil.which("openssl")
+    if exe is None:
+        raise ProvisionError("the openssl command is needed to hash the proxy password")
+    r = subprocess.run([exe, "passwd", "-apr1", "-stdin"], input=password, capture_output=True,
+                       text=True, timeout=30)
+    if r.returncode != 0:
+        raise ProvisionError(f"openssl passwd failed: {r.stderr.strip()[:200]}")
+    return f"{user}:{r.stdout.strip()}\n"
 
 
 def render(template: str, prefix: str, password: str | None = None, router: str | None = None) -> str:
@@ -90,7 +116,8 @@ def _write(path: Path, text: str, mode: int = 0o600) -> None:
 
 def provision(out_dir: str | Path, hosts: list[str] | tuple[str, ...] = ("router", "localhost", "127.0.0.1"),
               prefix: str | None = None, router: str | None = None, keep_existing: bool = False,
-              users: tuple[str, ...] = USERS, listen: str | None = None) -> dict:
+              users: tuple[str, ...] = USERS, listen: str | None = None,
+              dashboard_hosts: list[str] | tuple[str, ...] | None = None) -> dict:
     """Write every lab secret into ``out_dir``; return {"dir", "passwords", "lab_secret", "passcode"}.
 
     ``prefix`` is where the directory is seen by the processes that read it (default:
@@ -103,7 +130,7 @@ def provision(out_dir: str | Path, hosts: list[str] | tuple[str, ...] = ("router
         return load(out)
     out.mkdir(parents=True, exist_ok=True)
     os.chmod(out, 0o700)
-    make_certs(out, list(hosts))
+    make_certs(out, list(hosts), list(dashboard_hosts) if dashboard_hosts else None)
     prefix = prefix or str(out)
     passwords = {u: secrets.token_urlsafe(24) for u in users}
     _write(out / "users.txt", "".join(f"{u}:{p}\n" for u, p in passwords.items()))
@@ -117,9 +144,12 @@ def provision(out_dir: str | Path, hosts: list[str] | tuple[str, ...] = ("router
         _write(out / f"zenoh-lab-client-{u}.json5", render(t, prefix, passwords[u], router))
     _write(out / "lab-secret", secrets.token_hex(32) + "\n")
     _write(out / "passcode", secrets.token_urlsafe(9) + "\n")
-    for f in ("ca.key", "router.key"):
+    proxy_pw = secrets.token_urlsafe(12)
+    _write(out / "proxy-password", proxy_pw + "\n")
+    _write(out / "proxy-htpasswd", htpasswd_line("lab", proxy_pw), 0o644)
+    for f in ("ca.key", "router.key", "dashboard.key"):
         os.chmod(out / f, 0o600)
-    for f in ("ca.pem", "router.pem"):
+    for f in ("ca.pem", "router.pem", "dashboard.pem"):
         os.chmod(out / f, 0o644)
     return load(out)
 
@@ -143,11 +173,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma-separated names/IPs the router certificate is valid for (first = CN)")
     ap.add_argument("--prefix", default=None, help="where the services see OUT_DIR (default: OUT_DIR)")
     ap.add_argument("--router", default=None, help="router endpoint for the clients (default tls/router:7447)")
+    ap.add_argument("--dashboard-hosts", default="localhost,127.0.0.1",
+                    help="names/IPs the dashboard proxy certificate is valid for")
     ap.add_argument("--keep-existing", action="store_true", help="do nothing if OUT_DIR is provisioned")
     a = ap.parse_args(argv)
     try:
         info = provision(a.out_dir, [h.strip() for h in a.hosts.split(",") if h.strip()], a.prefix,
-                         a.router, a.keep_existing)
+                         a.router, a.keep_existing,
+                         dashboard_hosts=[h.strip() for h in a.dashboard_hosts.split(",") if h.strip()])
     except (ProvisionError, OSError) as e:
         print(f"provision: {e}", file=sys.stderr)
         return 2
