@@ -43,7 +43,20 @@ from services.common.errors import UserError
 PROFILE = "swingsafe"
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, None: CompressionType.NONE,
                 "none": CompressionType.NONE, "": CompressionType.NONE}
-_ENCODER = msgspec.json.Encoder()
+
+
+def _enc_hook(obj: Any) -> Any:
+    """numpy scalars and arrays encode as JSON numbers and lists."""
+    import numpy as np
+
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
+
+
+_ENCODER = msgspec.json.Encoder(enc_hook=_enc_hook)
 
 
 def topic_type(key_expr: str) -> type | None:
@@ -238,8 +251,17 @@ def _file_messages(path, topics: set[str] | None, decode: bool, stats: ReadStats
     channels: dict[int, tuple[str, str, str, type | None]] = {}
     n = 0
 
+    prefixes = tuple(t[:-1] for t in topics if t.endswith("*")) if topics else ()
+    wanted: dict[str, bool] = {}
+
     def want(key: str, topic: str) -> bool:
-        return topics is None or key in topics or topic in topics
+        if topics is None:
+            return True
+        w = wanted.get(key)
+        if w is None:
+            w = wanted[key] = (key in topics or topic in topics
+                               or any(key.startswith(p) or topic.startswith(p) for p in prefixes))
+        return w
 
     def convert(msg: Message):
         ch = channels.get(msg.channel_id)
@@ -290,7 +312,8 @@ def read_messages(paths: str | os.PathLike | Iterable[str | os.PathLike], topics
                   decode: bool = True, stats: ReadStats | None = None) -> Iterator[tuple[str, str, Any, int]]:
     """``(rig, topic_name, msg, log_time_ns)`` from one or more recordings, in log-time order.
 
-    ``topics``: topic names (``sensors/imu``) or full key expressions to keep (default: all).
+    ``topics``: topic names (``sensors/imu``) or full key expressions to keep (default: all); an
+    entry ending in ``*`` keeps every name or key with that prefix (``status/*``).
     ``decode``: msgspec Structs of the topic map (a plain JSON value for a key outside it); with
     ``decode=False`` the raw JSON bytes.  Keys that are not ``swingsafe/...`` come with rig ``""``
     and the whole key as topic name.  Undecodable payloads and truncations are noted in ``stats``.

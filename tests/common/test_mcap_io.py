@@ -46,6 +46,8 @@ def test_round_trip(tmp_path):
     # topic filter by name or by key
     assert len(list(mcap_io.read_messages(p, topics=["sensors/joints"]))) == 300
     assert len(list(mcap_io.read_messages(p, topics=["swingsafe/sim0/sensors/imu"]))) == 300
+    assert len(list(mcap_io.read_messages(p, topics=["sensors/*"]))) == 600
+    assert len(list(mcap_io.read_messages(p, topics=["swingsafe/sim0/sensors/j*"]))) == 300
     raw = next(iter(mcap_io.read_messages(p, decode=False)))[2]
     assert json.loads(raw)["t"] == 0.0
     assert mcap_io.read_metadata(p)["session"] == {"rig": "sim0", "notes": "unit test"}
