@@ -1,0 +1,21 @@
+"""Configuration keys of ``swingsafe up`` (the lab supervisor)."""
+from services.common.config import Param
+
+ALL_SERVICES = "acquisition,estimation,prediction,planning,recorder,dashboard"
+
+PARAMS = [
+    Param("lab.router_port", 7447, "", "TCP port of the embedded zenoh router (127.0.0.1 only)", 1024, 65535),
+    Param("lab.security", "none", "", "embedded router: none = plain tcp on loopback; lab = the lab configuration "
+          "(TLS, user/password, ACL; secrets provisioned under lab.state_dir)", choices=("none", "lab")),
+    Param("lab.state_dir", "recordings/.lab", "", "where up keeps the passcode, the lab secret, logs and "
+          "the child configurations (created 0700)"),
+    Param("lab.services", ALL_SERVICES, "", "comma-separated services up starts, each as its own process"),
+    Param("lab.backoff_initial_s", 0.5, "s", "restart delay after a first crash (doubles per crash in a row)",
+          0.05, 30.0),
+    Param("lab.backoff_max_s", 10.0, "s", "longest restart delay", 0.1, 300.0),
+    Param("lab.stable_after_s", 10.0, "s", "a service up this long has its backoff reset", 0.5, 3600.0),
+    Param("lab.stop_timeout_s", 3.0, "s", "Ctrl-C: everything is stopped within this time", 0.5, 30.0),
+    Param("lab.status_hz", 2.0, "Hz", "rate of the supervisor's status/lab heartbeat", 0.5, 20.0),
+    Param("lab.gp_model", "", "", "GP model for the prediction service; empty = recordings/.lab/gp-default "
+          "(trained on first start when the commands exist)"),
+]

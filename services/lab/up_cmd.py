@@ -1,0 +1,310 @@
+"""``swingsafe up [--port 8080] [--config F]``: the live lab on one machine.
+
+1. an embedded zenoh router (``python -m services.lab.router``) on 127.0.0.1:``lab.router_port``,
+   plain tcp (``lab.security = "none"``) or the lab configuration of ``deploy/`` (``"lab"``);
+2. every service of ``lab.services`` as its own OS process, ``swingsafe service NAME``,
+   a client of that router, with the same configuration (``--config`` + ``--set``);
+3. the dashboard on http://127.0.0.1:PORT, with the clinician passcode
+   (``dashboard.passcode``, or generated at first start and kept in ``lab.state_dir``).
+
+Every child is supervised (``services.lab.supervisor``): a crash is restarted with
+exponential backoff and published on ``status/lab`` (counters ``restarts.NAME`` and
+``alive.NAME``, the crash in ``last_error``), so the dashboard shows it.  Ctrl-C or
+SIGTERM stops everything within ``lab.stop_timeout_s`` (3 s): the services first (the
+recorder finalises its file), then the router; nothing is left behind.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import secrets
+import signal
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+from services.common import config as _config
+from services.common.config import Config
+from services.common.errors import UserError
+
+# services.lab declares lab.* keys; make sure the registry sees them (see the lab's report).
+if "services.lab" not in _config.PARAM_PACKAGES:
+    _config.PARAM_PACKAGES = tuple(_config.PARAM_PACKAGES) + ("services.lab",)
+    if _config._REGISTRY is not None and "lab.router_port" not in _config._REGISTRY:
+        _config._REGISTRY = None
+
+HELP = "run the live lab: embedded router, every service as its own process, the dashboard"
+
+SECRET_ENV = "SWINGSAFE_LAB_SECRET"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--port", type=int, default=None, help="dashboard port (default dashboard.port, 8080)")
+    p.add_argument("--services", default=None, help="comma-separated services to start (default lab.services)")
+    p.add_argument("--security", choices=("none", "lab"), default=None, help="embedded router security "
+                   "(default lab.security)")
+    p.add_argument("--max-s", type=float, default=None, help=argparse.SUPPRESS)  # tests: stop after N s
+
+
+# ----------------------------------------------------------------------------- state
+def _private_dir(path: Path) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    os.chmod(path, 0o700)
+    return path
+
+
+def _read_or_make(path: Path, make) -> tuple[str, bool]:
+    """The secret kept in ``path``, or a new one written there (0600). Returns (value, created)."""
+    if path.exists():
+        v = path.read_text().strip()
+        if v:
+            return v, False
+    v = make()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(v + "\n")
+    return v, True
+
+
+def _new_passcode() -> str:
+    try:
+        from web.auth import new_passcode
+
+        return new_passcode()
+    except ImportError:
+        return secrets.token_urlsafe(9)
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def _wait_port(port: int, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return True
+        time.sleep(0.05)
+    return False
+
+
+def _write_private(path: Path, text: str) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+
+
+# ----------------------------------------------------------------------------- plan
+class LabPlan:
+    """Everything ``up`` will start, worked out before anything starts (testable without running it)."""
+
+    def __init__(self, cfg: Config, port: int | None = None, services: str | None = None,
+                 security: str | None = None):
+        from schemas import topics
+
+        self.cfg = cfg
+        self.state = _private_dir(Path(cfg["lab.state_dir"]).resolve())
+        self.run_dir = _private_dir(self.state / "run")
+        self.log_dir = _private_dir(self.state / "logs")
+        self.security = security or cfg["lab.security"]
+        self.port = int(port if port is not None else cfg["dashboard.port"])
+        self.router_port = int(cfg["lab.router_port"])
+        names = [s.strip() for s in (services or cfg["lab.services"]).split(",") if s.strip()]
+        bad = [n for n in names if n not in topics.SERVICES]
+        if bad:
+            raise UserError(f"lab.services: unknown service {bad[0]!r}; one of {', '.join(topics.SERVICES)}")
+        self.services = names
+        env_secret = os.environ.get(SECRET_ENV, "")
+        if env_secret:
+            self.lab_secret, self.secret_created = env_secret, False
+        else:
+            self.lab_secret, self.secret_created = _read_or_make(self.state / "lab-secret", lambda: secrets.token_hex(32))
+        if cfg["dashboard.passcode"]:
+            self.passcode, self.passcode_created = cfg["dashboard.passcode"], False
+        else:
+            self.passcode, self.passcode_created = _read_or_make(self.state / "passcode", _new_passcode)
+        if self.security == "lab":
+            from services.lab.provision import provision
+
+            self.secrets_dir = self.state / "secrets"
+            provision(self.secrets_dir, router=f"tls/localhost:{self.router_port}",
+                      listen=f"tls/127.0.0.1:{self.router_port}", keep_existing=True)
+            self.endpoint = f"tls/localhost:{self.router_port}"
+        else:
+            self.secrets_dir = None
+            self.endpoint = f"tcp/127.0.0.1:{self.router_port}"
+
+    @property
+    def url(self) -> str:
+        host = self.cfg["dashboard.host"]
+        host = "127.0.0.1" if host in ("0.0.0.0", "", "::") else host
+        return f"http://{host}:{self.port}"
+
+    def bus_overrides(self, name: str) -> dict:
+        if self.security == "lab":
+            return {"bus.mode": "client", "bus.connect": "",
+                    "bus.config_file": str(self.secrets_dir / f"zenoh-lab-client-{name}.json5")}
+        return {"bus.mode": "client", "bus.connect": self.endpoint, "bus.config_file": ""}
+
+    def child_config(self, name: str) -> Path:
+        """The whole configuration of one child as TOML (0600): the user's, plus the bus and the port."""
+        c = self.cfg.copy()
+        c.update(self.bus_overrides(name))
+        c.set("dashboard.port", self.port)
+        if name == "dashboard":
+            c.set("dashboard.passcode", self.passcode)
+        else:
+            c.set("dashboard.passcode", "")
+        values = {k: v for k, v in c.as_dict().items() if not k.startswith("lab.")}
+        path = self.run_dir / f"{name}.toml"
+        _write_private(path, _config.to_toml(values))
+        return path
+
+    def env(self) -> dict[str, str]:
+        e = dict(os.environ)
+        e[SECRET_ENV] = self.lab_secret
+        e.setdefault("PYTHONUNBUFFERED", "1")
+        return e
+
+    def specs(self):
+        from services.lab.supervisor import ChildSpec
+
+        env = self.env()
+        router = [sys.executable, "-m", "services.lab.router"]
+        if self.security == "lab":
+            router += ["--config", str(self.secrets_dir / "zenoh-lab-router.json5")]
+        else:
+            router += ["--listen", self.endpoint]
+        out = [ChildSpec("router", router, env=env, stop_stage=1)]
+        for name in self.services:
+            out.append(ChildSpec(name, [sys.executable, "-m", "services.cli", "service", name,
+                                        "--config", str(self.child_config(name))], env=env))
+        return out
+
+
+# ----------------------------------------------------------------------------- status/lab
+class LabStatus:
+    """The supervisor's heartbeat on ``status/lab``: per-service restarts and liveness, the last crash."""
+
+    def __init__(self, plan: LabPlan):
+        self.plan = plan
+        self.bus = None
+        self.pub = None
+        self.last_error = ""
+        self.crashes = 0
+
+    def open(self) -> None:
+        from services.common.bus import Bus
+
+        c = self.plan.cfg.copy()
+        c.update(self.plan.bus_overrides("lab"))
+        try:
+            self.bus = Bus.from_config(c, "lab")
+            self.pub = self.bus.publisher("status/lab")
+        except Exception as e:  # noqa: BLE001 - the lab runs without its heartbeat rather than not at all
+            print(f"swingsafe up: status/lab unavailable: {e}", file=sys.stderr)
+            self.bus = None
+
+    def event(self, ev) -> None:
+        if ev.kind == "exit":
+            self.crashes += 1
+            self.last_error = ev.describe()
+            print(f"swingsafe up: {self.last_error}", file=sys.stderr, flush=True)
+        elif ev.kind == "restart_scheduled":
+            print(f"swingsafe up: {ev.describe()}", file=sys.stderr, flush=True)
+
+    def publish(self, sup, stopping: bool = False) -> None:
+        if self.pub is None:
+            return
+        from schemas.messages import Status
+
+        st = sup.status()
+        counters: dict[str, float] = {"crashes": float(self.crashes)}
+        for n, s in st.items():
+            counters[f"restarts.{n}"] = float(s["restarts"])
+            counters[f"alive.{n}"] = 1.0 if s["alive"] else 0.0
+        down = [n for n, s in st.items() if not s["alive"]]
+        state = "degraded" if down else "ok"
+        if stopping:
+            state = "stopping"
+        try:
+            self.pub.put(Status(service="lab", t=0.0, wall_time=time.time(), rate_hz=0.0, lateness_ms=0.0,
+                                drops=0, last_error=self.last_error, state=state, counters=counters,
+                                pid=os.getpid()))
+        except Exception:  # noqa: BLE001
+            pass
+
+    def close(self) -> None:
+        if self.bus is not None:
+            self.bus.close()
+            self.bus = None
+
+
+# ----------------------------------------------------------------------------- run
+def run(args, cfg) -> int:
+    from services.lab.supervisor import Supervisor
+
+    plan = LabPlan(cfg, args.port, args.services, args.security)
+    if not _port_free(plan.router_port):
+        raise UserError(f"lab.router_port: port {plan.router_port} on 127.0.0.1 is in use "
+                        f"(another `swingsafe up`?); choose another with --set lab.router_port=N")
+    if "dashboard" in plan.services and not _port_free(plan.port):
+        raise UserError(f"--port: port {plan.port} on 127.0.0.1 is in use; choose another with --port N")
+
+    stop = threading.Event()
+    stop_at: list[float] = []
+
+    def on_signal(*_):
+        if not stop_at:
+            stop_at.append(time.monotonic())
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    status = LabStatus(plan)
+    sup = Supervisor(plan.specs(), backoff_initial_s=cfg["lab.backoff_initial_s"],
+                     backoff_max_s=cfg["lab.backoff_max_s"], stable_after_s=cfg["lab.stable_after_s"],
+                     log_dir=plan.log_dir, on_event=status.event)
+    try:
+        sup.start()
+        if not _wait_port(plan.router_port, 10.0):
+            raise UserError(f"the embedded router did not start; see {plan.log_dir / 'router.log'}")
+        status.open()
+        print(f"SwingSafe lab: {len(plan.services)} services on rig {cfg['bus.rig']}, router {plan.endpoint} "
+              f"(security: {plan.security})", flush=True)
+        if "dashboard" in plan.services:
+            print(f"  dashboard: {plan.url}", flush=True)
+        print(f"  clinician passcode: {plan.passcode}"
+              + ("  (new; kept in " + str(plan.state / "passcode") + ")" if plan.passcode_created else ""),
+              flush=True)
+        print(f"  logs: {plan.log_dir}    Ctrl-C stops everything", flush=True)
+        hb = 1.0 / cfg["lab.status_hz"]
+        next_hb = [time.monotonic()]
+
+        def tick():
+            now = time.monotonic()
+            if now >= next_hb[0]:
+                next_hb[0] = now + hb
+                status.publish(sup)
+
+        sup.run(stop.is_set, period_s=0.02, tick=tick, max_s=args.max_s)
+    finally:
+        t0 = stop_at[0] if stop_at else time.monotonic()
+        status.publish(sup, stopping=True)
+        status.close()
+        budget = cfg["lab.stop_timeout_s"] - (time.monotonic() - t0)
+        codes = sup.stop(max(0.3, budget))
+        for s, h in old.items():
+            signal.signal(s, h)
+    took = time.monotonic() - t0
+    print(f"SwingSafe lab stopped in {took:.2f} s ({', '.join(f'{n}={c}' for n, c in codes.items())})", flush=True)
+    return 0

@@ -1,0 +1,130 @@
+"""`swingsafe up` as a real process: router, supervised children, status/lab, clean stop."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import msgspec
+import pytest
+import zenoh
+
+from schemas.messages import Status
+from services.lab.supervisor import descendants
+from tests.conftest import free_port
+
+pytestmark = pytest.mark.integration
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ", 1)[1][0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.fixture
+def up(tmp_path):
+    rport, dport = free_port(), free_port()
+    env = dict(os.environ)
+    env.pop("SWINGSAFE_LAB_SECRET", None)
+    p = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--port", str(dport),
+                          "--set", f"lab.router_port={rport}", "--set", f"lab.state_dir={tmp_path / 'lab'}",
+                          "--set", "lab.backoff_initial_s=0.2", "--set", "lab.status_hz=5",
+                          "--services", "planning,recorder", "--max-s", "60"],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                         start_new_session=True)
+    try:
+        yield p, rport, tmp_path / "lab"
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def _lab_status(rport: int, want, timeout_s: float = 10.0) -> Status | None:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{rport}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/timeout_ms", "10000")     # the router may be restarting
+    conf.insert_json5("connect/exit_on_failure", "true")
+    got: list[Status] = []
+    dec = msgspec.json.Decoder(Status)
+    s = zenoh.open(conf)
+    try:
+        sub = s.declare_subscriber("swingsafe/sim0/status/lab", lambda smp: got.append(dec.decode(smp.payload.to_bytes())))
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if got and want(got[-1]):
+                return got[-1]
+            time.sleep(0.05)
+        sub.undeclare()
+    finally:
+        s.close()
+    return got[-1] if got else None
+
+
+def test_up_prints_url_and_passcode_publishes_status_restarts_and_stops_clean(up):
+    p, rport, state = up
+    lines = []
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and not any("Ctrl-C" in ln for ln in lines):
+        lines.append(p.stdout.readline())
+    text = "".join(lines)
+    assert "dashboard: http://127.0.0.1:" not in text   # no dashboard asked for
+    passcode = (state / "passcode").read_text().strip()
+    assert f"clinician passcode: {passcode}" in text
+    assert oct((state / "passcode").stat().st_mode & 0o777) == "0o600"
+
+    st = _lab_status(rport, lambda s: s.counters.get("alive.router") == 1.0)
+    assert st is not None and st.service == "lab" and st.counters["alive.router"] == 1.0
+    assert {"restarts.planning", "restarts.recorder", "alive.planning"} <= set(st.counters)
+
+    kids = [k for k in descendants(p.pid) if _alive(k)]
+    router = [k for k in kids if "services.lab.router" in _cmdline(k)]
+    assert len(router) == 1
+    # a crash is restarted and shows on status/lab
+    os.kill(router[0], signal.SIGKILL)
+    st = _lab_status(rport, lambda s: s.counters.get("restarts.router", 0) >= 1 and s.counters["alive.router"] == 1.0,
+                     timeout_s=15)
+    assert st is not None and st.counters["restarts.router"] >= 1, st
+    assert "router" in st.last_error or st.counters["crashes"] >= 1
+
+    before = [k for k in descendants(p.pid) if _alive(k)]
+    assert before
+    t0 = time.monotonic()
+    os.kill(p.pid, signal.SIGINT)
+    rc = p.wait(10)
+    took = time.monotonic() - t0
+    assert rc == 0, p.stdout.read()
+    assert took < 3.5, took            # lab.stop_timeout_s = 3 s, plus interpreter exit
+    time.sleep(0.1)
+    assert not [k for k in before if _alive(k)], "processes left behind"
+    assert "SwingSafe lab stopped in" in p.stdout.read()
+
+
+def test_up_refuses_a_busy_router_port(tmp_path):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        r = subprocess.run([sys.executable, "-m", "services.cli", "up", "--set", f"lab.router_port={port}",
+                            "--set", f"lab.state_dir={tmp_path}", "--services", "planning"],
+                           capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2
+    assert "lab.router_port" in r.stderr and "in use" in r.stderr and "Traceback" not in r.stderr
