@@ -129,11 +129,10 @@ services:
 
   dashboard:
     <<: *swingsafe
-    command: ["service", "dashboard", "--config", "/opt/swingsafe/deploy/lab-client.toml",
+    command: ["service", "dashboard", "--config", "/etc/swingsafe/secrets/dashboard.toml",
               "--set", "bus.config_file=/etc/swingsafe/secrets/zenoh-lab-client-dashboard.json5"]
     environment:
       SWINGSAFE_LAB_SECRET_FILE: /etc/swingsafe/secrets/lab-secret
-      SWINGSAFE_PASSCODE_FILE: /etc/swingsafe/secrets/passcode
     expose:
       - "8080"                     # only the proxy reaches it
     ports:

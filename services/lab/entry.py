@@ -3,15 +3,13 @@
 If ``SWINGSAFE_LAB_SECRET`` is unset and ``SWINGSAFE_LAB_SECRET_FILE`` names a file
 (the ``lab-secret`` written by ``services.lab.provision``), the secret is read from
 it first, so the secret never appears in the compose file or ``docker inspect``.
-Likewise ``SWINGSAFE_PASSCODE_FILE`` → ``SWINGSAFE_PASSCODE`` for the dashboard.
 """
 from __future__ import annotations
 
 import os
 import sys
 
-FILE_ENVS = {"SWINGSAFE_LAB_SECRET": "SWINGSAFE_LAB_SECRET_FILE",
-             "SWINGSAFE_PASSCODE": "SWINGSAFE_PASSCODE_FILE"}
+FILE_ENVS = {"SWINGSAFE_LAB_SECRET": "SWINGSAFE_LAB_SECRET_FILE"}
 
 
 def load_file_envs(env: dict) -> dict:

@@ -13,7 +13,8 @@ writes into OUT_DIR (mode 0700):
 * ``dashboard.pem`` / ``dashboard.key``, ``proxy-htpasswd`` (user ``lab``) and
   ``proxy-password``: for the TLS + basic-auth reverse proxy in front of the dashboard;
 * ``lab-secret``: the HMAC key of signed parameter requests (``SWINGSAFE_LAB_SECRET``);
-* ``passcode``: the clinician passcode of the dashboard.
+* ``passcode``: the clinician passcode of the dashboard, and ``dashboard.toml``, the
+  dashboard container's configuration holding it (so it is never on a command line).
 
 Nothing here is committed: run it per deployment.  It needs the ``openssl`` CLI.
 """
@@ -143,7 +144,11 @@ def provision(out_dir: str | Path, hosts: list[str] | tuple[str, ...] = ("router
         t = (DEPLOY_DIR / f"zenoh-lab-client-{u}.json5").read_text()
         _write(out / f"zenoh-lab-client-{u}.json5", render(t, prefix, passwords[u], router))
     _write(out / "lab-secret", secrets.token_hex(32) + "\n")
-    _write(out / "passcode", secrets.token_urlsafe(9) + "\n")
+    passcode = secrets.token_urlsafe(9)
+    _write(out / "passcode", passcode + "\n")
+    # the dashboard container's configuration: the passcode, reachable by the proxy on the compose network
+    _write(out / "dashboard.toml", '[bus]\nmode = "client"\nmulticast_scouting = false\n\n'
+           f'[dashboard]\nhost = "0.0.0.0"\nport = 8080\npasscode = "{passcode}"\n')
     proxy_pw = secrets.token_urlsafe(12)
     _write(out / "proxy-password", proxy_pw + "\n")
     _write(out / "proxy-htpasswd", htpasswd_line("lab", proxy_pw), 0o644)

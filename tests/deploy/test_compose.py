@@ -91,6 +91,9 @@ def test_named_configuration_files_exist_and_parse(name, container_secrets):
     sets = [f"{k}={v}" for k, v in _set_values(cmd).items()]
     cfg = Config.load(cfg_file, sets)          # every key known, every value valid
     assert cfg["bus.mode"] == "client"
+    if name == "dashboard":
+        assert cfg["dashboard.passcode"] == (container_secrets / "passcode").read_text().strip()
+        assert cfg["dashboard.host"] == "0.0.0.0" and cfg["dashboard.port"] == 8080
     zfile = _host_path(cfg["bus.config_file"], container_secrets)
     assert zfile.name == f"zenoh-lab-client-{name}.json5"
     data = Z(zfile)
