@@ -128,3 +128,52 @@ def test_up_refuses_a_busy_router_port(tmp_path):
                            capture_output=True, text=True, timeout=30)
     assert r.returncode == 2
     assert "lab.router_port" in r.stderr and "in use" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_up_with_the_lab_configuration_serves_only_authenticated_tls_clients(tmp_path):
+    """`up --security lab`: the embedded router runs deploy/zenoh-lab-router.json5 (rendered)."""
+    rport = free_port()
+    state = tmp_path / "lab"
+    p = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--security", "lab",
+                          "--set", f"lab.router_port={rport}", "--set", f"lab.state_dir={state}",
+                          "--set", "lab.status_hz=5", "--services", "recorder", "--max-s", "60"],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 30
+        out = []
+        while time.monotonic() < deadline and not any("Ctrl-C" in ln for ln in out):
+            ln = p.stdout.readline()
+            if not ln:
+                break
+            out.append(ln)
+        assert any(f"tls/localhost:{rport}" in ln for ln in out), "".join(out)
+        # plain tcp is not served
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{rport}"]))
+        conf.insert_json5("connect/timeout_ms", "1500")
+        conf.insert_json5("connect/exit_on_failure", "true")
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(conf).close()
+        # the recorder's rendered identity sees the supervisor's heartbeat through the ACL
+        got: list[Status] = []
+        dec = msgspec.json.Decoder(Status)
+        c = zenoh.Config.from_file(str(state / "secrets" / "zenoh-lab-client-recorder.json5"))
+        c.insert_json5("connect/timeout_ms", "5000")
+        c.insert_json5("connect/exit_on_failure", "true")
+        s = zenoh.open(c)
+        try:
+            sub = s.declare_subscriber("swingsafe/sim0/status/lab", lambda smp: got.append(dec.decode(smp.payload.to_bytes())))
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and not got:
+                time.sleep(0.05)
+            sub.undeclare()
+        finally:
+            s.close()
+        assert got and got[-1].service == "lab" and got[-1].counters["alive.router"] == 1.0
+        os.kill(p.pid, signal.SIGTERM)
+        assert p.wait(10) == 0
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
