@@ -101,6 +101,7 @@ class McapWriter:
         self._last_flush = time.monotonic()
         self.counts: dict[str, int] = {}
         self.messages = 0
+        self._unflushed = 0
         for name, data in (metadata or {}).items():
             self.add_metadata(name, data)
 
@@ -132,6 +133,7 @@ class McapWriter:
                                 log_time_ns if publish_time_ns is None else int(publish_time_ns), sequence=seq)
             self.counts[key_expr] = seq + 1
             self.messages += 1
+            self._unflushed += 1
             if self.flush_interval_s is not None and time.monotonic() - self._last_flush >= self.flush_interval_s:
                 self._flush_locked()
 
@@ -146,10 +148,26 @@ class McapWriter:
             if not self._closed:
                 self._flush_locked()
 
+    def flush_if_due(self) -> bool:
+        """Flush when messages are waiting and the last flush is ``flush_interval_s`` old (quiet-bus path)."""
+        with self._lock:
+            if self._closed or not self._unflushed or self.flush_interval_s is None:
+                return False
+            if time.monotonic() - self._last_flush < self.flush_interval_s:
+                return False
+            self._flush_locked()
+            return True
+
+    @property
+    def unflushed(self) -> int:
+        """Messages written since the last flush (lost if the process is killed now)."""
+        return self._unflushed
+
     def _flush_locked(self) -> None:
         self._w.flush()
         self._fh.flush()
         self._last_flush = time.monotonic()
+        self._unflushed = 0
 
     def close(self) -> None:
         """Finish the file: last chunk, summary (schemas, channels, statistics, indexes) and footer."""

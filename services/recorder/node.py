@@ -1,0 +1,267 @@
+"""The recorder service: every topic of one rig (or of all rigs) into MCAP (recordings/README.md).
+
+* Raw subscription on ``swingsafe/{rig}/**`` (``recorder.all_rigs``: ``swingsafe/*/**``); payloads are
+  written as received (no decode, no re-encode), one channel per key, one JSON Schema per type.
+* **Loss bound.** The open chunk is handed to the OS at least every ``recorder.max_loss_s`` (on a
+  write, and on the heartbeat when the bus is quiet), so a SIGKILL loses at most the newest
+  ``max(recorder.max_loss_s, heartbeat period + 0.05 s)`` of messages; the rest is readable and
+  ``swingsafe recover`` rebuilds the summary.  SIGTERM finalises the file (summary, index, footer).
+* **Full disk** (any OSError while writing): the recording stops, status state ``error`` with the
+  reason, messages are counted as ``lost_disk``; the service keeps running and never touches the
+  other services.
+* **Control** on ``swingsafe/{rig}/recorder/control`` (JSON)::
+
+      {"cmd": "start", "session": "name", "notes": "free text", "request_id": "..."}
+      {"cmd": "stop", "request_id": "..."}
+      {"cmd": "status", "request_id": "..."}
+
+  answered on ``swingsafe/{rig}/recorder/state`` with
+  ``{"recording", "path", "session", "notes", "messages", "error", "request_id", "ok", "reason", "wall_time"}``.
+* Counters in ``status/recorder``: ``recv.<topic>`` per topic received (``<rig>/<topic>`` with all rigs),
+  ``written``, ``lost_disk``, ``recording`` (0/1), ``bytes``, ``control_rejected``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import socket
+import subprocess
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import msgspec
+
+from schemas import topics
+from services.common.mcap_io import McapWriter
+from services.common.runtime import Node
+
+_SAFE = re.compile(r"[^A-Za-z0-9_.-]+")
+
+
+class _T(msgspec.Struct):
+    t: float | None = None
+
+
+_T_DECODER = msgspec.json.Decoder(_T)
+_ANY = msgspec.json.Decoder()
+
+
+def software_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        v = version("swingsafe")
+    except Exception:  # noqa: BLE001
+        v = "unknown"
+    try:
+        root = Path(__file__).resolve().parents[2]
+        rev = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty"], capture_output=True,
+                             text=True, timeout=2).stdout.strip()
+        if rev:
+            v += f"+{rev}"
+    except Exception:  # noqa: BLE001
+        pass
+    return v
+
+
+def session_metadata(cfg, rig: str, session: str, notes: str, log_time: str, extra: dict | None = None) -> dict:
+    """The metadata records of a recording: ``session`` and ``config`` (every key in force, JSON values)."""
+    sess = {"rig": rig, "session": session, "notes": notes, "software_version": software_version(),
+            "started_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"), "host": socket.gethostname(),
+            "log_time": ("receive wall time, ns since the Unix epoch" if log_time == "wall"
+                         else "rig time t of the message, ns"),
+            "format": "swingsafe recording v1 (recordings/README.md)"}
+    sess.update({k: str(v) for k, v in (extra or {}).items()})
+    conf = {k: json.dumps(v) for k, v in cfg.as_dict().items()} if hasattr(cfg, "as_dict") else {}
+    return {"session": sess, "config": conf}
+
+
+class RecorderNode(Node):
+    name = "recorder"
+
+    def setup(self) -> None:
+        c = self.cfg
+        self.all_rigs = bool(c["recorder.all_rigs"])
+        self.pattern = f"{topics.ROOT}/*/**" if self.all_rigs else f"{topics.ROOT}/{self.rig}/**"
+        self.control_key = topics.key(self.rig, "recorder/control")
+        self.writer: McapWriter | None = None
+        self.path: str = ""
+        self.session_name = ""
+        self.notes = ""
+        self.error = ""
+        self.recv: dict[str, int] = {}
+        self.written = 0
+        self.lost_disk = 0
+        self.control_rejected = 0
+        self.last_pub: dict[str, dict[str, float]] = {}   # service → latest counters of its status
+        self._last_rig_t = 0.0
+        self._state_pub = self.publisher("recorder/state")
+        self.subscribe_raw(self.pattern, self.on_sample)
+        if c["recorder.autostart"] or c["recorder.out"]:
+            self.start(c["recorder.session"], c["recorder.notes"], c["recorder.out"] or None)
+
+    # ------------------------------------------------------------ samples
+    def _topic_label(self, key: str) -> str:
+        try:
+            rig, name = topics.split_key(key)
+        except ValueError:
+            return key
+        return f"{rig}/{name}" if self.all_rigs else name
+
+    def on_sample(self, key: str, payload: bytes) -> None:
+        if key == self.control_key:
+            self.on_control(payload)
+        label = self._topic_label(key)
+        self.recv[label] = self.recv.get(label, 0) + 1
+        if "/status/" in key:
+            try:
+                st = _ANY.decode(payload)
+                if isinstance(st, dict) and isinstance(st.get("counters"), dict):
+                    self.last_pub[label] = st["counters"]
+            except msgspec.DecodeError:
+                pass
+        w = self.writer
+        if w is None:
+            return
+        if self.cfg["recorder.log_time"] == "rig":
+            try:
+                t = _T_DECODER.decode(payload).t
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                t = None
+            if t is not None and math.isfinite(t):
+                self._last_rig_t = t
+            lt = int(round(self._last_rig_t * 1e9))
+        else:
+            lt = time.time_ns()
+        try:
+            w.write(key, payload, lt)
+            self.written += 1
+        except OSError as e:
+            self._disk_error(e)
+
+    def _disk_error(self, e: OSError) -> None:
+        self.lost_disk += 1
+        w, self.writer = self.writer, None
+        why = os.strerror(e.errno) if e.errno else str(e)
+        self.error = f"{self.path}: recording stopped: {why}"
+        self.set_state("error", self.error)
+        if w is not None:
+            try:
+                w.close()
+            except Exception:  # noqa: BLE001 - the disk is full; the file may stay unfinished (recoverable)
+                pass
+        self._announce(ok=False, reason=self.error)
+
+    # ------------------------------------------------------------ control
+    def on_control(self, payload: bytes) -> None:
+        try:
+            cmd = _ANY.decode(payload)
+            if not isinstance(cmd, dict) or cmd.get("cmd") not in ("start", "stop", "status"):
+                raise ValueError("expected {\"cmd\": \"start\"|\"stop\"|\"status\", ...}")
+        except (msgspec.DecodeError, ValueError) as e:
+            self.control_rejected += 1
+            self._announce(ok=False, reason=f"bad control command: {e}"[:200])
+            return
+        rid = str(cmd.get("request_id", ""))
+        if cmd["cmd"] == "start":
+            if self.writer is not None:
+                self._announce(ok=False, reason=f"already recording to {self.path}", request_id=rid)
+                return
+            self.start(str(cmd.get("session", "")), str(cmd.get("notes", "")), None, request_id=rid)
+        elif cmd["cmd"] == "stop":
+            if self.writer is None:
+                self._announce(ok=False, reason="not recording", request_id=rid)
+                return
+            self.stop(request_id=rid)
+        else:
+            self._announce(ok=True, request_id=rid)
+
+    def _new_path(self, session: str) -> Path:
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        name = _SAFE.sub("_", session).strip("_") or "session"
+        d = Path(self.cfg["recorder.dir"])
+        p = d / f"{name}_{self.rig}_{stamp}.mcap"
+        i = 1
+        while p.exists():
+            p = d / f"{name}_{self.rig}_{stamp}_{i}.mcap"
+            i += 1
+        return p
+
+    def start(self, session: str = "", notes: str = "", path: str | None = None, request_id: str = "") -> bool:
+        c = self.cfg
+        p = Path(path) if path else self._new_path(session)
+        self.session_name, self.notes = session, notes
+        meta = session_metadata(c, "*" if self.all_rigs else self.rig, session, notes, c["recorder.log_time"])
+        hb = 1.0 / c["runtime.heartbeat_hz"] if "runtime.heartbeat_hz" in c else 0.5
+        try:
+            p.parent.mkdir(parents=True, exist_ok=True)
+            self.writer = McapWriter(p, metadata=meta, chunk_size=c["recorder.chunk_size_bytes"],
+                                     compression=None if c["recorder.compression"] == "none" else c["recorder.compression"],
+                                     flush_interval_s=max(0.05, c["recorder.max_loss_s"] - hb))
+        except OSError as e:
+            self.writer = None
+            self.path = str(p)
+            self.error = f"{p}: cannot record: {os.strerror(e.errno) if e.errno else e}"
+            self.set_state("error", self.error)
+            self._announce(ok=False, reason=self.error, request_id=request_id)
+            return False
+        self.path = str(p)
+        self.error = ""
+        self.written = 0
+        self.set_state("ok", "")
+        self.log.info("recording %s to %s", self.pattern, p)
+        self._announce(ok=True, request_id=request_id)
+        return True
+
+    def stop(self, request_id: str = "") -> str:
+        """Finalise the file (summary and index); returns its path."""
+        w, self.writer = self.writer, None
+        if w is None:
+            return self.path
+        try:
+            w.add_metadata("session_end", {
+                "stopped_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                "written": str(w.messages),
+                "received": json.dumps(self.recv, sort_keys=True),
+                "publisher_counters": json.dumps(self.last_pub, sort_keys=True),
+                "lost_disk": str(self.lost_disk)})
+            w.close()
+        except OSError as e:
+            self._disk_error(e)
+            return self.path
+        self.log.info("recording finished: %s (%d messages)", self.path, w.messages)
+        self._announce(ok=True, request_id=request_id)
+        return self.path
+
+    def _announce(self, ok: bool = True, reason: str = "", request_id: str = "") -> None:
+        try:
+            self._state_pub.put({"recording": self.writer is not None, "path": self.path, "session": self.session_name,
+                                 "notes": self.notes, "messages": self.written, "error": self.error,
+                                 "request_id": request_id, "ok": ok, "reason": reason, "wall_time": time.time()})
+        except Exception:  # noqa: BLE001 - a state message is best effort
+            pass
+
+    # ------------------------------------------------------------ heartbeat
+    def counters(self) -> dict[str, float]:
+        w = self.writer
+        if w is not None:  # a quiet bus still gets its last messages to disk within the loss bound
+            try:
+                w.flush_if_due()
+            except OSError as e:
+                self._disk_error(e)
+        out = {f"recv.{k}": float(v) for k, v in self.recv.items()}
+        out.update(written=float(self.written), lost_disk=float(self.lost_disk),
+                   recording=1.0 if self.writer is not None else 0.0, control_rejected=float(self.control_rejected))
+        if self.writer is not None:
+            try:
+                out["bytes"] = float(os.path.getsize(self.path))
+            except OSError:
+                pass
+        return out
+
+    def close(self) -> None:
+        self.stop()

@@ -1,0 +1,24 @@
+"""Configuration keys of the recorder service (recordings/README.md)."""
+from services.common.config import Param
+
+_S = "recorder"
+
+PARAMS = [
+    Param("recorder.dir", "recordings", "", "directory for recordings started from the control topic", service=_S),
+    Param("recorder.out", "", "", "record to this file from start-up (swingsafe record --out); empty = wait for a "
+          "start command", service=_S),
+    Param("recorder.autostart", False, "", "start recording at start-up (into recorder.out, or a new file in "
+          "recorder.dir)", service=_S),
+    Param("recorder.all_rigs", False, "", "record every rig (swingsafe/*/**) instead of bus.rig only", service=_S),
+    Param("recorder.max_loss_s", 1.0, "s", "a SIGKILL loses at most this much of the newest messages: the "
+          "current chunk is flushed to the OS at least this often (bound: max(this, heartbeat period + 0.05 s))",
+          0.1, 60.0, tunable=True, service=_S),
+    Param("recorder.chunk_size_bytes", 1048576, "B", "uncompressed chunk size that closes a chunk early",
+          4096, 268435456, service=_S),
+    Param("recorder.compression", "zstd", "", "chunk compression", choices=("zstd", "lz4", "none"), service=_S),
+    Param("recorder.log_time", "wall", "", "MCAP log time: receive wall time (live) or the message's rig time t",
+          choices=("wall", "rig"), service=_S),
+    Param("recorder.session", "", "", "session name for a recording started at start-up", service=_S),
+    Param("recorder.notes", "", "", "notes stored in the session metadata of a recording started at start-up",
+          service=_S),
+]

@@ -1,0 +1,153 @@
+"""The recorder node on the in-process bus: what it writes, control, counters, full disk."""
+from __future__ import annotations
+
+import json
+import os
+
+from schemas import messages as m
+from services.common import mcap_io
+from services.common.config import Config
+from services.common.lockstep import LocalBus, build_nodes
+from services.recorder.node import RecorderNode
+
+
+def _imu(t):
+    return m.Imu(t=t, gyro=[0.0, 0.0, 0.0], accel=[0.0, 0.0, 9.81])
+
+
+def _cfg(tmp_path, **kw):
+    c = Config()
+    c.set("recorder.dir", str(tmp_path / "rec"))
+    for k, v in kw.items():
+        c.set(k.replace("__", "."), v)
+    return c
+
+
+def _node(cfg, rig="sim0"):
+    bus = LocalBus(rig)
+    (node,) = build_nodes([RecorderNode], cfg, bus)
+    return bus, node
+
+
+def _publish(bus, name, msgs, rig=None):
+    pub = bus.publisher(name, rig)
+    for x in msgs:
+        pub.put(x)
+    bus.drain()
+
+
+def test_records_every_topic_of_its_rig(tmp_path):
+    out = tmp_path / "a.mcap"
+    bus, node = _node(_cfg(tmp_path, recorder__out=str(out), recorder__session="s1", recorder__notes="hello"))
+    _publish(bus, "sensors/imu", [_imu(i * 1e-3) for i in range(100)])
+    _publish(bus, "sensors/joints", [m.Joints(t=0.0, knee_deg=1, knee_vel_dps=0, ankle_deg=0, ankle_vel_dps=0)])
+    _publish(bus, "sensors/imu", [_imu(0.0)], rig="other")        # another rig: not ours
+    c = node.counters()
+    assert c["recv.sensors/imu"] == 100 and c["recv.sensors/joints"] == 1 and c["recording"] == 1.0
+    node.close()
+    assert mcap_io.summary_ok(out)
+    got = list(mcap_io.read_messages(out))
+    assert sum(1 for g in got if g[1] == "sensors/imu") == 100 and {g[0] for g in got} == {"sim0"}
+    assert [g[2] for g in got if g[1] == "sensors/imu"] == [_imu(i * 1e-3) for i in range(100)]
+    md = mcap_io.read_metadata(out)
+    assert md["session"]["rig"] == "sim0" and md["session"]["notes"] == "hello" and md["session"]["session"] == "s1"
+    assert md["session"]["software_version"].startswith("0.")
+    assert json.loads(md["config"]["recorder.max_loss_s"]) == 1.0
+    assert json.loads(md["session_end"]["received"])["sensors/imu"] == 100
+
+
+def test_all_rigs(tmp_path):
+    out = tmp_path / "a.mcap"
+    bus, node = _node(_cfg(tmp_path, recorder__out=str(out), recorder__all_rigs=True))
+    _publish(bus, "sensors/imu", [_imu(0.0)])
+    _publish(bus, "sensors/imu", [_imu(0.0), _imu(0.001)], rig="sim1")
+    assert node.counters()["recv.sim1/sensors/imu"] == 2
+    node.close()
+    assert sorted({g[0] for g in mcap_io.read_messages(out)}) == ["sim0", "sim1"]
+
+
+def test_rig_log_time(tmp_path):
+    out = tmp_path / "a.mcap"
+    bus, node = _node(_cfg(tmp_path, recorder__out=str(out), recorder__log_time="rig"))
+    _publish(bus, "sensors/imu", [_imu(2.5), _imu(2.501)])
+    node.close()
+    assert [lt for _, tp, _, lt in mcap_io.read_messages(out) if tp == "sensors/imu"] == [2_500_000_000, 2_501_000_000]
+
+
+def test_control_start_stop(tmp_path):
+    bus, node = _node(_cfg(tmp_path))
+    states = []
+    bus.subscribe_raw("swingsafe/sim0/recorder/state", lambda k, p: states.append(json.loads(p)))
+    _publish(bus, "sensors/imu", [_imu(0.0)])          # not recording yet
+    assert node.writer is None
+    ctl = bus.publisher("recorder/control")
+    ctl.put({"cmd": "start", "session": "trial 3/a", "notes": "elicitation", "request_id": "r1"})
+    bus.drain()
+    assert node.writer is not None and states[-1]["ok"] and states[-1]["request_id"] == "r1"
+    path = states[-1]["path"]
+    assert os.path.basename(path).startswith("trial_3_a_sim0_")
+    ctl.put({"cmd": "start"})
+    bus.drain()
+    assert states[-1]["ok"] is False and "already recording" in states[-1]["reason"]
+    _publish(bus, "sensors/imu", [_imu(0.001), _imu(0.002)])
+    ctl.put({"cmd": "stop", "request_id": "r2"})
+    bus.drain()
+    assert node.writer is None and states[-1]["recording"] is False and states[-1]["request_id"] == "r2"
+    got = [g for g in mcap_io.read_messages(path) if g[1] == "sensors/imu"]
+    assert len(got) == 2 and mcap_io.summary_ok(path)
+    assert mcap_io.read_metadata(path)["session"]["notes"] == "elicitation"
+    bus._queue.append(("swingsafe/sim0/recorder/control", b"{nonsense"))  # raw garbage on the control key
+    bus.drain()
+    ctl.put({"cmd": "explode"})
+    bus.drain()
+    assert node.counters()["control_rejected"] == 2 and states[-1]["ok"] is False
+
+
+def test_full_disk_at_start_is_reported_not_raised(tmp_path):
+    bus, node = _node(_cfg(tmp_path, recorder__out="/dev/full"))
+    assert node.state == "error" and "No space left" in node.state_why
+    _publish(bus, "sensors/imu", [_imu(0.0)])
+    st = node.status(0.0, 0.0)
+    assert st.state == "error" and "No space left" in st.last_error and st.counters["recording"] == 0.0
+
+
+def test_disk_full_mid_recording(tmp_path):
+    out = tmp_path / "a.mcap"
+    bus, node = _node(_cfg(tmp_path, recorder__out=str(out), recorder__chunk_size_bytes=4096))
+    _publish(bus, "sensors/imu", [_imu(i * 1e-3) for i in range(50)])
+    node.writer.flush()
+    # the disk fills up: from now on every write to the recording's file descriptor fails with ENOSPC
+    full = os.open("/dev/full", os.O_WRONLY)
+    os.dup2(full, node.writer._fh.fileno())
+    os.close(full)
+    _publish(bus, "sensors/imu", [_imu(0.05 + i * 1e-3) for i in range(500)])   # must not raise
+    st = node.status(0.0, 0.0)
+    assert st.state == "error" and "No space left" in st.last_error
+    assert st.counters["recording"] == 0.0 and st.counters["lost_disk"] >= 1
+    assert st.counters["recv.sensors/imu"] == 550
+    node.close()
+    # what reached the disk before is readable
+    assert len(list(mcap_io.read_messages(out))) >= 50
+    # a new start command after the operator freed space works
+    ctl = bus.publisher("recorder/control")
+    ctl.put({"cmd": "start", "session": "again"})
+    bus.drain()
+    assert node.writer is not None and node.state == "ok"
+    node.close()
+
+
+def test_quiet_bus_flushes_on_heartbeat(tmp_path, monkeypatch):
+    clock = [100.0]
+    monkeypatch.setattr(mcap_io.time, "monotonic", lambda: clock[0])
+    out = tmp_path / "a.mcap"
+    bus, node = _node(_cfg(tmp_path, recorder__out=str(out), recorder__max_loss_s=1.0))
+    _publish(bus, "sensors/imu", [_imu(0.0)])
+    assert node.writer.unflushed == 2          # the recorder/state announcement and the IMU sample
+    clock[0] += 0.2
+    node.counters()
+    assert node.writer.unflushed == 2          # not due yet
+    clock[0] += 0.4                              # 0.6 s ≥ max_loss_s − heartbeat period
+    node.counters()
+    assert node.writer.unflushed == 0
+    assert len(list(mcap_io.read_messages(out, topics=["sensors/imu"]))) == 1   # on disk before close: a SIGKILL would keep it
+    node.close()
