@@ -114,7 +114,8 @@ services:
   recorder:
     <<: *swingsafe
     command: ["service", "recorder", "--config", "/opt/swingsafe/deploy/lab-client.toml",
-              "--set", "bus.config_file=/etc/swingsafe/secrets/zenoh-lab-client-recorder.json5"]
+              "--set", "bus.config_file=/etc/swingsafe/secrets/zenoh-lab-client-recorder.json5",
+              "--set", "recorder.dir=/recordings"]
     working_dir: /recordings
     volumes:
       - secrets:/etc/swingsafe/secrets:ro

@@ -143,7 +143,8 @@ def test_volumes_ports_healthchecks_and_restart():
                 assert (ROOT / src).exists(), f"{name}: {src} does not exist"
             else:
                 assert src in declared, f"{name}: volume {src} not declared"
-    assert any(v.startswith("recordings:") for v in SERVICES["recorder"]["volumes"])
+    rec = [v for v in SERVICES["recorder"]["volumes"] if v.startswith("recordings:")]
+    assert rec and _set_values(SERVICES["recorder"]["command"])["recorder.dir"] == rec[0].split(":")[1]
     assert any(str(p).endswith(":8080") for p in SERVICES["dashboard"]["ports"])
     assert any(str(p).endswith(":8443") for p in SERVICES["proxy"]["ports"])
     for name in topics.SERVICES:
