@@ -11,6 +11,7 @@ Angles are radians inside this module; :meth:`PiecewiseQuintic.to_msg` and
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,6 +85,13 @@ class PiecewiseQuintic:
             raise ValueError("PiecewiseQuintic: knots and coefficients must be finite")
         if np.any(np.diff(self.knots) <= 0):
             raise ValueError(f"PiecewiseQuintic: knots must be strictly increasing, got {self.knots.tolist()}")
+        # Derivative coefficients in τ, per order, and plain-Python copies: evaluation runs
+        # thousands of times per swing, and numpy's per-call overhead dominates at this size.
+        self._dT = np.diff(self.knots)
+        self._dc = [self.coeffs[:, d:] * FALL[d, d:] for d in range(6)]
+        self._kl = self.knots.tolist()
+        self._dcl = [dc.tolist() for dc in self._dc]
+        self._dTl = self._dT.tolist()
 
     # ------------------------------------------------------------ evaluation
     @property
@@ -94,20 +102,44 @@ class PiecewiseQuintic:
     def t_end(self) -> float:
         return float(self.knots[-1])
 
+    def _eval_scalar(self, t: float, deriv: int) -> float:
+        kl = self._kl
+        if t != t:
+            raise ValueError("PiecewiseQuintic.eval: t is NaN")
+        if t > kl[-1] and deriv > 0:
+            return 0.0
+        t = min(max(t, kl[0]), kl[-1])
+        seg = min(max(bisect_right(kl, t) - 1, 0), len(kl) - 2)
+        dT = self._dTl[seg]
+        tau = (t - kl[seg]) / dT
+        c = self._dcl[deriv][seg]
+        v = 0.0
+        for a in reversed(c):
+            v = v * tau + a
+        return v / dT ** deriv
+
     def eval(self, t, deriv: int = 0):
         """θ^(deriv)(t) in rad, rad/s, rad/s², …; vectorised over t (scalar in → float out)."""
-        scalar = np.ndim(t) == 0
+        if not 0 <= deriv <= 5:
+            raise ValueError(f"derivative order {deriv} not in 0..5")
+        if np.ndim(t) == 0:
+            return self._eval_scalar(float(t), deriv)
         t = np.asarray(t, dtype=float)
-        if np.any(np.isnan(t)):
+        if np.isnan(t).any():
             raise ValueError("PiecewiseQuintic.eval: t is NaN")
-        tc = np.clip(t, self.knots[0], self.knots[-1])
-        seg = np.clip(np.searchsorted(self.knots, tc, side="right") - 1, 0, len(self.coeffs) - 1)
-        dT = self.knots[seg + 1] - self.knots[seg]
+        tc = np.minimum(np.maximum(t, self.knots[0]), self.knots[-1])
+        seg = np.searchsorted(self.knots, tc, side="right") - 1
+        seg = np.minimum(np.maximum(seg, 0), len(self.coeffs) - 1)
+        dT = self._dT[seg]
         tau = (tc - self.knots[seg]) / dT
-        val = np.einsum("...j,...j->...", basis(tau, deriv), self.coeffs[seg]) / dT ** deriv
-        if deriv > 0:
+        c = self._dc[deriv][seg]
+        val = c[..., -1]
+        for j in range(c.shape[-1] - 2, -1, -1):
+            val = val * tau + c[..., j]
+        if deriv:
+            val = val / dT ** deriv
             val = np.where(t > self.knots[-1], 0.0, val)
-        return float(val) if scalar else val
+        return val
 
     def state(self, t: float) -> tuple[float, float, float]:
         """(θ, θ̇, θ̈) at t."""

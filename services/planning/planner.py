@@ -1,0 +1,461 @@
+"""The reactive swing planner (paper section II-C), and past the paper.
+
+:class:`SwingPlanner` is a pure, deterministic object: every call of
+:meth:`SwingPlanner.plan` takes the swing time, the joint states and the hip
+forecast, and returns both joints as :class:`PiecewiseQuintic` s plus what the
+planner saw (bounds, regions, path) for ``plan/bounds``.
+
+``mode = "alternating"`` — the paper.  Ankle first, against the previous knee
+trajectory (the minimum-jerk output on the first solve); then the knee against
+the new ankle.  Each joint: IK bounds (eqs. 27–28) over the first half of the
+remaining swing, regions + Dijkstra + buffer (eq. 29), the spline QP (eqs.
+30–47).  A failed QP keeps the last valid trajectory of that joint ("reused").
+
+``mode = "joint"`` — past the paper.  A short SQP over both joints at once
+(36 coefficients): toe and heel heights are linearised about the current plan
+(:class:`~services.planning.spline_qp.LinearClearance`) under a trust region,
+and re-linearised until the true (nonlinear) clearance holds.  The alternation
+can therefore no longer get stuck on a fixed other joint.
+
+Both modes: when the hard problem is infeasible and ``soft_fallback`` is on,
+the clearance / region bounds become soft (heavily penalised slack) so the plan
+moves towards safety instead of keeping a stale trajectory (status "soft").
+A clearance margin can grow with the forecast's standard deviation mapped
+through the kinematics, σ_z = √((∂z/∂θh σθh)² + σ_zh²) (``uncertainty_margin``).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from schemas.messages import JointBounds, PlanBounds
+from services.common.leg_model import LegParams
+from services.planning.ik_bounds import JointBoundSet, joint_bounds, point_height, point_height_grad
+from services.planning.minjerk import MinJerkParams, MinJerkPlanner, SwingPlan
+from services.planning.regions import RegionPath, apply_buffer, choose_path
+from services.planning.safety import JointLimits, limits_from_config
+from services.planning.spline import PiecewiseQuintic
+from services.planning.spline_qp import (AngleBounds, AngleCost, Continuity, FinalState, InitialState,
+                                         JerkCost, JointVar, LinearClearance, SplineQP, VelocityLimits)
+
+MODES = ("alternating", "joint")
+
+
+@dataclass(frozen=True)
+class PlannerParams:
+    mode: str = "alternating"
+    n_samples: int = 20                  # sample times over the remaining swing
+    ground_fraction: float = 0.5         # ground constraints over this share of the remaining swing
+    buffer: float = math.radians(5.0)    # eq. 29 θ⁰_buf
+    jerk_weight: float = 1e-4            # w of eq. 34 (dimensionless, see spline_qp.JerkCost)
+    angle_reference: str = "minjerk"     # "zero": the paper's ∫θ²; "minjerk": ∫(θ − θ_minjerk)²
+    region_volume_weight: float = 1.0
+    soft_fallback: bool = True
+    uncertainty_margin: str = "auto"     # auto = on in joint mode, off in alternating
+    uncertainty_k: float = 1.0           # margin = k σ_z
+    clearance_buffer_m: float = 0.01     # joint mode: required clearance (eq. 29's sine profile)
+    min_horizon_s: float = 0.04          # below this remaining time the last plan is held
+    sqp_iters: int = 3
+    sqp_tol_m: float = 0.002             # accept the SQP iterate once true clearance is within this
+    trust_region: float = math.radians(30.0)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"planner mode must be one of {MODES}, got {self.mode!r}")
+        if self.angle_reference not in ("zero", "minjerk"):
+            raise ValueError(f"angle_reference must be 'zero' or 'minjerk', got {self.angle_reference!r}")
+        if self.uncertainty_margin not in ("auto", "on", "off"):
+            raise ValueError(f"uncertainty_margin must be auto/on/off, got {self.uncertainty_margin!r}")
+        if self.n_samples < 4:
+            raise ValueError(f"n_samples must be ≥ 4, got {self.n_samples}")
+
+    @property
+    def use_uncertainty(self) -> bool:
+        if self.uncertainty_margin == "auto":
+            return self.mode == "joint"
+        return self.uncertainty_margin == "on"
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, object]) -> "PlannerParams":
+        d = cls()
+        g = lambda k, v: cfg[f"planner.{k}"] if f"planner.{k}" in cfg else v  # noqa: E731
+        return cls(
+            mode=str(g("mode", d.mode)),
+            n_samples=int(g("n_samples", d.n_samples)),
+            ground_fraction=float(g("ground_fraction", d.ground_fraction)),
+            buffer=math.radians(float(g("buffer_deg", 5.0))),
+            jerk_weight=float(g("jerk_weight", d.jerk_weight)),
+            angle_reference=str(g("angle_reference", d.angle_reference)),
+            region_volume_weight=float(g("region_volume_weight", d.region_volume_weight)),
+            soft_fallback=bool(g("soft_fallback", d.soft_fallback)),
+            uncertainty_margin=str(g("uncertainty_margin", d.uncertainty_margin)),
+            uncertainty_k=float(g("uncertainty_k", d.uncertainty_k)),
+            clearance_buffer_m=float(g("clearance_buffer_m", d.clearance_buffer_m)),
+            min_horizon_s=float(g("min_horizon_s", d.min_horizon_s)),
+            sqp_iters=int(g("sqp_iters", d.sqp_iters)),
+            trust_region=math.radians(float(g("trust_region_deg", 30.0))),
+        )
+
+
+@dataclass
+class JointPlanBounds:
+    """What one joint's planning saw: IK bounds, regions and the chosen path (alternating)."""
+
+    bounds: JointBoundSet
+    path: RegionPath | None
+    lower: np.ndarray       # applied in the QP (rad), NaN where none
+    upper: np.ndarray
+
+    def to_msg(self) -> JointBounds:
+        deg = lambda a: np.degrees(np.asarray(a, float)).tolist()  # noqa: E731
+        b = self.bounds
+        ground = b.ground
+        mask = lambda a: np.where(ground, a, np.nan)  # noqa: E731
+        n = ground.size
+        rl, ru, path = [], [], []
+        if self.path is not None:
+            for r in self.path.regions:
+                lo = np.full(n, np.nan)
+                hi = np.full(n, np.nan)
+                lo[r.k0:r.k1] = r.lo
+                hi[r.k0:r.k1] = r.hi
+                rl.append(deg(lo))
+                ru.append(deg(hi))
+            path = list(self.path.path)
+        return JointBounds(toe_lower=deg(mask(b.toe.lower)), toe_upper=deg(mask(b.toe.upper)),
+                           heel_lower=deg(mask(b.heel.lower)), heel_upper=deg(mask(b.heel.upper)),
+                           region_lower=rl, region_upper=ru, path=path,
+                           lower=deg(self.lower), upper=deg(self.upper))
+
+
+@dataclass
+class PlanResult:
+    knee: PiecewiseQuintic
+    ankle: PiecewiseQuintic
+    status: str                        # ok, reused, soft (PlanStatus of schemas.messages)
+    swing_time_s: float
+    swing_duration_s: float
+    sample_s: np.ndarray
+    knee_bounds: JointPlanBounds | None = None
+    ankle_bounds: JointPlanBounds | None = None
+    qp_ms: float = 0.0                 # time inside piqp, all QPs of this cycle
+    n_qp: int = 0
+    cycle_ms: float = 0.0
+    clearance_min_m: float = float("nan")   # predicted (forecast mean) min toe/heel height, ground samples
+    note: str = ""
+    reference: SwingPlan | None = None
+    detail: dict = field(default_factory=dict)
+
+    def bounds_msg(self, t: float, swing: int) -> PlanBounds | None:
+        if self.knee_bounds is None or self.ankle_bounds is None:
+            return None
+        ref = self.reference
+        return PlanBounds(t=t, sample_s=self.sample_s.tolist(), knee=self.knee_bounds.to_msg(),
+                          ankle=self.ankle_bounds.to_msg(), swing=swing,
+                          minjerk_knee_deg=np.degrees(ref.knee.eval(self.sample_s)).tolist() if ref else [],
+                          minjerk_ankle_deg=np.degrees(ref.ankle.eval(self.sample_s)).tolist() if ref else [])
+
+
+def _state3(x: Sequence[float], fallback: PiecewiseQuintic | None, t: float, name: str) -> tuple[float, float, float]:
+    x = tuple(float(v) for v in x)
+    if len(x) not in (2, 3):
+        raise ValueError(f"{name} state must be (θ, ω) or (θ, ω, α), got {len(x)} values")
+    if len(x) == 2:
+        # the commanded acceleration of the plan in force keeps the command C²
+        a = fallback.eval(t, 2) if fallback is not None else 0.0
+        x = x + (float(a),)
+    if not all(math.isfinite(v) for v in x):
+        raise ValueError(f"{name} state must be finite, got {x}")
+    return x
+
+
+class SwingPlanner:
+    """The reactive planner. Deterministic; keeps the last valid plan of the current swing."""
+
+    def __init__(self, leg: LegParams | None = None, params: PlannerParams | None = None,
+                 minjerk: MinJerkPlanner | None = None,
+                 limits: tuple[JointLimits, JointLimits] | None = None):
+        self.leg = leg or LegParams()
+        self.p = params or PlannerParams()
+        self.minjerk = minjerk or MinJerkPlanner()
+        self.knee_lim, self.ankle_lim = limits or limits_from_config()
+        self.qp_failures = 0
+        self.soft_count = 0
+        self.cycles = 0
+        self.reset()
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, object]) -> "SwingPlanner":
+        return cls(LegParams.from_config(cfg), PlannerParams.from_config(cfg),
+                   MinJerkPlanner.from_config(cfg), limits_from_config(cfg))
+
+    # ------------------------------------------------------------ swing bookkeeping
+    def reset(self) -> None:
+        self.reference: SwingPlan | None = None
+        self.knee: PiecewiseQuintic | None = None
+        self.ankle: PiecewiseQuintic | None = None
+        self._last_t = -math.inf
+        self._duration = float("nan")
+
+    def start_swing(self, swing_duration_s: float, knee_state, ankle_state, swing_time_s: float = 0.0) -> SwingPlan:
+        """Begin a swing: the minimum-jerk plan is the reference and the first 'previous' trajectory."""
+        ks = tuple(knee_state)[:3]
+        as_ = tuple(ankle_state)[:3]
+        ref = self.minjerk.replan(swing_time_s, swing_duration_s, ks, as_)
+        self.reference = ref
+        self.knee, self.ankle = ref.knee, ref.ankle
+        self._last_t = swing_time_s
+        self._duration = swing_duration_s
+        return ref
+
+    @property
+    def p_final(self) -> tuple[float, float]:
+        mp: MinJerkParams = self.minjerk.p
+        return mp.knee_final, mp.ankle_final
+
+    # ------------------------------------------------------------ the cycle
+    def plan(self, swing_time_s: float, swing_duration_s: float, knee_state, ankle_state,
+             forecast_times, thigh_mean, thigh_std, height_mean, height_std,
+             with_bounds: bool = True) -> PlanResult:
+        """One 100 Hz planning cycle. Angles rad, heights m, times s (swing time).
+
+        ``*_state`` is (θ, ω[, α]); without α the plan in force gives it.  The
+        forecast arrays (same length ≥ 1) are interpolated onto the sample times.
+        """
+        tic = time.perf_counter()
+        t0, tf = float(swing_time_s), float(swing_duration_s)
+        if not (math.isfinite(t0) and math.isfinite(tf) and tf > 0 and t0 >= 0):
+            raise ValueError(f"SwingPlanner.plan: bad swing time {t0} / duration {tf}")
+        fc = [np.atleast_1d(np.asarray(a, float)) for a in
+              (forecast_times, thigh_mean, thigh_std, height_mean, height_std)]
+        if fc[0].size == 0 or any(a.shape != fc[0].shape for a in fc):
+            raise ValueError("SwingPlanner.plan: forecast arrays must be non-empty and of one length")
+        if not all(np.all(np.isfinite(a)) for a in fc):
+            raise ValueError("SwingPlanner.plan: forecast contains NaN or inf")
+        if np.any(np.diff(fc[0]) <= 0):
+            raise ValueError("SwingPlanner.plan: forecast times must increase")
+        new_swing = (self.reference is None or t0 < self._last_t - 1e-9
+                     or abs(tf - self._duration) > 1e-9)
+        if new_swing:
+            ks = tuple(knee_state) + (0.0,) * (3 - len(knee_state))
+            as_ = tuple(ankle_state) + (0.0,) * (3 - len(ankle_state))
+            self.start_swing(tf, ks, as_, t0)
+        ks = _state3(knee_state, self.knee, t0, "knee")
+        as_ = _state3(ankle_state, self.ankle, t0, "ankle")
+        self._last_t = t0
+        self.cycles += 1
+
+        if tf - t0 < self.p.min_horizon_s:
+            return self._finish(PlanResult(self.knee, self.ankle, "ok", t0, tf, np.zeros(0),
+                                           reference=self.reference,
+                                           note="landing: remaining swing too short to replan"), tic)
+
+        n = self.p.n_samples
+        ts = t0 + (tf - t0) * np.arange(1, n + 1) / n
+        ground = ts <= t0 + self.p.ground_fraction * (tf - t0) + 1e-12
+        ft, th_m, th_s, zh_m, zh_s = fc
+        thigh = np.interp(ts, ft, th_m)
+        zh = np.interp(ts, ft, zh_m)
+        sth = np.interp(ts, ft, th_s)
+        szh = np.interp(ts, ft, zh_s)
+        knots = np.linspace(t0, tf, 4)
+        if self.p.mode == "alternating":
+            res = self._alternating(t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds)
+        else:
+            res = self._joint(t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds)
+        # the predicted clearance of what we return (forecast mean), over the ground samples
+        kv, av = res.knee.eval(ts[ground]), res.ankle.eval(ts[ground])
+        if kv.size:
+            z = np.minimum(point_height(self.leg, thigh[ground], zh[ground], kv, av, "toe"),
+                           point_height(self.leg, thigh[ground], zh[ground], kv, av, "heel"))
+            res.clearance_min_m = float(z.min())
+        return self._finish(res, tic)
+
+    def _finish(self, res: PlanResult, tic: float) -> PlanResult:
+        res.cycle_ms = (time.perf_counter() - tic) * 1e3
+        if res.status == "soft":
+            self.soft_count += 1
+        return res
+
+    # ------------------------------------------------------------ margins
+    def _sigma_z(self, thigh, zh, sth, szh, knee, ankle) -> np.ndarray:
+        """Std of toe/heel height from the forecast std, through the kinematics (worse of the two)."""
+        out = np.zeros_like(thigh)
+        for pt in ("toe", "heel"):
+            dth = point_height_grad(self.leg, thigh, zh, knee, ankle, pt)[2]
+            out = np.maximum(out, np.hypot(dth * sth, szh))
+        return out
+
+    def _margin(self, thigh, zh, sth, szh, knee, ankle) -> np.ndarray:
+        if not self.p.use_uncertainty:
+            return np.zeros_like(thigh)
+        return self.p.uncertainty_k * self._sigma_z(thigh, zh, sth, szh, knee, ankle)
+
+    # ------------------------------------------------------------ one joint (alternating)
+    def _solve_joint(self, joint: str, t0, tf, ts, ground, knots, thigh, zh, other_vals, margin,
+                     state, final, ref: PiecewiseQuintic, last: PiecewiseQuintic):
+        lim = self.knee_lim if joint == "knee" else self.ankle_lim
+        bset = joint_bounds(self.leg, joint, thigh, zh, other_vals, lim.lo, lim.hi, ground, margin)
+        ref_vals = ref.eval(ts) if self.p.angle_reference == "minjerk" else np.zeros_like(ts)
+        path = choose_path(ts, bset.intervals_lo, bset.intervals_hi, state[0], final, ref_vals, t0, tf,
+                           self.p.buffer, self.p.region_volume_weight)
+        var = JointVar(joint, knots)
+        costs = [AngleCost(var, tf, ref.eval if self.p.angle_reference == "minjerk" else None),
+                 JerkCost(var, tf, self.p.jerk_weight)]
+        eqs = [InitialState(var, state), FinalState(var, final), Continuity(var)]
+        vel = VelocityLimits(var, ts, lim.vel)
+        qp_ms, n_qp, status = 0.0, 0, "ok"
+        lower, upper = path.lower, path.upper
+        sol = None
+        if path.ok:
+            qp = SplineQP(18, costs, eqs, [AngleBounds(var, ts, lower, upper), vel])
+            sol = qp.solve()
+            qp_ms += sol.qp_ms
+            n_qp += 1
+        if (sol is None or not sol.ok) and self.p.soft_fallback:
+            if not path.ok:
+                lower, upper = self._soft_targets(joint, bset, ts, thigh, zh, other_vals, margin, ref_vals, lim,
+                                                  t0, tf)
+            qp = SplineQP(18, costs, eqs, [AngleBounds(var, ts, lower, upper, soft=True),
+                                           AngleBounds(var, ts, np.full(ts.size, lim.lo), np.full(ts.size, lim.hi)),
+                                           vel])
+            sol = qp.solve(soft=True)
+            qp_ms += sol.qp_ms
+            n_qp += 1
+            status = "soft" if sol.ok else status
+        if sol is None or not sol.ok:
+            self.qp_failures += 1
+            spline, status = last, "reused"
+        else:
+            spline = var.spline(sol.x)
+        info = JointPlanBounds(bset, path, lower, upper)
+        return spline, status, info, qp_ms, n_qp, path.reason
+
+    def _soft_targets(self, joint, bset, ts, thigh, zh, other, margin, ref_vals, lim, t0, tf):
+        """Per-sample bounds for the soft solve when no region path exists.
+
+        At each sample: the valid interval nearest the reference, or — where no
+        angle clears the ground — the angle with the most clearance.
+        """
+        n = ts.size
+        lo = np.empty(n)
+        hi = np.empty(n)
+        grid = np.linspace(lim.lo, lim.hi, 49)
+        for k in range(n):
+            L, H = bset.intervals_lo[k], bset.intervals_hi[k]
+            ok = ~np.isnan(L)
+            if np.any(ok):
+                d = np.maximum(np.maximum(L[ok] - ref_vals[k], ref_vals[k] - H[ok]), 0.0)
+                j = int(np.argmin(d))
+                lo[k], hi[k] = L[ok][j], H[ok][j]
+                continue
+            zeff = zh[k] - margin[k]
+            if joint == "knee":
+                z = np.minimum(point_height(self.leg, thigh[k], zeff, grid, other[k], "toe"),
+                               point_height(self.leg, thigh[k], zeff, grid, other[k], "heel"))
+            else:
+                z = np.minimum(point_height(self.leg, thigh[k], zeff, other[k], grid, "toe"),
+                               point_height(self.leg, thigh[k], zeff, other[k], grid, "heel"))
+            best = grid[int(np.argmax(z))]
+            lo[k] = hi[k] = best
+        return apply_buffer(ts, lo, hi, self.p.buffer, t0, tf)
+
+    def _alternating(self, t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds) -> PlanResult:
+        kF, aF = self.p_final
+        ref = self.reference
+        knee_prev = self.knee.eval(ts)
+        ankle_prev = self.ankle.eval(ts)
+        margin = self._margin(thigh, zh, sth, szh, knee_prev, ankle_prev)
+        ankle, st_a, info_a, qa, na, why_a = self._solve_joint(
+            "ankle", t0, tf, ts, ground, knots, thigh, zh, knee_prev, margin, as_, aF, ref.ankle, self.ankle)
+        ankle_vals = ankle.eval(ts)
+        knee, st_k, info_k, qk, nk, why_k = self._solve_joint(
+            "knee", t0, tf, ts, ground, knots, thigh, zh, ankle_vals, margin, ks, kF, ref.knee, self.knee)
+        statuses = (st_a, st_k)
+        status = "reused" if "reused" in statuses else ("soft" if "soft" in statuses else "ok")
+        if st_a != "reused":
+            self.ankle = ankle
+        if st_k != "reused":
+            self.knee = knee
+        note = "; ".join(f"{j}: {w}" for j, w in (("ankle", why_a), ("knee", why_k)) if w)
+        return PlanResult(self.knee, self.ankle, status, t0, tf, ts, info_k, info_a, qa + qk, na + nk,
+                          reference=ref, note=note, detail={"ankle": st_a, "knee": st_k})
+
+    # ------------------------------------------------------------ both joints (joint)
+    def _joint(self, t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds) -> PlanResult:
+        p = self.p
+        kF, aF = self.p_final
+        ref = self.reference
+        kv = JointVar("knee", knots, 0)
+        av = JointVar("ankle", knots, 18)
+        nx = 36
+        use_ref = p.angle_reference == "minjerk"
+        costs = [AngleCost(kv, tf, ref.knee.eval if use_ref else None),
+                 AngleCost(av, tf, ref.ankle.eval if use_ref else None),
+                 JerkCost(kv, tf, p.jerk_weight), JerkCost(av, tf, p.jerk_weight)]
+        eqs = [InitialState(kv, ks), FinalState(kv, kF), Continuity(kv),
+               InitialState(av, as_), FinalState(av, aF), Continuity(av)]
+        vel = [VelocityLimits(kv, ts, self.knee_lim.vel), VelocityLimits(av, ts, self.ankle_lim.vel)]
+        span = max(tf - t0, 1e-9)
+        shape = np.sin(np.pi * np.clip((ts - t0) / span, 0, 1))
+        tg = ts[ground]
+        knee_lin, ankle_lin = self.knee.eval(ts), self.ankle.eval(ts)
+        qp_ms, n_qp, soft_used, best = 0.0, 0, False, None
+        violation = float("inf")
+        for _ in range(max(1, p.sqp_iters)):
+            margin = (p.clearance_buffer_m + self._margin(thigh, zh, sth, szh, knee_lin, ankle_lin)) * shape
+            mg = margin[ground]
+            ineqs = list(vel)
+            for var, lin, lim in ((kv, knee_lin, self.knee_lim), (av, ankle_lin, self.ankle_lim)):
+                ineqs.append(AngleBounds(var, ts, np.clip(lin - p.trust_region, lim.lo, lim.hi),
+                                         np.clip(lin + p.trust_region, lim.lo, lim.hi)))
+            if tg.size:
+                kg, ag = knee_lin[ground], ankle_lin[ground]
+                for pt in ("toe", "heel"):
+                    z = point_height(self.leg, thigh[ground], zh[ground], kg, ag, pt)
+                    gk, ga, _ = point_height_grad(self.leg, thigh[ground], zh[ground], kg, ag, pt)
+                    ineqs.append(LinearClearance(kv, av, tg, gk, ga, mg - z + gk * kg + ga * ag))
+            qp = SplineQP(nx, costs, eqs, ineqs)
+            sol = qp.solve()
+            qp_ms += sol.qp_ms
+            n_qp += 1
+            if not sol.ok and p.soft_fallback:
+                sol = qp.solve(soft=True)
+                qp_ms += sol.qp_ms
+                n_qp += 1
+                soft_used = soft_used or (sol.ok and sol.slack_max > 1e-6)
+            if not sol.ok:
+                break
+            best = sol
+            knee_lin, ankle_lin = kv.spline(sol.x).eval(ts), av.spline(sol.x).eval(ts)
+            if tg.size:
+                kg, ag = knee_lin[ground], ankle_lin[ground]
+                z = np.minimum(point_height(self.leg, thigh[ground], zh[ground], kg, ag, "toe"),
+                               point_height(self.leg, thigh[ground], zh[ground], kg, ag, "heel"))
+                violation = float(np.max(mg - z))
+            else:
+                violation = 0.0
+            if violation <= p.sqp_tol_m:
+                break
+        if best is None:
+            self.qp_failures += 1
+            status = "reused"
+        else:
+            self.knee, self.ankle = kv.spline(best.x), av.spline(best.x)
+            status = "soft" if soft_used else "ok"
+        res = PlanResult(self.knee, self.ankle, status, t0, tf, ts, qp_ms=qp_ms, n_qp=n_qp, reference=ref,
+                         detail={"sqp_violation_m": violation})
+        if with_bounds:
+            # IK bounds of each joint given the other's new plan: for the dashboard, not the QP
+            kvals, avals = self.knee.eval(ts), self.ankle.eval(ts)
+            m0 = np.zeros_like(ts)
+            bk = joint_bounds(self.leg, "knee", thigh, zh, avals, self.knee_lim.lo, self.knee_lim.hi, ground, m0)
+            ba = joint_bounds(self.leg, "ankle", thigh, zh, kvals, self.ankle_lim.lo, self.ankle_lim.hi, ground, m0)
+            nan = np.full(ts.size, np.nan)
+            res.knee_bounds = JointPlanBounds(bk, None, nan, nan)
+            res.ankle_bounds = JointPlanBounds(ba, None, nan, nan)
+        return res

@@ -1,0 +1,215 @@
+"""Bounded regions, the region graph and Dijkstra (paper section II-C, Fig. 4 B/D, eq. 29).
+
+Input: the valid angle intervals of one joint at each sample time (from
+:func:`services.planning.ik_bounds.joint_bounds`).  The four steps of the paper:
+
+1. **Critical points.**  A new *stage* starts at every sample where a bound
+   activates or deactivates — where the number of valid intervals changes, or
+   where an interval no longer overlaps its predecessor (it jumped).
+2. **Regions.**  Within a stage, the j-th interval (sorted) at each sample forms
+   region j: a band between a lower and an upper bound over that time span.
+3. **Graph.**  Region a links to region b of the next stage when they overlap
+   where they meet.  The edge weight is b's average squared angle (about a
+   reference: 0 as in the paper, or the minimum-jerk baseline) minus b's volume
+   (∫ width dt).  Every path crosses each stage once, so a constant shift that
+   makes all weights positive (as Dijkstra needs) does not change the best path.
+4. **Buffer (eq. 29).**  θ_buf = θ⁰_buf sin(π (t − t0)/(tf − t0)), added to lower
+   bounds and subtracted from upper bounds, capped so a narrow region keeps
+   a feasible band.
+
+Dijkstra is ``scipy.sparse.csgraph.dijkstra`` from a virtual source linked to
+the regions that contain the current angle, to the last-stage region that
+contains the landing angle.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+
+@dataclass
+class Region:
+    stage: int
+    k0: int          # first sample index (inclusive)
+    k1: int          # last sample index (exclusive)
+    lo: np.ndarray   # (k1 − k0,) rad
+    hi: np.ndarray
+
+    def contains(self, k: int, theta: float) -> bool:
+        i = k - self.k0
+        return 0 <= i < self.lo.size and self.lo[i] <= theta <= self.hi[i]
+
+    def distance(self, k: int, theta: float) -> float:
+        i = k - self.k0
+        return float(max(self.lo[i] - theta, theta - self.hi[i], 0.0))
+
+
+@dataclass
+class RegionPath:
+    """The outcome: regions, the chosen path, and the per-sample bounds for the QP."""
+
+    regions: list[Region]
+    path: list[int]                 # region indices, in time order; empty if none exists
+    lower: np.ndarray               # (N,) rad, buffered; NaN where no path
+    upper: np.ndarray
+    raw_lower: np.ndarray           # before the buffer
+    raw_upper: np.ndarray
+    start_inside: bool = True       # the current angle lies in a first-stage region
+    reason: str = ""
+    weights: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return bool(self.path)
+
+
+def build_regions(lo: np.ndarray, hi: np.ndarray) -> list[Region]:
+    """Steps 1–2: stages at critical points and the regions within them. ``lo, hi`` (N, M) NaN-padded."""
+    lo = np.asarray(lo, float)
+    hi = np.asarray(hi, float)
+    if lo.shape != hi.shape or lo.ndim != 2:
+        raise ValueError(f"build_regions: lo and hi must be (N, M) of one shape, got {lo.shape}, {hi.shape}")
+    n = lo.shape[0]
+    counts = (~np.isnan(lo)).sum(axis=1).tolist()
+    # plain lists: N ≈ 20 rows of ≤ 3 intervals, where numpy's per-call cost would dominate
+    L, H = lo.tolist(), hi.tolist()
+    cuts = [0]
+    for k in range(1, n):
+        c = counts[k]
+        if c != counts[k - 1]:
+            cuts.append(k)
+            continue
+        # same number of intervals: a new stage only if one of them jumped
+        Lk, Hk, Lp, Hp = L[k], H[k], L[k - 1], H[k - 1]
+        if any(Lk[j] > Hp[j] or Hk[j] < Lp[j] for j in range(c)):
+            cuts.append(k)
+    cuts.append(n)
+    regions = []
+    for s in range(len(cuts) - 1):
+        k0, k1 = cuts[s], cuts[s + 1]
+        for j in range(counts[k0]):
+            regions.append(Region(s, k0, k1, lo[k0:k1, j].copy(), hi[k0:k1, j].copy()))
+    return regions
+
+
+def region_cost(r: Region, dts: np.ndarray, ref: np.ndarray, volume_weight: float) -> tuple[float, float]:
+    """(average squared angle about ``ref`` over the region, its volume ∫ width dt); ``dts`` per sample."""
+    lo, hi = r.lo, r.hi
+    rr = ref[r.k0:r.k1]
+    w = np.maximum(hi - lo, 1e-12)
+    # mean of (θ − ref)² for θ uniform in [lo, hi]
+    msq = ((hi - rr) ** 3 - (lo - rr) ** 3) / (3 * w)
+    return float(msq.mean()), volume_weight * float(w @ dts[r.k0:r.k1])
+
+
+def _overlap(a: Region, b: Region) -> bool:
+    return max(a.lo[-1], b.lo[0]) <= min(a.hi[-1], b.hi[0])
+
+
+def choose_path(ts: np.ndarray, lo: np.ndarray, hi: np.ndarray, theta0: float, thetaF: float,
+                ref: np.ndarray | None = None, t0: float | None = None, tf: float | None = None,
+                buffer0: float = np.radians(5.0), volume_weight: float = 1.0,
+                buffer_cap: float = 0.4, force_dijkstra: bool = False) -> RegionPath:
+    """Steps 1–4: regions, graph, Dijkstra from θ0 (at the first sample) to θF (at the last), buffer.
+
+    ``ts`` (N,) sample times; ``lo, hi`` (N, M) valid intervals per sample; ``ref`` (N,)
+    the angle the cost measures against (zeros: the paper's average squared angle).
+    ``t0``/``tf`` span the buffer's half sine (default: the first/last sample).
+    When every stage holds a single region the graph is a chain and its only path
+    is taken without calling Dijkstra (same answer, less time) unless ``force_dijkstra``.
+    """
+    ts = np.asarray(ts, float)
+    n = ts.size
+    nan = np.full(n, np.nan)
+    if n == 0:
+        return RegionPath([], [], nan, nan, nan, nan, False, "no samples")
+    ref = np.zeros(n) if ref is None else np.asarray(ref, float)
+    regions = build_regions(lo, hi)
+    counts = (~np.isnan(np.asarray(lo, float))).sum(axis=1)
+    if (counts == 0).any():
+        # a stage with no region (nowhere valid at some sample) breaks every path
+        k = int(np.argmax(counts == 0))
+        return RegionPath(regions, [], nan, nan, nan, nan, False,
+                          f"no valid angle at sample {k} (t = {ts[k]:.3f} s)")
+    nr = len(regions)
+    n_st = regions[-1].stage + 1
+    first = [i for i, r in enumerate(regions) if r.stage == 0]
+    start = [i for i in first if regions[i].contains(0, theta0)]
+    start_inside = bool(start)
+    if not start:
+        # the current angle is outside every region: enter the nearest one
+        start = [min(first, key=lambda i: regions[i].distance(0, theta0))]
+    ends = [i for i, r in enumerate(regions) if r.stage == n_st - 1 and r.contains(n - 1, thetaF)]
+    if not ends:
+        return RegionPath(regions, [], nan, nan, nan, nan, start_inside,
+                          "landing angle outside every final region")
+    by_stage: list[list[int]] = [[] for _ in range(n_st)]
+    for i, r in enumerate(regions):
+        by_stage[r.stage].append(i)
+    weights: dict = {}
+    if nr == n_st and not force_dijkstra:
+        path = list(range(nr))
+        if not all(_overlap(regions[i], regions[i + 1]) for i in range(nr - 1)):
+            return RegionPath(regions, [], nan, nan, nan, nan, start_inside,
+                              "no sequence of overlapping regions reaches the landing angle")
+    else:
+        dt = np.diff(ts)
+        dts = np.append(dt, dt[-1] if dt.size else 1.0)
+        costs = np.empty(nr)
+        for i, r in enumerate(regions):
+            avg, vol = region_cost(r, dts, ref, volume_weight)
+            costs[i] = avg - vol
+        # every path visits one region per stage, so a common shift keeps the best path
+        wts = (costs + (1e-6 - min(0.0, float(costs.min())))).tolist()
+        # CSR built directly: node nr is the virtual source; edges go stage s → s + 1
+        indptr, indices, data = [0], [], []
+        succ: list[list[int]] = []
+        for i in range(nr):
+            s = regions[i].stage
+            nb = [j for j in by_stage[s + 1] if _overlap(regions[i], regions[j])] if s + 1 < n_st else []
+            succ.append(nb)
+        for i in range(nr):
+            indices.extend(succ[i])
+            data.extend(wts[j] for j in succ[i])
+            indptr.append(len(indices))
+        indices.extend(start)
+        data.extend(wts[j] for j in start)
+        indptr.append(len(indices))
+        g = csr_matrix((np.asarray(data, float), np.asarray(indices, np.int32), np.asarray(indptr, np.int32)),
+                       shape=(nr + 1, nr + 1))
+        dist, pred = dijkstra(g, directed=True, indices=nr, return_predecessors=True)
+        end = min(ends, key=lambda i: dist[i])
+        if not np.isfinite(dist[end]):
+            return RegionPath(regions, [], nan, nan, nan, nan, start_inside,
+                              "no sequence of overlapping regions reaches the landing angle")
+        path = []
+        i = end
+        while i != nr and i >= 0:
+            path.append(int(i))
+            i = int(pred[i])
+        path.reverse()
+        weights = {"costs": costs.tolist(), "distance": float(dist[end])}
+    if path[0] not in start or path[-1] not in ends:
+        return RegionPath(regions, [], nan, nan, nan, nan, start_inside,
+                          "no sequence of overlapping regions joins the current and landing angles")
+    raw_lo = np.empty(n)
+    raw_hi = np.empty(n)
+    for i in path:
+        r = regions[i]
+        raw_lo[r.k0:r.k1] = r.lo
+        raw_hi[r.k0:r.k1] = r.hi
+    lower, upper = apply_buffer(ts, raw_lo, raw_hi, buffer0,
+                                ts[0] if t0 is None else t0, ts[-1] if tf is None else tf, buffer_cap)
+    return RegionPath(regions, path, lower, upper, raw_lo, raw_hi, start_inside, weights=weights)
+
+
+def apply_buffer(ts, lower, upper, buffer0: float, t0: float, tf: float, cap: float = 0.4):
+    """Eq. 29: lower + θ⁰ sin(π (t − t0)/(tf − t0)), upper − the same; at most ``cap`` of the width each."""
+    ts = np.asarray(ts, float)
+    span = max(tf - t0, 1e-9)
+    b = buffer0 * np.sin(np.pi * np.clip((ts - t0) / span, 0.0, 1.0))
+    b = np.minimum(b, cap * np.maximum(upper - lower, 0.0))
+    return lower + b, upper - b
