@@ -1,0 +1,602 @@
+"""The simulated rig: a pybullet prosthesis (DIRECT, 1 kHz) worn by a simulated user.
+
+``RigSimulator`` is a pure, deterministic object (seeded; no I/O, no clock):
+call :meth:`RigSimulator.step` once per millisecond with the joint command and
+read its state, gait events and trips.  The acquisition node wraps it.
+
+Swing (full dynamics in pybullet)
+---------------------------------
+The thigh is driven kinematically by the user model: each millisecond the
+fixed base of the URDF (the thigh, origin at the hip) is placed at the user's
+thigh angle and hip height (minus the trip-elicitation drop), advancing
+forwards at walking speed.  Knee and ankle are torque-driven joints: a PD law
+tracks the commanded angle and velocity through torque limits, velocity
+limits and the URDF's hard stops, with the shank and foot masses under
+gravity, so tracking is imperfect.  The foot touches the ground through real
+pybullet contact (a capsule sole from heel to toe).  Not modelled: the
+inertial torques on the shank from the thigh's acceleration (the base is
+placed, not accelerated), which makes tracking somewhat better than on a
+real leg.
+
+Stance (the foot is the base of the chain)
+------------------------------------------
+From landing to the user's toe-off the foot does not move on the ground, and
+the rest of the leg is solved around it.  The user still sets the thigh angle
+exactly; the prosthesis' stance behaviour sets the joints:
+
+* loading: the foot rolls about the landing point (heel, or toe after a toe
+  strike) to flat in ``rig.loading_s``, the knee blending from its landing
+  angle;
+* mid-stance, foot flat: the knee takes the flexion that puts the hip at the
+  user's hip height (the compliant stance knee: the user's weight, not a
+  trajectory, sets it), limited to 0–60°;
+* pre-swing: the heel rises, rolling about the toe, towards the push-off
+  ankle angle ``rig.toeoff_ankle_deg`` at toe-off; the knee keeps solving the
+  hip height, so the hip follows the user's height through pre-swing too.
+
+The hip position then *follows from the kinematics* of the planted leg
+(LegModel, vectorised over the stance), so the hip is never where the leg
+cannot put it, and heel/toe never slide or sink: each stance sample keeps the
+pivot point fixed, and the pivot only changes (heel → toe) while the foot is
+flat with both on the ground.  This is why stance is physically consistent
+even though pybullet does not integrate it: the constraint "foot fixed" is
+imposed exactly, and the only free variable the user controls in stance (the
+thigh angle) is the one a real user controls.  The hip height mismatch
+between the user's model and the leg is blended out over 150 ms in swing.
+The stance ground reaction force is m (g + hip acceleration), shared with the
+other leg in double support (ramped over ``rig.double_support_s``).
+
+Fitting
+-------
+A prosthetist sets the pylon length to the user.  The rig does the same once
+per user: it shifts the user's hip height by one constant
+(``hip_fit_offset_m``) so that at the first stride's mid-stance — single
+support on the prosthesis side, where a user's hip height *is* the stance
+leg's length — the flat-footed leg with ``rig.midstance_knee_deg`` of knee
+flexion reaches the user's hip.  Recorded hip heights are biased high around
+heel strike (double support is averaged between the legs, and the angle
+offsets of IMU recordings add up), so the user also lowers the pelvis over
+the last ``rig.terminal_swing_frac`` of the swing by however much the heel,
+in the nominal landing pose (knee 2°, ankle −5°), would otherwise stay above
+the ground at heel strike (plus ``rig.heel_preload_m``).  That correction
+depends only on the user's trajectory and the leg, never on the controller.
+
+Trips (the truth detector, independent of every controller)
+-----------------------------------------------------------
+In swing, after the foot has first cleared the ground (or 60 ms), any contact
+with normal force above ``rig.contact_force_n`` is a contact episode.  Before
+the landing window (``rig.landing_window_frac`` of the user's swing) an
+episode is a ``scuff`` (published when it ends, with its impulse and the
+first foot point that touched).  The first contact in the window is the
+landing: on the toe it is a ``toe_strike`` (a trip, with the impulse of the
+landing episode so far); on the heel it is a normal ``heel_strike``.  If the
+user's swing is over and the foot is still in the air, the user lowers onto
+the prosthesis (thigh held, hip descending) until it lands.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+import pybullet as pb
+
+from services.acquisition.gait_model import RIG_HZ, Stride, StrideSource, smoothstep
+from services.acquisition.trip_elicitation import NO_DROP, HipDrop, TripElicitation
+from services.common.leg_model import LegModel, LegParams
+from services.common.urdf import link_indices, write_leg_urdf
+from services.planning.safety import CommandLimiter
+
+DT = 1.0 / RIG_HZ
+G = 9.81
+CONTROLLERS = ("minjerk", "reactive", "ab")
+
+
+@dataclass(frozen=True)
+class RigParams:
+    knee_kp: float = 300.0           # N·m/rad
+    knee_kd: float = 6.0             # N·m·s/rad
+    ankle_kp: float = 250.0
+    ankle_kd: float = 4.0
+    knee_torque_nm: float = 120.0
+    ankle_torque_nm: float = 150.0
+    knee_vel_rad_s: float = 12.0
+    ankle_vel_rad_s: float = 8.0
+    body_mass_kg: float = 75.0
+    friction: float = 0.8
+    landing_window_frac: float = 0.75
+    heel_preload_m: float = 0.008
+    midstance_knee_deg: float = 5.0
+    terminal_swing_frac: float = 0.4
+    loading_s: float = 0.10
+    toeoff_ankle_deg: float = -10.0
+    heel_rise_frac: float = 0.40
+    double_support_s: float = 0.10
+    contact_force_n: float = 1.0
+    walking_speed_m_s: float = 1.25
+    controller: str = "minjerk"
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, object]) -> "RigParams":
+        d = cls()
+        kw = {}
+        for name in d.__dataclass_fields__:
+            key = f"rig.{name}"
+            if key in cfg:
+                kw[name] = type(getattr(d, name))(cfg[key])
+        if "gait.speed_m_s" in cfg:
+            kw["walking_speed_m_s"] = float(cfg["gait.speed_m_s"])
+        return cls(**kw)
+
+
+@dataclass
+class Event:
+    t: float
+    kind: str          # toe_off, heel_strike, toe_strike, stance_anchor
+    swing: int
+    controller: str
+
+
+@dataclass
+class Trip:
+    t: float
+    swing: int
+    controller: str
+    kind: str          # scuff, toe_strike
+    point: str         # toe, heel
+    impulse_ns: float
+    position: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+@dataclass
+class _Episode:
+    t0: float
+    point: str
+    position: list[float]
+    impulse: float = 0.0
+    quiet: int = 0
+
+
+def _quat_y(angle: float) -> list[float]:
+    """pybullet (x, y, z, w) of R_y(angle)."""
+    return [0.0, math.sin(0.5 * angle), 0.0, math.cos(0.5 * angle)]
+
+
+class RigSimulator:
+    """The prosthesis on a simulated user; deterministic for ``seed``."""
+
+    def __init__(self, source: StrideSource, params: RigParams | None = None, *,
+                 leg: LegParams | None = None, elicitation: TripElicitation | None = None,
+                 seed: int = 0, limiter: CommandLimiter | None = None):
+        self.p = params or RigParams()
+        if self.p.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.p.controller!r}")
+        self.leg = leg or LegParams()
+        self.model = LegModel(self.leg)
+        self.source = source
+        self.elicitation = elicitation
+        self.rng = np.random.default_rng([seed, 17])
+        self.limiter = limiter or CommandLimiter()
+        self._pb_setup()
+
+        self.t = 0.0
+        self.step_index = 0
+        self.swing_index = 0                 # swings completed + current
+        self.phase = "stance"
+        self.controller = self._draw_controller()   # of the next / current swing
+        self.events: list[Event] = []
+        self.trips: list[Trip] = []
+        self.last_stance_s: float | None = None
+        self.swing_time = 0.0
+        self.drop = NO_DROP
+        self.counts = {"swings": 0, "trips": 0, "scuffs": 0, "toe_strikes": 0, "tripped_swings": 0}
+
+        self.stride: Stride = source.next_stride()
+        self.next_stride: Stride = source.next_stride()
+        self.k = 0
+        self.hip_fit_offset_m = self._fit_offset(self.stride)
+
+        # Truth, updated every step.
+        self.hip = np.zeros(3)
+        self.thigh = 0.0
+        self.thigh_vel = 0.0
+        self.thigh_acc = 0.0
+        self.hip_vel = np.zeros(3)
+        self.hip_acc = np.zeros(3)
+        self.knee = self.ankle = self.knee_vel = self.ankle_vel = 0.0
+        self.points: dict[str, np.ndarray] = {}
+        self.grf = np.zeros(3)
+        self.command = (0.0, 0.0, 0.0, 0.0)
+
+        k0, a0 = math.radians(2.0), math.radians(-5.0)
+        th0 = float(self.stride.thigh[0])
+        rel = self.model.planar(th0, 0.0, k0, a0)
+        heel = np.array([0.0, 0.0, 0.0])
+        hip0 = heel - rel["heel"]
+        self._begin_stance(hip0, th0, k0, a0, 0.0, 0.0, pivot="heel", pivot_pos=heel, first=True)
+        self._apply_stance_sample()
+
+    # ------------------------------------------------------------ setup
+    def _pb_setup(self) -> None:
+        c = self.cid = pb.connect(pb.DIRECT)
+        pb.setTimeStep(DT, physicsClientId=c)
+        pb.setGravity(0, 0, -G, physicsClientId=c)
+        pb.setPhysicsEngineParameter(numSolverIterations=20, deterministicOverlappingPairs=1, physicsClientId=c)
+        self.plane = pb.createMultiBody(0, pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c),
+                                        physicsClientId=c)
+        import os
+        path = write_leg_urdf(self.leg, knee_effort_nm=self.p.knee_torque_nm, ankle_effort_nm=self.p.ankle_torque_nm,
+                              knee_vel_rad_s=self.p.knee_vel_rad_s, ankle_vel_rad_s=self.p.ankle_vel_rad_s)
+        try:
+            self.body = pb.loadURDF(path, [0, 0, 1], useFixedBase=True, physicsClientId=c)
+        finally:
+            os.unlink(path)
+        idx = link_indices(self.body, c)
+        self.KJ, self.AJ = idx["shank"], idx["foot"]
+        self.link_ids = [idx["shank"], idx["foot"], idx["heel"], idx["toe"]]
+        self.foot_link = idx["foot"]
+        pb.setJointMotorControlArray(self.body, [self.KJ, self.AJ], pb.VELOCITY_CONTROL, forces=[0.0, 0.0],
+                                     physicsClientId=c)
+        for link in (-1, self.KJ, self.AJ):
+            pb.changeDynamics(self.body, link, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
+                              lateralFriction=self.p.friction, physicsClientId=c)
+        pb.changeDynamics(self.plane, -1, lateralFriction=self.p.friction, physicsClientId=c)
+        self._sole_mid = 0.5 * (self.leg.toe_forward_m - self.leg.heel_back_m)
+
+    def close(self) -> None:
+        if self.cid is not None:
+            pb.disconnect(self.cid)
+            self.cid = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def _fit_offset(self, s: Stride) -> float:
+        # Mid-stance is single support on the prosthesis side, where a user's hip height
+        # is the stance leg's length: fit there, with the foot flat and the knee slightly flexed.
+        i = int(np.argmin(np.abs(s.thigh[:s.n_stance])))
+        th = float(s.thigh[i])
+        k = math.radians(self.p.midstance_knee_deg)
+        rel = self.model.planar(th, 0.0, k, k - th)
+        return -float(rel["heel"][2]) - float(s.hip[i])
+
+    def _landing_gap(self, thigh_end: float, hip_end: float) -> float:
+        """How far above the ground the heel would be at the user's heel strike in the nominal landing pose."""
+        rel = self.model.planar(thigh_end, 0.0, math.radians(2.0), math.radians(-5.0))
+        return hip_end + float(rel["heel"][2]) + self.p.heel_preload_m
+
+    def _draw_controller(self) -> str:
+        if self.p.controller == "ab":
+            return "minjerk" if self.rng.random() < 0.5 else "reactive"
+        return self.p.controller
+
+    # ------------------------------------------------------------ user timeline
+    def _user_window(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Thigh (rad) and fitted hip height (m) for the next n user samples from k."""
+        th, hp = [self.stride.thigh[self.k:]], [self.stride.hip[self.k:]]
+        have = len(th[0])
+        s = self.next_stride
+        while have < n:
+            th.append(s.thigh)
+            hp.append(s.hip)
+            have += s.n
+            s = None if s is None else s  # only one stride of lookahead is ever needed
+            break
+        return np.concatenate(th)[:n], np.concatenate(hp)[:n] + self.hip_fit_offset_m
+
+    def _advance_user(self) -> None:
+        self.k += 1
+        if self.k >= self.stride.n:
+            self.stride, self.next_stride = self.next_stride, self.source.next_stride()
+            self.k = 0
+
+    # ------------------------------------------------------------ stance
+    def _begin_stance(self, hip0, th0, knee0, ankle0, hip_vx, hip_vz, pivot: str, pivot_pos, first=False):
+        """Plan the whole stance (landing → user's toe-off) on the planted foot, vectorised."""
+        p, m = self.p, self.model
+        n = (self.stride.n_stance - self.k) if self.k < self.stride.n_stance else \
+            (self.stride.n - self.k) + self.next_stride.n_stance
+        n = max(n, 50)
+        th, zt = self._user_window(n)
+        t = np.arange(n) * DT
+        # The hip height target starts at the landing height and blends to the user's.
+        r = ((hip0[2] - zt[0]) + (hip_vz - (zt[1] - zt[0]) * RIG_HZ) * t) * (1 - smoothstep(t / 0.15))
+        zt = zt + r
+        phi0 = th0 - knee0 + ankle0
+        # Pre-swing: the ankle pushes off to rig.toeoff_ankle_deg, the toe on the ground, and the
+        # knee flexion (20–55°) that puts the hip at the user's height at toe-off sets the heel rise.
+        a_to = math.radians(p.toeoff_ankle_deg)
+        kts = np.radians(np.linspace(20.0, 55.0, 71))
+        toe = m.planar(th[-1], 0.0, kts, np.full_like(kts, a_to))["toe"]
+        k_to = float(kts[np.argmin(np.abs(-toe[:, 2] - zt[-1]))])
+        phi_off = th[-1] - k_to + a_to
+        n_load = int(round(p.loading_s * RIG_HZ))
+        n_rise = max(int(round(p.heel_rise_frac * n)), 20)
+        n_ho = max(n - n_rise, min(n_load, n - 20))
+        idx = np.arange(n)
+        u_load = smoothstep(t / p.loading_s)
+        u_rise = smoothstep((idx - n_ho) / max(n - 1 - n_ho, 1))
+        phi = phi0 * (1 - u_load) + phi_off * u_rise
+        use_toe = (idx >= n_ho) | ((pivot == "toe") & (idx < n_load))
+        # The compliant stance knee: at each sample, the flexion that puts the hip at the user's
+        # height above the pivot for the prescribed foot roll.  On the branch knee ≥ max(0, θh)
+        # (shank at or behind vertical relative to the thigh) that height falls monotonically
+        # with flexion, so bisection finds the one continuous solution; out of reach it clips.
+        lo = np.maximum(th, 0.0)
+        hi = np.full(n, math.radians(60.0))
+        for _ in range(14):
+            mid = 0.5 * (lo + hi)
+            rel_mid = m.planar(th, 0.0, mid, phi - th + mid)
+            piv_z = np.where(use_toe, rel_mid["toe"][:, 2], rel_mid["heel"][:, 2])
+            too_high = -piv_z > zt       # hip above the target: flex more
+            lo = np.where(too_high, mid, lo)
+            hi = np.where(too_high, hi, mid)
+        k_sol = 0.5 * (lo + hi)
+        knee = knee0 + (k_sol - knee0) * u_load
+        ankle = phi - th + knee
+        rel = m.planar(th, 0.0, knee, ankle)
+        # Pivot per sample: landing point during loading, then the toe once the heel rises.
+        flat_rel_heel = rel["heel"][min(n_load, n - 1)]
+        if pivot == "heel":
+            P_heel = np.asarray(pivot_pos, float)
+            P_toe = P_heel + (rel["toe"][min(n_load, n - 1)] - flat_rel_heel)
+        else:
+            P_toe = np.asarray(pivot_pos, float)
+            P_heel = P_toe - (rel["toe"][min(n_load, n - 1)] - flat_rel_heel)
+        P_toe[2] = P_heel[2] = 0.0
+        hip = np.where(use_toe[:, None], P_toe - rel["toe"], P_heel - rel["heel"])
+        pts = {k: hip + v for k, v in rel.items() if k in ("knee", "ankle", "heel", "toe")}
+        pts["hip"] = hip
+        hv = np.gradient(hip, DT, axis=0)
+        ha = np.gradient(hv, DT, axis=0)
+        share = smoothstep(t / p.double_support_s) * (1 - smoothstep((t - (n * DT - p.double_support_s)) / p.double_support_s))
+        grf = np.zeros((n, 3))
+        grf[:, 0] = p.body_mass_kg * ha[:, 0] * share
+        grf[:, 2] = p.body_mass_kg * (G + ha[:, 2]) * share
+        self._st = {
+            "n": n, "i": 0, "thigh": th, "thigh_vel": np.gradient(th, DT), "knee": knee, "ankle": ankle,
+            "knee_vel": np.gradient(knee, DT), "ankle_vel": np.gradient(ankle, DT), "hip_vel": hv,
+            "hip_acc": ha, "grf": grf, "pts": pts, "n_anchor": min(n_load, n - 1),
+        }
+        self._st["thigh_acc"] = np.gradient(self._st["thigh_vel"], DT)
+        self.phase = "stance"
+        self._stance_start_t = self.t
+
+    def _apply_stance_sample(self) -> None:
+        st = self._st
+        i = min(st["i"], st["n"] - 1)
+        self.thigh = float(st["thigh"][i])
+        self.thigh_vel = float(st["thigh_vel"][i])
+        self.thigh_acc = float(st["thigh_acc"][i])
+        self.knee, self.ankle = float(st["knee"][i]), float(st["ankle"][i])
+        self.knee_vel, self.ankle_vel = float(st["knee_vel"][i]), float(st["ankle_vel"][i])
+        self.hip = st["pts"]["hip"][i]
+        self.hip_vel = st["hip_vel"][i]
+        self.hip_acc = st["hip_acc"][i]
+        self.points = {k: v[i] for k, v in st["pts"].items()}
+        self.grf = st["grf"][i]
+        c = self.cid
+        pb.resetBasePositionAndOrientation(self.body, self.hip.tolist(), _quat_y(-self.thigh), physicsClientId=c)
+        pb.resetJointState(self.body, self.KJ, self.knee, self.knee_vel, physicsClientId=c)
+        pb.resetJointState(self.body, self.AJ, self.ankle, self.ankle_vel, physicsClientId=c)
+
+    # ------------------------------------------------------------ swing
+    def _begin_swing(self) -> None:
+        p = self.p
+        s = self.stride
+        n_user = s.n - s.n_stance
+        user_swing_s = n_user * DT
+        self.drop = self.elicitation.draw(user_swing_s) if self.elicitation is not None else NO_DROP
+        tail = 500
+        n = n_user + tail
+        th_u, z_u = self._user_window(n_user)
+        t = np.arange(n) * DT
+        # After the user's swing: thigh coasts to rest, hip lowers onto the prosthesis.
+        v_end = (th_u[-1] - th_u[-2]) * RIG_HZ
+        tt = np.maximum(t - (n_user - 1) * DT, 0.0)
+        th = np.concatenate([th_u, np.zeros(tail)])
+        th[n_user:] = th_u[-1] + v_end * 0.05 * (1 - np.exp(-tt[n_user:] / 0.05))
+        zv_end = (z_u[-1] - z_u[-2]) * RIG_HZ
+        z = np.concatenate([z_u, np.zeros(tail)])
+        descent = np.where(tt < 0.15, tt ** 3 / 0.15 * 1.0, 0.15 ** 2 + 3 * 0.15 * (tt - 0.15)) * 0.3 / (3 * 0.15)
+        z[n_user:] = z_u[-1] + zv_end * 0.05 * (1 - np.exp(-tt[n_user:] / 0.05))
+        z = z - descent
+        # Terminal-swing fitting: the user's pelvis comes down to meet the ground at heel strike.
+        gap = max(self._landing_gap(float(th_u[-1]), float(z_u[-1])), 0.0)
+        u_term = (t / user_swing_s - (1 - p.terminal_swing_frac)) / p.terminal_swing_frac
+        z = z - gap * smoothstep(u_term)
+        # Blend from the stance leg's hip (position and velocity) to the user's over 150 ms.
+        z0, vz0 = float(self.hip[2]), float(self.hip_vel[2])
+        r = ((z0 - z[0]) + (vz0 - (z[1] - z[0]) * RIG_HZ) * t) * (1 - smoothstep(t / 0.15))
+        z = z + r - self.drop(t)
+        vx0, vw = float(self.hip_vel[0]), p.walking_speed_m_s
+        tau = 0.15
+        x = float(self.hip[0]) + vw * t + (vx0 - vw) * tau * (1 - np.exp(-t / tau))
+        vx = vw + (vx0 - vw) * np.exp(-t / tau)
+        ax = -(vx0 - vw) / tau * np.exp(-t / tau)
+        vz = np.gradient(z, DT)
+        thv = np.gradient(th, DT)
+        self._sw = {"n": n, "n_user": n_user, "i": 0, "thigh": th, "thigh_vel": thv,
+                    "thigh_acc": np.gradient(thv, DT), "x": x, "z": z, "vx": vx, "vz": vz,
+                    "ax": ax, "az": np.gradient(vz, DT), "user_swing_s": user_swing_s}
+        self.phase = "swing"
+        self.swing_index += 1
+        self.counts["swings"] += 1
+        self.swing_time = 0.0
+        self._swing_tripped = False
+        self._episode: _Episode | None = None
+        self._cleared = False
+        self.last_stance_s = self.t - self._stance_start_t
+        self.limiter.reset(self.knee, self.ankle)
+        self.events.append(Event(self.t, "toe_off", self.swing_index, self.controller))
+
+    def _contact(self):
+        """(normal force N, point 'toe'/'heel', world position) of the foot–ground contact, or None."""
+        cps = pb.getContactPoints(self.body, self.plane, physicsClientId=self.cid)
+        if not cps:
+            return None
+        f, best, pos = 0.0, -1.0, None
+        for cp in cps:
+            fn = cp[9]
+            f += fn
+            if fn > best:
+                best, pos = fn, cp[5]
+        if f < self.p.contact_force_n:
+            return None
+        # Which end of the sole: the contact's position along the foot from the ankle.
+        ank, toe = self.points["ankle"], self.points["toe"]
+        heel = self.points["heel"]
+        axis = toe - heel
+        s = float(np.dot(np.asarray(pos) - heel, axis) / np.dot(axis, axis))
+        point = "toe" if s * (self.leg.heel_back_m + self.leg.toe_forward_m) > self.leg.heel_back_m + self._sole_mid else "heel"
+        del ank
+        return f, point, list(pos)
+
+    def _swing_step(self, command) -> None:
+        sw, p, c = self._sw, self.p, self.cid
+        i = sw["i"] = min(sw["i"] + 1, sw["n"] - 1)
+        self.swing_time = i * DT
+        if i < sw["n_user"] - 1:
+            self._advance_user()
+        self.thigh = float(sw["thigh"][i])
+        self.thigh_vel = float(sw["thigh_vel"][i])
+        self.thigh_acc = float(sw["thigh_acc"][i])
+        self.hip = np.array([sw["x"][i], 0.0, sw["z"][i]])
+        self.hip_vel = np.array([sw["vx"][i], 0.0, sw["vz"][i]])
+        self.hip_acc = np.array([sw["ax"][i], 0.0, sw["az"][i]])
+        pb.resetBasePositionAndOrientation(self.body, self.hip.tolist(), _quat_y(-self.thigh), physicsClientId=c)
+        cmd = self.limiter.apply(*command)
+        self.command = (cmd.knee, cmd.knee_vel, cmd.ankle, cmd.ankle_vel)
+        (qk, vk, _, _), (qa, va, _, _) = pb.getJointStates(self.body, [self.KJ, self.AJ], physicsClientId=c)
+        tk = self._torque(p.knee_kp * (cmd.knee - qk) + p.knee_kd * (cmd.knee_vel - vk), vk,
+                          p.knee_torque_nm, p.knee_vel_rad_s)
+        ta = self._torque(p.ankle_kp * (cmd.ankle - qa) + p.ankle_kd * (cmd.ankle_vel - va), va,
+                          p.ankle_torque_nm, p.ankle_vel_rad_s)
+        pb.setJointMotorControlArray(self.body, [self.KJ, self.AJ], pb.TORQUE_CONTROL, forces=[tk, ta],
+                                     physicsClientId=c)
+        pb.stepSimulation(physicsClientId=c)
+        (qk, vk, _, _), (qa, va, _, _) = pb.getJointStates(self.body, [self.KJ, self.AJ], physicsClientId=c)
+        self.knee, self.knee_vel, self.ankle, self.ankle_vel = qk, vk, qa, va
+        ls = pb.getLinkStates(self.body, self.link_ids, computeForwardKinematics=1, physicsClientId=c)
+        self.points = {"hip": self.hip, "knee": np.array(ls[0][4]), "ankle": np.array(ls[1][4]),
+                       "heel": np.array(ls[2][4]), "toe": np.array(ls[3][4])}
+        contact = self._contact()
+        self.grf = np.zeros(3)
+        if contact is not None:
+            self.grf = self._contact_force()
+        if not self._cleared:
+            low = min(self.points["heel"][2], self.points["toe"][2])
+            self._cleared = (low > 0.002 and contact is None) or self.swing_time >= 0.06
+            if not self._cleared:
+                return
+        in_window = self.swing_time >= p.landing_window_frac * sw["user_swing_s"]
+        ep = self._episode
+        if contact is not None:
+            f, point, pos = contact
+            if ep is None:
+                ep = self._episode = _Episode(self.t, point, pos)
+            ep.impulse += f * DT
+            ep.quiet = 0
+            if in_window:
+                self._land(ep)
+            return
+        if ep is not None:
+            ep.quiet += 1
+            if ep.quiet >= 5:
+                self._trip(Trip(ep.t0, self.swing_index, self.controller, "scuff", ep.point, ep.impulse, ep.position))
+                self._episode = None
+
+    def _contact_force(self) -> np.ndarray:
+        f = np.zeros(3)
+        for cp in pb.getContactPoints(self.body, self.plane, physicsClientId=self.cid):
+            # Contact normal on B (the plane) points towards A (the foot); friction along its two directions.
+            f += cp[9] * np.asarray(cp[7]) + cp[10] * np.asarray(cp[11]) + cp[12] * np.asarray(cp[13])
+        return f
+
+    @staticmethod
+    def _torque(tau: float, vel: float, tmax: float, vmax: float) -> float:
+        # At the velocity limit the drive can only brake.
+        if vel > vmax and tau > 0:
+            tau = 0.0
+        elif vel < -vmax and tau < 0:
+            tau = 0.0
+        return min(max(tau, -tmax), tmax)
+
+    def _trip(self, trip: Trip) -> None:
+        self.trips.append(trip)
+        self.counts["trips"] += 1
+        self.counts["scuffs" if trip.kind == "scuff" else "toe_strikes"] += 1
+        if not self._swing_tripped:
+            self._swing_tripped = True
+            self.counts["tripped_swings"] += 1
+
+    def _land(self, ep: _Episode) -> None:
+        # A scuff that began before the window and dragged into it is still a scuff.
+        began_early = ep.t0 < self.t - 1e-9 and (ep.t0 - (self.t - self.swing_time)) < \
+            self.p.landing_window_frac * self._sw["user_swing_s"]
+        if began_early:
+            self._trip(Trip(ep.t0, self.swing_index, self.controller, "scuff", ep.point, ep.impulse, ep.position))
+        point = ep.point
+        kind = "toe_strike" if point == "toe" else "heel_strike"
+        if kind == "toe_strike":
+            self._trip(Trip(self.t, self.swing_index, self.controller, "toe_strike", "toe", ep.impulse,
+                            list(self.points["toe"])))
+        self.events.append(Event(self.t, kind, self.swing_index, self.controller))
+        self.landing_knee = self.knee
+        held = self.k >= self.stride.n - 1 and self._sw["i"] >= self._sw["n_user"] - 1
+        if held:
+            self.stride, self.next_stride = self.next_stride, self.source.next_stride()
+            self.k = 0
+        pos = np.array(self.points[point], float)
+        self._begin_stance(self.hip.copy(), self.thigh, self.knee, self.ankle, float(self.hip_vel[0]),
+                           float(self.hip_vel[2]), pivot=point, pivot_pos=pos)
+        self.controller = self._draw_controller()
+
+    # ------------------------------------------------------------ public
+    def step(self, command: tuple[float, float, float, float] | None = None) -> None:
+        """Advance 1 ms. ``command`` = (knee, knee_vel, ankle, ankle_vel), rad and rad/s (used in swing)."""
+        self.t = (self.step_index + 1) * DT
+        self.step_index += 1
+        if self.phase == "stance":
+            st = self._st
+            st["i"] += 1
+            self._advance_user()
+            if st["i"] == st["n_anchor"]:
+                self.events.append(Event(self.t, "stance_anchor", self.swing_index, self.controller))
+            if st["i"] >= st["n"]:
+                st["i"] = st["n"] - 1
+                self._apply_stance_sample()
+                self._begin_swing()
+                cmd = command if command is not None else (self.knee, 0.0, self.ankle, 0.0)
+                self._swing_step(cmd)
+            else:
+                self._apply_stance_sample()
+        else:
+            cmd = command if command is not None else (self.knee, 0.0, self.ankle, 0.0)
+            self._swing_step(cmd)
+
+    def drain(self) -> tuple[list[Event], list[Trip]]:
+        """Events and trips since the last call."""
+        ev, tr = self.events, self.trips
+        self.events, self.trips = [], []
+        return ev, tr
+
+    # -- truth helpers for sensors
+    @property
+    def thigh_rotation(self) -> np.ndarray:
+        c, s = math.cos(self.thigh), math.sin(self.thigh)
+        # R_y(−θh)
+        return np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+
+    def ray_cast(self, origin, direction, max_range: float) -> float:
+        """pybullet ray from ``origin`` along unit ``direction``: hit distance (m) or inf."""
+        end = [origin[0] + direction[0] * max_range, origin[1] + direction[1] * max_range,
+               origin[2] + direction[2] * max_range]
+        hit = pb.rayTest(list(origin), end, physicsClientId=self.cid)[0]
+        if hit[0] < 0:
+            return math.inf
+        return hit[2] * max_range
