@@ -14,11 +14,10 @@ import threading
 import msgspec
 
 from schemas import topics
-from schemas.messages import Status
 
 
 def wait_heartbeat(name: str, rig: str = topics.DEFAULT_RIG, zenoh_config: str = "", connect: str = "",
-                   timeout_s: float = 3.0) -> Status | None:
+                   timeout_s: float = 3.0) -> dict | None:
     import zenoh
 
     conf = zenoh.Config.from_file(zenoh_config) if zenoh_config else zenoh.Config()
@@ -28,16 +27,16 @@ def wait_heartbeat(name: str, rig: str = topics.DEFAULT_RIG, zenoh_config: str =
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/timeout_ms", str(int(timeout_s * 1000)))
     conf.insert_json5("connect/exit_on_failure", "true")
-    got: list[Status] = []
+    got: list[dict] = []
     ev = threading.Event()
-    dec = msgspec.json.Decoder(Status)
 
     def on(sample) -> None:
+        # lenient on purpose: a heartbeat is a heartbeat even if one field is off (t is null before any input)
         try:
-            st = dec.decode(sample.payload.to_bytes())
-        except (msgspec.DecodeError, msgspec.ValidationError):
+            st = msgspec.json.decode(sample.payload.to_bytes())
+        except msgspec.DecodeError:
             return
-        if st.service == name and st.state != "error":
+        if isinstance(st, dict) and st.get("service") == name and st.get("state") != "error":
             got.append(st)
             ev.set()
 
@@ -66,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     if st is None:
         print(f"{a.name}: no heartbeat within {a.timeout:g} s", file=sys.stderr)
         return 1
-    print(f"{a.name}: {st.state} rate {st.rate_hz:.1f} Hz drops {st.drops}")
+    print(f"{a.name}: {st.get('state')} rate {st.get('rate_hz')} Hz drops {st.get('drops')}")
     return 0
 
 
