@@ -126,7 +126,7 @@ class HipPredictor:
                 tg = np.arange(k0, k1 + 1) * dt
                 yg = np.interp(tg, s[0], s[1 + j])
                 resid.append((k0, (yg - post.predict(tg)[0]) / post.scale))
-            rs = group_residuals(resid, lambda tt: post.predict(tt)[1] / post.scale ** 2, dt)
+            rs = group_residuals(resid, lambda tt: post.predict(tt, full_cov=True)[1] / post.scale ** 2, dt)
             rqp, rq_nll = fit_rq(rs, maxiter=maxiter)
             outs.append(OutputModel(post, rqp.scaled(post.scale ** 2)))
             info[name] = {"fitc_nlml": res.nlml, "fitc_iterations": res.iterations,
@@ -162,10 +162,11 @@ class HipPredictor:
         tf = np.asarray(future_t_s, dtype=float).ravel()
         tc = np.asarray(cond_t_s, dtype=float).ravel()[-MAX_CONDITIONING:]
         nc = tc.size
-        yc = np.array([np.asarray(cond_thigh_rad, float).ravel()[-MAX_CONDITIONING:],
-                       np.asarray(cond_height_m, float).ravel()[-MAX_CONDITIONING:]]) if nc else None
-        if nc and yc.shape != (2, nc):
+        ya = np.asarray(cond_thigh_rad, dtype=float).ravel()[-MAX_CONDITIONING:]
+        yh = np.asarray(cond_height_m, dtype=float).ravel()[-MAX_CONDITIONING:]
+        if ya.size != nc or yh.size != nc:
             raise ValueError("forecast: conditioning times and values differ in length")
+        yc = np.stack([ya, yh]) if nc else None
         tj = np.concatenate([tc, tf]) if nc else tf
         if not np.all(np.isfinite(tj)) or (nc and not np.all(np.isfinite(yc))):
             raise ValueError("forecast: NaN or inf in the conditioning samples or sample times")
