@@ -1,0 +1,131 @@
+"""Helpers for dashboard tests: the synthetic lab, the dashboard process, headless Chromium."""
+from __future__ import annotations
+
+import contextlib
+import shutil
+import sys
+import threading
+import time
+
+import zenoh
+
+from schemas.messages import Status
+from services.common.bus import Bus, zenoh_config
+from tests.conftest import ROOT, Proc, free_port
+
+SECRET = "test-lab-secret-0123456789abcdef"
+PASSCODE = "open-sesame-42"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def chromium() -> str:
+    exe = shutil.which("chromium") or shutil.which("chromium-browser")
+    if not exe:
+        raise RuntimeError("Debian's chromium is not installed (apt-get install chromium)")
+    return exe
+
+
+class Reader:
+    """Collects a child's output lines on a thread (so its pipe never fills)."""
+
+    def __init__(self, proc: Proc):
+        self.proc = proc
+        self.lines: list[str] = []
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        for line in self.proc.p.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def wait_for(self, text: str, timeout: float = 20.0) -> str:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for ln in self.lines:
+                if text in ln:
+                    return ln
+            if self.proc.p.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise TimeoutError(f"{text!r} not printed; output:\n" + "\n".join(self.lines[-40:]))
+
+    def text(self) -> str:
+        return "\n".join(self.lines)
+
+
+def start_synth(router: str, t0: float, services: str = "acquisition,estimation,planning", rig: str = "sim0"):
+    p = Proc([sys.executable, "-m", "tests.web.synth", router, "--t0", repr(t0), "--services", services,
+              "--rig", rig], cwd=ROOT)
+    r = Reader(p)
+    r.wait_for("ready")
+    return p, r
+
+
+def start_dashboard(router: str, *sets: str, rig: str = "sim0", secret: str | None = SECRET,
+                    passcode: str = PASSCODE):
+    port = free_port()
+    args = [sys.executable, "-m", "services.cli", "service", "dashboard", "--connect", router, "--rig", rig,
+            "--set", f"dashboard.port={port}", "--set", f"dashboard.passcode={passcode}"]
+    for s in sets:
+        args += ["--set", s]
+    env = {"SWINGSAFE_LAB_SECRET": secret or ""}
+    p = Proc(args, env=env, cwd=ROOT)
+    r = Reader(p)
+    line = r.wait_for("dashboard: serving on", timeout=30)
+    url = line.split("serving on", 1)[1].strip()
+    return p, r, url
+
+
+def start_node(module: str, router: str, *extra: str, secret: str = SECRET):
+    p = Proc([sys.executable, "-m", module, router, *extra], env={"SWINGSAFE_LAB_SECRET": secret}, cwd=ROOT)
+    return p, Reader(p)
+
+
+@contextlib.contextmanager
+def bus(router: str, rig: str = "sim0"):
+    with Bus(zenoh.open(zenoh_config("client", connect=router)), rig, "test") as b:
+        yield b
+
+
+def wait_status(router: str, service: str, timeout: float = 15.0, rig: str = "sim0") -> Status:
+    got: list[Status] = []
+    with bus(router, rig) as b:
+        b.subscribe(f"status/{service}", got.append)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and not got:
+            b.poll(0.05)
+    if not got:
+        raise TimeoutError(f"no heartbeat from {service}")
+    return got[-1]
+
+
+@contextlib.contextmanager
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=chromium(), args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def open_page(b, url: str, width: int = 1500, height: int = 1000):
+    page = b.new_page(viewport={"width": width, "height": height})
+    page.goto(url)
+    page.wait_for_selector("#ss-est", timeout=20000)
+    return page
+
+
+def stop_all(*procs) -> str:
+    out = []
+    for p in procs:
+        if p is None:
+            continue
+        proc, reader = (p[0], p[1]) if isinstance(p, tuple) else (p, None)
+        proc.stop()
+        if reader is not None:
+            out.append(reader.text()[-3000:])
+    return "\n---\n".join(out)
