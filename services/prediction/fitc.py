@@ -202,6 +202,10 @@ class FitcPosterior:
     n_train: int = 0       # provenance only; nothing N-sized is stored
 
     def __post_init__(self):
+        # One memory layout whatever produced the factors (scipy returns Fortran order, a model
+        # file C order), so a saved and reloaded model predicts bit-for-bit the same.
+        for name in ("z", "Luu", "L", "gamma"):
+            object.__setattr__(self, name, np.ascontiguousarray(getattr(self, name), dtype=float))
         # Explicit triangular inverses make a prediction two small matmuls (steps 4–6):
         # w = A k, u = C k with A = L_uu⁻¹ and C = L⁻¹ L_uu⁻¹; mean = βᵀk with β = L_uu⁻ᵀ L⁻ᵀ γ.
         M = len(self.z)
