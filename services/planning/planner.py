@@ -51,7 +51,7 @@ class PlannerParams:
     n_samples: int = 20                  # sample times over the remaining swing
     ground_fraction: float = 0.5         # ground constraints over this share of the remaining swing
     buffer: float = math.radians(5.0)    # eq. 29 θ⁰_buf
-    jerk_weight: float = 1e-4            # w of eq. 34 (dimensionless, see spline_qp.JerkCost)
+    jerk_weight: float = 1e-7            # w of eq. 34 (dimensionless, see spline_qp.JerkCost)
     angle_reference: str = "minjerk"     # "zero": the paper's ∫θ²; "minjerk": ∫(θ − θ_minjerk)²
     region_volume_weight: float = 1.0
     soft_fallback: bool = True

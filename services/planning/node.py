@@ -1,0 +1,223 @@
+"""The planning service: a thin shell around :class:`MinJerkPlanner` and :class:`SwingPlanner`.
+
+Message-driven, in rig time:
+
+* ``gait/events``: ``toe_off`` starts a swing — its duration is 60% of the stance
+  that just ended, its controller comes with the event (the rig picks
+  minjerk / reactive per swing during stance); ``heel_strike`` / ``toe_strike``
+  end it.  The minimum-jerk plan is published at once at toe-off.
+* ``sensors/joints`` (1 kHz) is the clock: every 1/``planner.rate_hz`` of rig time
+  in swing, one cycle runs and ``plan/trajectory`` (+ ``plan/bounds``) goes out.
+  - controller ``minjerk``: the baseline from toe-off, re-published (status ``minjerk``);
+  - controller ``reactive``: the latest pose (``estimate/leg``, or ``truth/leg``
+    when ``planner.pose_source = truth``) and hip forecast (``predict/hip``) go
+    to :meth:`SwingPlanner.plan`.  A pose older than ``planner.pose_max_age_s``
+    (20 ms) gives the minimum-jerk fallback from the measured joint state, status
+    ``stale_pose``, and the node state ``fallback``; a missing or old forecast, or
+    a planner error, gives the same fallback with status ``fallback_minjerk``.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from schemas.messages import EstimateLeg, GaitEvent, Joints, PlanTrajectory, PredictHip, TruthLeg
+from services.common.runtime import Node
+from services.planning.minjerk import MinJerkPlanner, SwingPlan
+from services.planning.planner import SwingPlanner
+
+RAD = math.pi / 180.0
+
+
+class PlanningNode(Node):
+    name = "planning"
+    tick_hz = None
+
+    def setup(self) -> None:
+        self.pub = self.publisher("plan/trajectory")
+        self.bounds_pub = self.publisher("plan/bounds")
+        self.subscribe("gait/events", self.on_event)
+        self.subscribe("sensors/joints", self.on_joints)
+        self.subscribe("predict/hip", self.on_forecast)
+        if self.cfg["planner.pose_source"] == "truth":
+            self.subscribe("truth/leg", self.on_truth)
+        else:
+            self.subscribe("estimate/leg", self.on_estimate)
+        self._build()
+        # swing bookkeeping
+        self.in_swing = False
+        self.swing = -1
+        self.controller = "none"
+        self.t_toe_off = math.nan
+        self.t_stance_start = math.nan
+        self.duration = math.nan
+        self.baseline: SwingPlan | None = None
+        self.fallback_plan: SwingPlan | None = None
+        self.last_cycle_t = -math.inf
+        # latest inputs
+        self.joints: Joints | None = None
+        self.pose_t = -math.inf
+        self.pose_thigh = math.nan
+        self.pose_hip = math.nan
+        self.forecast: PredictHip | None = None
+        # counters
+        self.cycle_ms: deque[float] = deque(maxlen=500)
+        self.fallbacks = 0
+        self.stale = 0
+        self.published = 0
+        self.planner_errors = 0
+
+    def _build(self) -> None:
+        self.minjerk = MinJerkPlanner.from_config(self.cfg)
+        old = getattr(self, "planner", None)
+        self.planner = SwingPlanner.from_config(self.cfg)
+        if old is not None:
+            # live tuning must not reset the counters the lead reports
+            self.planner.qp_failures, self.planner.soft_count = old.qp_failures, old.soft_count
+        self.period = 1.0 / self.cfg["planner.rate_hz"]
+
+    def on_params(self, changed: dict) -> None:
+        self._build()
+
+    def counters(self) -> dict[str, float]:
+        c = np.asarray(self.cycle_ms) if self.cycle_ms else np.zeros(1)
+        return {"cycle_p50_ms": float(np.median(c)), "cycle_p99_ms": float(np.percentile(c, 99)),
+                "qp_failures": self.planner.qp_failures, "soft": self.planner.soft_count,
+                "fallbacks": self.fallbacks, "stale_pose": self.stale, "plans": self.published,
+                "planner_errors": self.planner_errors}
+
+    # ------------------------------------------------------------ inputs
+    def on_estimate(self, msg: EstimateLeg) -> None:
+        self._pose(msg.t, msg.thigh_angle_deg, msg.hip_height_m)
+
+    def on_truth(self, msg: TruthLeg) -> None:
+        self._pose(msg.t, msg.thigh_angle_deg, msg.hip_height_m)
+
+    def _pose(self, t: float, thigh_deg: float, hip_m: float) -> None:
+        if math.isfinite(t) and math.isfinite(thigh_deg) and math.isfinite(hip_m) and t >= self.pose_t:
+            self.pose_t, self.pose_thigh, self.pose_hip = t, thigh_deg * RAD, hip_m
+
+    def on_forecast(self, msg: PredictHip) -> None:
+        self.forecast = msg
+
+    def on_event(self, ev: GaitEvent) -> None:
+        if ev.kind == "toe_off":
+            prev_stance = ev.t - self.t_stance_start if math.isfinite(self.t_stance_start) else None
+            self.in_swing = True
+            self.swing = ev.swing
+            self.controller = ev.controller
+            self.t_toe_off = ev.t
+            self.duration = self.minjerk.swing_duration(prev_stance)
+            self.forecast = None
+            self.fallback_plan = None
+            self.last_cycle_t = -math.inf
+            ks, as_ = self._joint_state()
+            self.baseline = self.minjerk.plan(self.duration, ks[0], ks[1], as_[0], as_[1])
+            if self.controller == "reactive":
+                self.planner.start_swing(self.duration, ks + (0.0,), as_ + (0.0,))
+            if self.controller != "none":
+                self._publish(ev.t, 0.0, self.baseline.knee, self.baseline.ankle, "minjerk", 0.0)
+                self.last_cycle_t = ev.t
+            self.set_state("ok", "")
+        elif ev.kind in ("heel_strike", "toe_strike"):
+            self.in_swing = False
+            self.t_stance_start = ev.t
+
+    def _joint_state(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        j = self.joints
+        if j is None:
+            mp = self.minjerk.p
+            return (mp.knee_final, 0.0), (mp.ankle_final, 0.0)
+        vals = (j.knee_deg * RAD, j.knee_vel_dps * RAD, j.ankle_deg * RAD, j.ankle_vel_dps * RAD)
+        if not all(math.isfinite(v) for v in vals):
+            raise ValueError(f"non-finite joint reading at t = {j.t}")
+        return (vals[0], vals[1]), (vals[2], vals[3])
+
+    def on_joints(self, msg: Joints) -> None:
+        if all(math.isfinite(v) for v in (msg.t, msg.knee_deg, msg.knee_vel_dps, msg.ankle_deg, msg.ankle_vel_dps)):
+            self.joints = msg
+        else:
+            return
+        if not self.in_swing or self.controller == "none" or self.baseline is None:
+            return
+        t = msg.t
+        if t - self.last_cycle_t < self.period - 1e-6:
+            return
+        self.last_cycle_t = t
+        self.cycle(t)
+
+    # ------------------------------------------------------------ one cycle
+    def cycle(self, t: float) -> None:
+        st = t - self.t_toe_off
+        if self.controller == "minjerk":
+            self._publish(t, 0.0, self.baseline.knee, self.baseline.ankle, "minjerk", 0.0)
+            return
+        ks, as_ = self._joint_state()
+        if t - self.pose_t > self.cfg["planner.pose_max_age_s"]:
+            self.stale += 1
+            self._fallback(t, st, ks, as_, "stale_pose", f"pose {1e3 * (t - self.pose_t):.0f} ms old")
+            return
+        fc = self.forecast
+        if (fc is None or fc.swing != self.swing or t - fc.t > self.cfg["planner.forecast_max_age_s"]
+                or not fc.horizon_s):
+            self._fallback(t, st, ks, as_, "fallback_minjerk", "no fresh hip forecast")
+            return
+        try:
+            ft, th, sth, zh, szh = self._forecast_arrays(fc, st)
+            res = self.planner.plan(st, self.duration, ks, as_, ft, th, sth, zh, szh,
+                                    with_bounds=self.cfg["planner.publish_bounds"])
+        except ValueError as e:
+            self.planner_errors += 1
+            self.last_error = str(e)[:300]
+            self._fallback(t, st, ks, as_, "fallback_minjerk", f"planner refused input: {e}")
+            return
+        self.fallback_plan = None
+        self.cycle_ms.append(res.cycle_ms)
+        self._publish(t, st, res.knee, res.ankle, res.status, res.cycle_ms)
+        if self.cfg["planner.publish_bounds"]:
+            b = res.bounds_msg(t, self.swing)
+            if b is not None:
+                self.bounds_pub.put(b)
+        if self.state != "ok" and res.status in ("ok", "soft", "reused"):
+            self.set_state("ok", "")
+
+    def _forecast_arrays(self, fc: PredictHip, st: float):
+        """Forecast arrays in rad/m, with the current pose prepended at the current swing time."""
+        ft = np.asarray(fc.horizon_s, float)
+        th = np.asarray(fc.thigh_angle_deg, float) * RAD
+        sth = np.asarray(fc.thigh_angle_std, float) * RAD
+        zh = np.asarray(fc.hip_height_m, float)
+        szh = np.asarray(fc.hip_height_std, float)
+        n = ft.size
+        if not (th.size == sth.size == zh.size == szh.size == n):
+            raise ValueError("forecast arrays differ in length")
+        keep = ft > st + 1e-6
+        ft, th, sth, zh, szh = ft[keep], th[keep], sth[keep], zh[keep], szh[keep]
+        ft = np.concatenate([[st], ft])
+        th = np.concatenate([[self.pose_thigh], th])
+        sth = np.concatenate([[0.0], sth])
+        zh = np.concatenate([[self.pose_hip], zh])
+        szh = np.concatenate([[0.0], szh])
+        return ft, th, sth, zh, szh
+
+    def _fallback(self, t: float, st: float, ks, as_, status: str, why: str) -> None:
+        """Minimum jerk from the measured joint state, computed once per fallback episode."""
+        self.fallbacks += 1 if self.fallback_plan is None else 0
+        if self.fallback_plan is None:
+            self.fallback_plan = self.minjerk.replan(st, self.duration, ks, as_)
+            # when fresh inputs return, the reactive planner continues from what was commanded
+            self.planner.knee, self.planner.ankle = self.fallback_plan.knee, self.fallback_plan.ankle
+        self.set_state("fallback", why)
+        fp = self.fallback_plan
+        self._publish(t, st, fp.knee, fp.ankle, status, 0.0)
+
+    def _publish(self, t: float, st: float, knee, ankle, status: str, solve_ms: float) -> None:
+        self.published += 1
+        self.pub.put(PlanTrajectory(
+            t=t, swing=self.swing, controller=self.controller, status=status,
+            knee=knee.to_msg(), ankle=ankle.to_msg(), solve_ms=float(solve_ms), swing_time=st,
+            swing_duration_s=float(self.duration), qp_failures=int(self.planner.qp_failures),
+            fallbacks=int(self.fallbacks), sensor_t=self.joints.t if self.joints is not None else t,
+            mode=self.planner.p.mode if self.controller == "reactive" else "minjerk"))
