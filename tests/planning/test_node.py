@@ -1,0 +1,143 @@
+"""PlanningNode in batch (LocalBus): per-swing controller, 100 Hz in rig time, staleness fallback."""
+import math
+
+import numpy as np
+import pytest
+
+from schemas.messages import EstimateLeg, GaitEvent, Joints, PredictHip
+from services.common.config import Config
+from services.common.lockstep import LocalBus
+from services.planning.node import PlanningNode
+from services.planning.scenarios import TOE_OFF_ANKLE, TOE_OFF_KNEE, synthetic_swing
+from services.planning.spline import PiecewiseQuintic
+
+SW = synthetic_swing(0.05)
+T0 = 20.0
+
+
+def _est(t, i):
+    z3 = [0.0, 0.0, 0.0]
+    return EstimateLeg(t=t, q=[1.0, 0, 0, 0], p=z3, v=z3, hip=z3, knee=z3, ankle=z3, heel=z3, toe=z3,
+                       thigh_angle_deg=math.degrees(SW.thigh[i]), hip_height_m=float(SW.hip[i]), cov_diag=[0.0] * 10)
+
+
+def _forecast(t, i, swing=1, nan=False):
+    idx = np.arange(i, SW.t.size, 10)
+    hip = SW.hip[idx].copy()
+    if nan:
+        hip[2] = np.nan
+    return PredictHip(t=t, swing_time=float(SW.t[i]), horizon_s=SW.t[idx].tolist(),
+                      thigh_angle_deg=np.degrees(SW.thigh[idx]).tolist(), thigh_angle_std=[1.0] * idx.size,
+                      hip_height_m=hip.tolist(), hip_height_std=[0.01] * idx.size, swing=swing)
+
+
+def _run(controller, n_ms=300, pose_gap=(None, None), forecast_nan=False, cfg=None):
+    out = []
+    bus = LocalBus(on_message=lambda k, m: out.append((k, m)))
+    node = PlanningNode(bus, cfg or Config(), strict=True)
+    node.setup()
+    ev = bus.publisher("gait/events")
+    joints = bus.publisher("sensors/joints")
+    ev.put(GaitEvent(t=T0 - 0.65, kind="heel_strike", swing=0, controller="minjerk"))
+    joints.put(Joints(t=T0, knee_deg=math.degrees(TOE_OFF_KNEE), knee_vel_dps=250.0,
+                      ankle_deg=math.degrees(TOE_OFF_ANKLE), ankle_vel_dps=60.0))
+    bus.publisher("estimate/leg").put(_est(T0, 0))
+    ev.put(GaitEvent(t=T0, kind="toe_off", swing=1, controller=controller))
+    bus.drain()
+    plan = None
+    for i in range(1, n_ms):
+        t = T0 + i / 1000
+        # the joints follow the newest plan, as the rig would
+        if plan is not None:
+            st = t - T0
+            k = PiecewiseQuintic.from_msg(plan.knee)
+            a = PiecewiseQuintic.from_msg(plan.ankle)
+            joints.put(Joints(t=t, knee_deg=math.degrees(k.eval(st)), knee_vel_dps=math.degrees(k.eval(st, 1)),
+                              ankle_deg=math.degrees(a.eval(st)), ankle_vel_dps=math.degrees(a.eval(st, 1))))
+        gap = pose_gap[0] is not None and pose_gap[0] <= i < pose_gap[1]
+        if not gap:
+            bus.publisher("estimate/leg").put(_est(t, i))
+        if i % 10 == 5:
+            bus.publisher("predict/hip").put(_forecast(t, i, nan=forecast_nan))
+        bus.drain()
+        plans = [m for k, m in out if k.endswith("plan/trajectory")]
+        plan = plans[-1] if plans else None
+    return node, [m for k, m in out if k.endswith("plan/trajectory")], [m for k, m in out if k.endswith("plan/bounds")]
+
+
+def test_minjerk_swing_publishes_the_baseline_at_toe_off_and_at_100_hz():
+    node, plans, bounds = _run("minjerk", n_ms=200)
+    assert plans[0].t == T0 and plans[0].status == "minjerk" and plans[0].swing == 1
+    assert all(p.status == "minjerk" for p in plans)
+    dts = np.diff([p.t for p in plans])
+    assert np.allclose(dts, 0.010, atol=1.5e-3)
+    assert plans[0].knee == plans[-1].knee        # the same baseline, re-published
+    k = PiecewiseQuintic.from_msg(plans[0].knee)
+    assert k.eval(0.25 * plans[0].swing_duration_s) == pytest.approx(math.radians(65.0))
+    assert plans[0].swing_duration_s == pytest.approx(0.6 * 0.65)
+    assert not bounds
+
+
+def test_reactive_swing_plans_at_100_hz_with_bounds():
+    node, plans, bounds = _run("reactive", n_ms=250)
+    reactive = [p for p in plans if p.status in ("ok", "soft")]
+    assert len(reactive) >= 20
+    assert all(p.controller == "reactive" and p.mode == "alternating" for p in reactive)
+    assert bounds and len(bounds[-1].sample_s) == node.cfg["planner.n_samples"]
+    for p in reactive:
+        for s in (p.knee, p.ankle):
+            assert np.all(np.isfinite(np.asarray(s.coeffs)))
+            assert s.knots_s[0] == pytest.approx(p.swing_time)
+    c = node.counters()
+    assert c["plans"] == len(plans) and c["cycle_p99_ms"] > 0
+
+
+def test_stale_pose_falls_back_to_minimum_jerk_and_recovers():
+    node, plans, _ = _run("reactive", n_ms=250, pose_gap=(100, 160))
+    st = [(round(p.t - T0, 3), p.status) for p in plans]
+    stale = [s for s in st if s[1] == "stale_pose"]
+    assert stale, st
+    # the last pose before the gap is at 99 ms: stale once it is more than 20 ms old (cycle at 120 ms)
+    assert min(s[0] for s in stale) == pytest.approx(0.120)
+    assert not any(s[1] == "stale_pose" for s in st if s[0] < 0.119)
+    assert max(s[0] for s in stale) < 0.170
+    assert any(s[1] in ("ok", "soft") and s[0] > 0.170 for s in st)   # fresh again: reactive again
+    assert node.counters()["stale_pose"] == len(stale)
+    assert node.fallbacks >= 1
+    # the fallback starts from the measured state, so the command does not jump
+    first = next(p for p in plans if p.status == "stale_pose")
+    prev = plans[plans.index(first) - 1]
+    a = PiecewiseQuintic.from_msg(prev.knee).eval(first.swing_time)
+    b = PiecewiseQuintic.from_msg(first.knee).eval(first.swing_time)
+    assert abs(math.degrees(a - b)) < 3.0
+
+
+def test_stale_pose_sets_fallback_state():
+    bus = LocalBus()
+    node = PlanningNode(bus, Config(), strict=True)
+    node.setup()
+    bus.publisher("gait/events").put(GaitEvent(t=1.0, kind="toe_off", swing=3, controller="reactive"))
+    bus.publisher("estimate/leg").put(_est(1.0, 0))
+    for i in range(1, 40):
+        bus.publisher("sensors/joints").put(Joints(t=1.0 + i / 1000, knee_deg=40.0, knee_vel_dps=0.0,
+                                                   ankle_deg=-10.0, ankle_vel_dps=0.0))
+    bus.drain()
+    assert node.state == "fallback" and "old" in node.state_why
+
+
+def test_nan_forecast_gives_fallback_not_nan():
+    node, plans, _ = _run("reactive", n_ms=120, forecast_nan=True)
+    assert {p.status for p in plans[1:]} == {"fallback_minjerk"}
+    assert node.planner_errors >= 1
+    for p in plans:
+        assert np.all(np.isfinite(np.asarray(p.knee.coeffs)))
+
+
+def test_truth_pose_source_is_opt_in():
+    cfg = Config({"planner.pose_source": "truth"})
+    bus = LocalBus()
+    node = PlanningNode(bus, cfg, strict=True)
+    node.setup()
+    bus.publisher("estimate/leg").put(_est(1.0, 0))
+    bus.drain()
+    assert node.pose_t == -math.inf       # estimate/leg is not listened to in truth mode
