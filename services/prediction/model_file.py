@@ -217,8 +217,10 @@ def load(path: str | Path) -> HipPredictor:
         text = path.read_text()
     except FileNotFoundError:
         raise UserError(f"{path}: no such GP model file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise UserError(f"{path}: cannot read GP model file: {e}") from None
+    except UnicodeDecodeError:
+        raise UserError(f"{path}: not a SwingSafe hip GP model (binary, not JSON text)") from None
+    except OSError as e:
+        raise UserError(f"{path}: cannot read GP model file: {e.strerror or e}") from None
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as e:
