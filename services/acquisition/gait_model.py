@@ -38,6 +38,14 @@ DEFAULT_GAIT_PATH = Path(__file__).with_name("default_gait.json")
 RIG_HZ = 1000.0
 
 
+def cfg_get(cfg: Mapping[str, object], key: str, default):
+    """``cfg[key]`` or ``default``: works for plain dicts and for Config (which raises on unknown keys)."""
+    try:
+        return cfg[key]
+    except (KeyError, ValueError):
+        return default
+
+
 def smoothstep(u: np.ndarray | float) -> np.ndarray:
     """Quintic smoothstep: 0 → 1 on [0, 1] with zero slope and curvature at both ends."""
     u = np.clip(np.asarray(u, float), 0.0, 1.0)
@@ -99,9 +107,9 @@ class GaitParams:
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, object]) -> "GaitParams":
-        return cls(speed_m_s=float(cfg.get("gait.speed_m_s", 1.25)),
-                   variability=float(cfg.get("gait.variability", 1.0)),
-                   path=str(cfg.get("gait.coefficients_file", "")))
+        return cls(speed_m_s=float(cfg_get(cfg, "gait.speed_m_s", 1.25)),
+                   variability=float(cfg_get(cfg, "gait.variability", 1.0)),
+                   path=str(cfg_get(cfg, "gait.coefficients_file", "")))
 
 
 class GaitModel:

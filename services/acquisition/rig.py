@@ -82,7 +82,7 @@ from typing import Mapping
 import numpy as np
 import pybullet as pb
 
-from services.acquisition.gait_model import RIG_HZ, Stride, StrideSource, smoothstep
+from services.acquisition.gait_model import RIG_HZ, Stride, StrideSource, cfg_get, smoothstep
 from services.acquisition.trip_elicitation import NO_DROP, HipDrop, TripElicitation
 from services.common.leg_model import LegModel, LegParams
 from services.common.urdf import link_indices, write_leg_urdf
@@ -122,11 +122,12 @@ class RigParams:
         d = cls()
         kw = {}
         for name in d.__dataclass_fields__:
-            key = f"rig.{name}"
-            if key in cfg:
-                kw[name] = type(getattr(d, name))(cfg[key])
-        if "gait.speed_m_s" in cfg:
-            kw["walking_speed_m_s"] = float(cfg["gait.speed_m_s"])
+            v = cfg_get(cfg, f"rig.{name}", None)
+            if v is not None:
+                kw[name] = type(getattr(d, name))(v)
+        v = cfg_get(cfg, "gait.speed_m_s", None)
+        if v is not None:
+            kw["walking_speed_m_s"] = float(v)
         return cls(**kw)
 
 
@@ -420,7 +421,7 @@ class RigSimulator:
         ax = -(vx0 - vw) / tau * np.exp(-t / tau)
         vz = np.gradient(z, DT)
         thv = np.gradient(th, DT)
-        self._sw = {"n": n, "n_user": n_user, "i": 0, "thigh": th, "thigh_vel": thv,
+        self._sw = {"n": n, "n_user": n_user, "i": -1, "thigh": th, "thigh_vel": thv,
                     "thigh_acc": np.gradient(thv, DT), "x": x, "z": z, "vx": vx, "vz": vz,
                     "ax": ax, "az": np.gradient(vz, DT), "user_swing_s": user_swing_s}
         self.phase = "swing"
@@ -460,7 +461,7 @@ class RigSimulator:
         sw, p, c = self._sw, self.p, self.cid
         i = sw["i"] = min(sw["i"] + 1, sw["n"] - 1)
         self.swing_time = i * DT
-        if i < sw["n_user"] - 1:
+        if 0 < i < sw["n_user"]:
             self._advance_user()
         self.thigh = float(sw["thigh"][i])
         self.thigh_vel = float(sw["thigh_vel"][i])
@@ -469,6 +470,10 @@ class RigSimulator:
         self.hip_vel = np.array([sw["vx"][i], 0.0, sw["vz"][i]])
         self.hip_acc = np.array([sw["ax"][i], 0.0, sw["az"][i]])
         pb.resetBasePositionAndOrientation(self.body, self.hip.tolist(), _quat_y(-self.thigh), physicsClientId=c)
+        if callable(command):
+            command = command(self.swing_time)
+        if command is None:
+            command = (self.knee, 0.0, self.ankle, 0.0)
         cmd = self.limiter.apply(*command)
         self.command = (cmd.knee, cmd.knee_vel, cmd.ankle, cmd.ankle_vel)
         (qk, vk, _, _), (qa, va, _, _) = pb.getJointStates(self.body, [self.KJ, self.AJ], physicsClientId=c)
@@ -557,8 +562,14 @@ class RigSimulator:
         self.controller = self._draw_controller()
 
     # ------------------------------------------------------------ public
-    def step(self, command: tuple[float, float, float, float] | None = None) -> None:
-        """Advance 1 ms. ``command`` = (knee, knee_vel, ankle, ankle_vel), rad and rad/s (used in swing)."""
+    def step(self, command=None) -> None:
+        """Advance 1 ms.
+
+        ``command`` is (knee, knee_vel, ankle, ankle_vel) in rad and rad/s, or a callable
+        ``f(swing_time_s) -> command`` that the rig calls in swing at the swing time of this
+        step (so a trajectory is sampled at the right time even on the toe-off step), or None
+        (hold the current angles).  Every command passes the :class:`CommandLimiter`.
+        """
         self.t = (self.step_index + 1) * DT
         self.step_index += 1
         if self.phase == "stance":
@@ -571,13 +582,11 @@ class RigSimulator:
                 st["i"] = st["n"] - 1
                 self._apply_stance_sample()
                 self._begin_swing()
-                cmd = command if command is not None else (self.knee, 0.0, self.ankle, 0.0)
-                self._swing_step(cmd)
+                self._swing_step(command)
             else:
                 self._apply_stance_sample()
         else:
-            cmd = command if command is not None else (self.knee, 0.0, self.ankle, 0.0)
-            self._swing_step(cmd)
+            self._swing_step(command)
 
     def drain(self) -> tuple[list[Event], list[Trip]]:
         """Events and trips since the last call."""

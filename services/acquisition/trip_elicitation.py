@@ -24,7 +24,7 @@ from typing import Mapping
 
 import numpy as np
 
-from services.acquisition.gait_model import smoothstep
+from services.acquisition.gait_model import cfg_get, smoothstep
 
 
 @dataclass(frozen=True)
@@ -40,7 +40,7 @@ class ElicitationParams:
     @classmethod
     def from_config(cls, cfg: Mapping[str, object]) -> "ElicitationParams":
         d = cls()
-        g = lambda k, v: cfg[k] if k in cfg else v  # noqa: E731
+        g = lambda k, v: cfg_get(cfg, k, v)  # noqa: E731
         return cls(depth_mean_m=float(g("trip.depth_mean_m", d.depth_mean_m)),
                    depth_sd_m=float(g("trip.depth_sd_m", d.depth_sd_m)),
                    depth_max_m=float(g("trip.depth_max_m", d.depth_max_m)),

@@ -20,7 +20,6 @@ import math
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from services.acquisition.gait_model import RIG_HZ, Stride, smoothstep
 from services.common.errors import UserError
@@ -135,6 +134,8 @@ class CsvGait:
     """A :class:`~services.acquisition.gait_model.StrideSource` playing a user-gait file."""
 
     def __init__(self, path: str | Path):
+        from scipy.interpolate import CubicSpline
+
         self.path = Path(path)
         data = load_user_gait_csv(self.path)
         t = data["time_s"]

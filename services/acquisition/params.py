@@ -1,0 +1,79 @@
+"""Configuration keys of the acquisition service: the user, trip elicitation, the rig and its sensors.
+
+Sensor defaults are documented in :mod:`services.acquisition.sensors` (YEI 3-Space IMU,
+SICK OD1000 LIDAR, Renishaw RESOLUTE / Netzer DS-25 encoders, pylon load cell); rig
+defaults in :mod:`services.acquisition.rig`; elicitation in
+:mod:`services.acquisition.trip_elicitation`.
+"""
+from services.common.config import Param
+
+A = "acquisition"
+
+PARAMS = [
+    # session
+    Param("rig.seed", 0, "", "seed of every random draw of the rig (user, elicitation, sensors, A/B)", 0, 2**31 - 1, service=A),
+    Param("rig.controller", "minjerk", "", "swing controller: minjerk, reactive, or ab (random per swing, chosen in stance)",
+          choices=("minjerk", "reactive", "ab"), service=A),
+    Param("acquisition.source", "sim", "", "sim: the pybullet rig; replay: publish a recording's rig topics",
+          choices=("sim", "replay"), service=A),
+    Param("acquisition.replay_file", "", "", "MCAP recording to replay when acquisition.source = replay", service=A),
+    Param("acquisition.plan_stale_ms", 30.0, "ms", "a reactive swing without a plan newer than this falls back to minimum jerk",
+          5.0, 500.0, tunable=True, service=A),
+    # user gait
+    Param("gait.user_gait_csv", "", "", "user-gait CSV (ARCHITECTURE.md format); empty = the calibrated default user", service=A),
+    Param("gait.coefficients_file", "", "", "gait model JSON; empty = services/acquisition/default_gait.json", service=A),
+    Param("gait.speed_m_s", 1.25, "m/s", "walking speed of the default user (scales cadence and amplitude)", 0.5, 2.0, service=A),
+    Param("gait.variability", 1.0, "", "multiplies the calibrated stride-to-stride standard deviations", 0.0, 5.0, service=A),
+    # trip elicitation
+    Param("trip.enabled", False, "", "lower the hip on every swing (the paper's trip-elicitation protocol)", service=A),
+    Param("trip.depth_mean_m", 0.022, "m", "mean hip drop depth", 0.0, 0.15, tunable=True, service=A),
+    Param("trip.depth_sd_m", 0.010, "m", "standard deviation of the drop depth", 0.0, 0.1, tunable=True, service=A),
+    Param("trip.depth_max_m", 0.08, "m", "largest drop", 0.0, 0.2, service=A),
+    Param("trip.onset_frac", [0.10, 0.35], "", "drop onset, uniform range, fraction of the user's swing", 0.0, 1.0, service=A),
+    Param("trip.fall_s", [0.06, 0.12], "s", "time to reach the full drop, uniform range", 0.01, 1.0, service=A),
+    Param("trip.hold_frac", [0.15, 0.50], "", "time at full depth, uniform range, fraction of the swing", 0.0, 2.0, service=A),
+    Param("trip.recovery_s", [0.08, 0.20], "s", "time to come back up, uniform range", 0.01, 1.0, service=A),
+    # rig
+    Param("rig.knee_kp", 300.0, "N·m/rad", "knee PD stiffness", 10.0, 2000.0, tunable=True, service=A),
+    Param("rig.knee_kd", 6.0, "N·m·s/rad", "knee PD damping", 0.0, 100.0, tunable=True, service=A),
+    Param("rig.ankle_kp", 250.0, "N·m/rad", "ankle PD stiffness", 10.0, 2000.0, tunable=True, service=A),
+    Param("rig.ankle_kd", 4.0, "N·m·s/rad", "ankle PD damping", 0.0, 100.0, tunable=True, service=A),
+    Param("rig.knee_torque_nm", 120.0, "N·m", "knee actuator torque limit", 5.0, 500.0, service=A),
+    Param("rig.ankle_torque_nm", 150.0, "N·m", "ankle actuator torque limit", 5.0, 500.0, service=A),
+    Param("rig.knee_vel_rad_s", 12.0, "rad/s", "knee actuator velocity limit", 1.0, 40.0, service=A),
+    Param("rig.ankle_vel_rad_s", 8.0, "rad/s", "ankle actuator velocity limit", 1.0, 40.0, service=A),
+    Param("rig.body_mass_kg", 75.0, "kg", "user body mass (stance ground reaction force)", 30.0, 200.0, service=A),
+    Param("rig.friction", 0.8, "", "foot–ground friction coefficient", 0.05, 2.0, service=A),
+    Param("rig.landing_window_frac", 0.75, "", "contact after this fraction of the user's swing is the landing, before it a scuff",
+          0.3, 1.0, service=A),
+    Param("rig.heel_preload_m", 0.008, "m", "terminal-swing fitting: heel this far below ground at the user's heel strike",
+          0.0, 0.05, service=A),
+    Param("rig.midstance_knee_deg", 5.0, "deg", "knee flexion assumed at the user's mid-stance when fitting the leg length",
+          0.0, 30.0, service=A),
+    Param("rig.terminal_swing_frac", 0.4, "", "fraction of swing over which the user lowers the pelvis to meet the ground",
+          0.1, 0.9, service=A),
+    Param("rig.loading_s", 0.10, "s", "heel (or toe) rocker to foot flat after landing", 0.02, 0.3, service=A),
+    Param("rig.toeoff_ankle_deg", -10.0, "deg", "ankle push-off angle at toe-off", -30.0, 10.0, service=A),
+    Param("rig.heel_rise_frac", 0.40, "", "fraction of stance from heel rise to toe-off", 0.1, 0.7, service=A),
+    Param("rig.double_support_s", 0.10, "s", "load share ramps at each end of stance", 0.01, 0.3, service=A),
+    Param("rig.contact_force_n", 1.0, "N", "foot–ground normal force that counts as contact", 0.01, 50.0, service=A),
+    # sensors
+    Param("sensors.imu.gyro_noise_dps", 0.5, "deg/s", "gyro white noise per 1 kHz sample (rms)", 0.0, 20.0, service=A),
+    Param("sensors.imu.gyro_bias_init_dps", 0.2, "deg/s", "initial gyro bias (rms)", 0.0, 10.0, service=A),
+    Param("sensors.imu.gyro_bias_rw_dps_sqrt_s", 0.01, "deg/s/√s", "gyro bias random walk", 0.0, 1.0, service=A),
+    Param("sensors.imu.gyro_range_dps", 2000.0, "deg/s", "gyro range (saturation)", 1.0, 5000.0, service=A),
+    Param("sensors.imu.accel_noise_m_s2", 0.08, "m/s²", "accelerometer white noise per sample (rms)", 0.0, 5.0, service=A),
+    Param("sensors.imu.accel_bias_init_m_s2", 0.02, "m/s²", "initial accelerometer bias (rms)", 0.0, 2.0, service=A),
+    Param("sensors.imu.accel_bias_rw_m_s2_sqrt_s", 0.001, "m/s²/√s", "accelerometer bias random walk", 0.0, 1.0, service=A),
+    Param("sensors.imu.accel_range_g", 8.0, "g", "accelerometer range (saturation)", 0.1, 32.0, service=A),
+    Param("sensors.lidar.noise_m", 0.002, "m", "LIDAR range noise (rms)", 0.0, 0.1, service=A),
+    Param("sensors.lidar.min_m", 0.05, "m", "LIDAR minimum range", 0.0, 1.0, service=A),
+    Param("sensors.lidar.max_m", 6.0, "m", "LIDAR maximum range", 0.1, 20.0, service=A),
+    Param("sensors.lidar.dropout", 0.002, "", "probability of a dropped LIDAR sample", 0.0, 1.0, service=A),
+    Param("sensors.encoder.knee_bits", 19, "bit", "knee encoder resolution (Renishaw RESOLUTE)", 8, 32, service=A),
+    Param("sensors.encoder.ankle_bits", 17, "bit", "ankle encoder resolution (Netzer DS-25)", 8, 32, service=A),
+    Param("sensors.encoder.velocity_cutoff_hz", 150.0, "Hz", "low-pass of the differentiated encoder velocity", 1.0, 500.0, service=A),
+    Param("sensors.load.noise_n", 1.5, "N", "load cell noise per axis (rms)", 0.0, 50.0, service=A),
+    Param("sensors.load.range_n", 3000.0, "N", "load cell range", 100.0, 20000.0, service=A),
+    Param("sensors.fault.nan_rate", 0.0, "", "fault injection: probability per sample and stream of a NaN", 0.0, 1.0, service=A),
+]

@@ -1,0 +1,234 @@
+"""Sensor models of the rig, all seeded, all at 1 kHz, computed from the true kinematics.
+
+Defaults are plausible for the paper's hardware (values per 1 kHz sample):
+
+* **IMU** (YEI Technologies 3-Space, on the thigh socket): gyro range ±2000 °/s,
+  white noise 0.5 °/s rms (≈ 0.016 °/s/√Hz over its 500 Hz band... the
+  3-Space's MEMS gyro is specified near 0.03 °/s/√Hz, so 0.5 °/s is a
+  conservative upper figure), bias random walk 0.01 °/s/√s from an initial
+  bias of 0.2 °/s rms; accelerometer range ±8 g, white noise 0.08 m/s² rms
+  (≈ 400 µg/√Hz), bias random walk 0.001 m/s²/√s from 0.02 m/s² rms.  The
+  accelerometer reads specific force R_OIᵀ (a − g) at the IMU point; the
+  gyro the thigh's angular rate in the IMU frame.  Saturation clips and flags.
+* **1-D LIDAR** (SICK OD1000-6001): a pybullet ray cast from Lid0 along the
+  beam (so it sees the ground, or the prosthesis' own foot if it swings into
+  the beam), range 0.05–6 m, 2 mm rms noise, 0.2% random dropouts; invalid
+  readings are NaN with ``valid = False``.
+* **Encoders**: knee Renishaw RESOLUTE absolute, 19 bit here (0.0007°), ankle
+  Netzer DS-25, 17 bit (0.0027°); velocity is the drive's first difference of
+  the quantised angle, low-passed at 150 Hz (first order).
+* **Load cell** (six-axis pylon load cell): 1.5 N rms per axis, ±3000 N range.
+
+Fault knobs (``sensors.fault.*`` and the ranges) exist so tests can provoke the
+failure paths: NaN injection on any stream, LIDAR dropout rate, IMU ranges
+small enough to saturate.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+from services.common.leg_model import LegModel
+
+G = 9.81
+BLOCK = 1024
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    gyro_noise_dps: float = 0.5
+    gyro_bias_init_dps: float = 0.2
+    gyro_bias_rw_dps_sqrt_s: float = 0.01
+    gyro_range_dps: float = 2000.0
+    accel_noise_m_s2: float = 0.08
+    accel_bias_init_m_s2: float = 0.02
+    accel_bias_rw_m_s2_sqrt_s: float = 0.001
+    accel_range_g: float = 8.0
+    lidar_noise_m: float = 0.002
+    lidar_min_m: float = 0.05
+    lidar_max_m: float = 6.0
+    lidar_dropout: float = 0.002
+    knee_encoder_bits: int = 19
+    ankle_encoder_bits: int = 17
+    velocity_cutoff_hz: float = 150.0
+    load_noise_n: float = 1.5
+    load_range_n: float = 3000.0
+    nan_rate: float = 0.0            # fault: probability per sample and stream of a NaN reading
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, object]) -> "SensorParams":
+        d = cls()
+        keys = {
+            "gyro_noise_dps": "sensors.imu.gyro_noise_dps", "gyro_bias_init_dps": "sensors.imu.gyro_bias_init_dps",
+            "gyro_bias_rw_dps_sqrt_s": "sensors.imu.gyro_bias_rw_dps_sqrt_s",
+            "gyro_range_dps": "sensors.imu.gyro_range_dps", "accel_noise_m_s2": "sensors.imu.accel_noise_m_s2",
+            "accel_bias_init_m_s2": "sensors.imu.accel_bias_init_m_s2",
+            "accel_bias_rw_m_s2_sqrt_s": "sensors.imu.accel_bias_rw_m_s2_sqrt_s",
+            "accel_range_g": "sensors.imu.accel_range_g", "lidar_noise_m": "sensors.lidar.noise_m",
+            "lidar_min_m": "sensors.lidar.min_m", "lidar_max_m": "sensors.lidar.max_m",
+            "lidar_dropout": "sensors.lidar.dropout", "knee_encoder_bits": "sensors.encoder.knee_bits",
+            "ankle_encoder_bits": "sensors.encoder.ankle_bits",
+            "velocity_cutoff_hz": "sensors.encoder.velocity_cutoff_hz",
+            "load_noise_n": "sensors.load.noise_n", "load_range_n": "sensors.load.range_n",
+            "nan_rate": "sensors.fault.nan_rate",
+        }
+        from services.acquisition.gait_model import cfg_get
+        kw = {f: type(getattr(d, f))(cfg_get(cfg, k, getattr(d, f))) for f, k in keys.items()}
+        return cls(**kw)
+
+
+class _Noise:
+    """Standard normals and uniforms drawn in blocks: same numbers as one-at-a-time, less overhead."""
+
+    def __init__(self, rng: np.random.Generator, width: int):
+        self.rng, self.width = rng, width
+        self._i = BLOCK
+
+    def next(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._i >= BLOCK:
+            self._n = self.rng.standard_normal((BLOCK, self.width))
+            self._u = self.rng.random((BLOCK, self.width))
+            self._nl, self._ul = self._n.tolist(), self._u.tolist()
+            self._i = 0
+        i = self._i
+        self._i += 1
+        return self._nl[i], self._ul[i]
+
+
+@dataclass
+class Reading:
+    gyro: list
+    accel: list
+    saturated: bool
+    range_m: float
+    lidar_valid: bool
+    knee_deg: float
+    knee_vel_dps: float
+    ankle_deg: float
+    ankle_vel_dps: float
+    force_n: list
+    true_range_m: float
+
+
+class SensorSuite:
+    """IMU, LIDAR, encoders and load cell of one rig. Deterministic for its Generator."""
+
+    def __init__(self, model: LegModel, params: SensorParams | None = None, rng: np.random.Generator | None = None,
+                 dt: float = 1e-3):
+        self.p = p = params or SensorParams()
+        self.model = model
+        self.dt = dt
+        rng = rng if rng is not None else np.random.default_rng(0)
+        self.noise = _Noise(rng, 19)
+        d2r = math.pi / 180.0
+        self.gyro_bias = (rng.standard_normal(3) * p.gyro_bias_init_dps * d2r).tolist()
+        self.accel_bias = (rng.standard_normal(3) * p.accel_bias_init_m_s2).tolist()
+        self._rI = model.r_I.tolist()
+        self._rL = model.r_L.tolist()
+        self._beam = model.beam_thigh.tolist()
+        self._RTIt = model.R_TI.T.reshape(-1).tolist()
+        self._gyro_rw = p.gyro_bias_rw_dps_sqrt_s * d2r * math.sqrt(dt)
+        self._accel_rw = p.accel_bias_rw_m_s2_sqrt_s * math.sqrt(dt)
+        self._gyro_n = p.gyro_noise_dps * d2r
+        self._g_lim, self._a_lim = p.gyro_range_dps * d2r, p.accel_range_g * G
+        self.R_TI_T = model.R_TI.T.copy()
+        self.r_I = model.r_I.copy()
+        self.r_L = model.r_L.copy()
+        self.beam_thigh = model.beam_thigh.copy()
+        self.q_knee = 2 * math.pi / (1 << p.knee_encoder_bits)
+        self.q_ankle = 2 * math.pi / (1 << p.ankle_encoder_bits)
+        self._prev = None
+        self._vel = [0.0, 0.0]
+        self._alpha = 1.0 - math.exp(-2 * math.pi * p.velocity_cutoff_hz * dt)
+
+    # -- the true quantities (also used by tests)
+    def true_imu(self, thigh: float, thigh_vel: float, thigh_acc: float, hip_acc) -> tuple[list, list]:
+        """True angular rate and specific force in the IMU frame (rigid thigh rotating about y).
+
+        Scalar arithmetic on purpose: this runs every millisecond.  The thigh is
+        R_y(−θh), so its rate is ω = (0, −θ̇h, 0) and its angular acceleration
+        α = (0, −θ̈h, 0); the IMU point at r = R r_I accelerates by
+        a_hip + α × r + ω × (ω × r).
+        """
+        c, s = math.cos(thigh), math.sin(thigh)
+        rx0, ry0, rz0 = self._rI
+        rx, ry, rz = c * rx0 - s * rz0, ry0, s * rx0 + c * rz0          # R_y(−θ) r_I
+        wy, ay = -thigh_vel, -thigh_acc
+        ax = hip_acc[0] + ay * rz - wy * wy * rx
+        az = hip_acc[2] - ay * rx - wy * wy * rz
+        aY = hip_acc[1]
+        fz = az + G
+        # world → thigh: R_y(−θ)ᵀ = R_y(θ); then thigh → IMU: R_TIᵀ.
+        tx, ty, tz = c * ax + s * fz, aY, -s * ax + c * fz
+        M = self._RTIt
+        f = [M[0] * tx + M[1] * ty + M[2] * tz, M[3] * tx + M[4] * ty + M[5] * tz, M[6] * tx + M[7] * ty + M[8] * tz]
+        w = [M[1] * wy, M[4] * wy, M[7] * wy]
+        return w, f
+
+    def lidar_ray(self, hip, thigh: float) -> tuple[list, list]:
+        """Lid0 and unit beam in the world, for the thigh at R_y(−θh)."""
+        c, s = math.cos(thigh), math.sin(thigh)
+        lx, ly, lz = self._rL
+        bx, by, bz = self._beam
+        lid0 = [hip[0] + c * lx - s * lz, hip[1] + ly, hip[2] + s * lx + c * lz]
+        return lid0, [c * bx - s * bz, by, s * bx + c * bz]
+
+    def sample(self, rig) -> Reading:
+        p, dt = self.p, self.dt
+        n, u = self.noise.next()
+        w_true, f_true = self.true_imu(rig.thigh, rig.thigh_vel, rig.thigh_acc, rig.hip_acc)
+        gb, ab = self.gyro_bias, self.accel_bias
+        sg, sa = self._gyro_rw, self._accel_rw
+        for j in range(3):
+            gb[j] += n[6 + j] * sg
+            ab[j] += n[9 + j] * sa
+        gn, an = self._gyro_n, p.accel_noise_m_s2
+        g_lim, a_lim = self._g_lim, self._a_lim
+        gyro = [w_true[j] + gb[j] + n[j] * gn for j in range(3)]
+        accel = [f_true[j] + ab[j] + n[3 + j] * an for j in range(3)]
+        sat = False
+        for v in gyro:
+            sat = sat or abs(v) >= g_lim
+        for v in accel:
+            sat = sat or abs(v) >= a_lim
+        if sat:
+            gyro = [min(max(v, -g_lim), g_lim) for v in gyro]
+            accel = [min(max(v, -a_lim), a_lim) for v in accel]
+        lid0, beam = self.lidar_ray(rig.hip, rig.thigh)
+        true_range = rig.ray_cast(lid0, beam, p.lidar_max_m)
+        rng_m = true_range + n[12] * p.lidar_noise_m
+        valid = bool(p.lidar_min_m <= rng_m <= p.lidar_max_m and u[0] >= p.lidar_dropout)
+        if not valid:
+            rng_m = math.nan
+
+        knee = round(rig.knee / self.q_knee) * self.q_knee
+        ankle = round(rig.ankle / self.q_ankle) * self.q_ankle
+        if self._prev is None:
+            self._prev = (knee, ankle)
+            self._vel = [rig.knee_vel, rig.ankle_vel]
+        a = self._alpha
+        self._vel[0] += a * ((knee - self._prev[0]) / dt - self._vel[0])
+        self._vel[1] += a * ((ankle - self._prev[1]) / dt - self._vel[1])
+        self._prev = (knee, ankle)
+
+        L, ln, grf = p.load_range_n, p.load_noise_n, rig.grf
+        force_l = [min(max(float(grf[j]) + n[13 + j] * ln, -L), L) for j in range(3)]
+        gyro_l, accel_l = gyro, accel
+        r2d = 180.0 / math.pi
+        knee_deg, ankle_deg = knee * r2d, ankle * r2d
+        kv, av = self._vel[0] * r2d, self._vel[1] * r2d
+        if p.nan_rate > 0.0:
+            # Fault injection: each stream independently loses a sample to NaN.
+            if u[1] < p.nan_rate:
+                gyro_l = [math.nan] * 3
+                accel_l = [math.nan] * 3
+            if u[2] < p.nan_rate:
+                rng_m, valid = math.nan, False
+            if u[3] < p.nan_rate:
+                knee_deg = kv = math.nan
+            if u[4] < p.nan_rate:
+                force_l = [math.nan] * 3
+        return Reading(gyro_l, accel_l, sat, rng_m, valid, knee_deg, kv, ankle_deg, av, force_l, true_range)
