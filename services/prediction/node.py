@@ -1,0 +1,145 @@
+"""The prediction service: a thin shell around :class:`HipPredictor` and :class:`ForecastScheduler`.
+
+Message-driven, in rig time:
+
+* ``gait/events`` delimit swings (toe-off to strike); the stance before a
+  swing sets its expected duration, as the planner computes it;
+* ``estimate/leg`` is the pose.  ``truth/leg`` stands in only while no
+  estimate has been seen (``gp.pose_source = auto``), or always with
+  ``gp.pose_source = truth`` (sim only);
+* in swing, every 10 ms of pose time, ``predict/hip`` goes out (eq. 26 on the
+  last ≤ 10 samples), with ``stale`` / ``note`` when the inputs are degraded.
+
+Without a model (``gp.model_path`` empty, or a file that does not load) the
+service runs, says so in its state, and publishes nothing.  A forecast that is
+not finite is never published.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+
+import numpy as np
+
+from schemas.messages import EstimateLeg, GaitEvent, PredictHip, TruthLeg
+from services.common.errors import UserError
+from services.common.runtime import Node
+from services.prediction import model_file
+from services.prediction.scheduler import ForecastScheduler, Output, SchedulerParams
+
+RAD = math.pi / 180.0
+DEG = 180.0 / math.pi
+
+
+def _swing_duration_rule(cfg):
+    """The planner's expected swing duration (60 % of the previous stance), from its own keys."""
+    try:
+        from services.planning.minjerk import MinJerkPlanner
+        return MinJerkPlanner.from_config(cfg).swing_duration
+    except ImportError:  # planning not installed: the same rule from the same keys
+        def rule(prev):
+            if prev is None or not math.isfinite(prev) or prev <= 0:
+                return float(cfg["minjerk.default_swing_s"])
+            return float(np.clip(cfg["minjerk.swing_fraction"] * prev, cfg["minjerk.min_swing_s"],
+                                 cfg["minjerk.max_swing_s"]))
+        return rule
+
+
+class PredictionNode(Node):
+    name = "prediction"
+    tick_hz = None
+
+    def setup(self) -> None:
+        self.pub = self.publisher("predict/hip")
+        self.sched: ForecastScheduler | None = None
+        self.published = 0
+        self.dropped_nonfinite = 0
+        self.truth_used = 0
+        self.seen_estimate = False
+        self.compute_us: deque[float] = deque(maxlen=1000)
+        self._load_model()
+        self.subscribe("gait/events", self.on_event)
+        src = self.cfg["gp.pose_source"]
+        if src in ("auto", "estimate"):
+            self.subscribe("estimate/leg", self.on_estimate)
+        if src in ("auto", "truth"):
+            self.subscribe("truth/leg", self.on_truth)
+
+    def _load_model(self) -> None:
+        path = self.cfg["gp.model_path"]
+        if not path:
+            self.set_state("degraded", "no GP model (gp.model_path is empty): publishing nothing")
+            return
+        try:
+            pred = model_file.load(path)
+        except UserError as e:
+            self.set_state("error", f"no GP model: {e}")
+            return
+        self.sched = ForecastScheduler(pred, SchedulerParams.from_config(self.cfg), _swing_duration_rule(self.cfg))
+        self.set_state("ok", "")
+
+    def on_params(self, changed: dict) -> None:
+        if self.sched is not None:
+            self.sched.p = SchedulerParams.from_config(self.cfg)
+
+    def counters(self) -> dict[str, float]:
+        c = np.asarray(self.compute_us) if self.compute_us else np.zeros(1)
+        s = self.sched
+        return {"published": self.published, "forecast_p50_us": float(np.median(c)),
+                "forecast_p99_us": float(np.percentile(c, 99)),
+                "stale": s.stale_count if s else 0, "missed_ticks": s.missed_ticks if s else 0,
+                "out_of_order": s.out_of_order if s else 0, "nonfinite_dropped": self.dropped_nonfinite,
+                "truth_poses_used": self.truth_used}
+
+    # ------------------------------------------------------------ inputs
+    def on_event(self, ev: GaitEvent) -> None:
+        if self.sched is not None and math.isfinite(ev.t):
+            self.sched.event(ev.kind, ev.t, ev.swing)
+
+    def on_estimate(self, msg: EstimateLeg) -> None:
+        if self.sched is None:
+            return
+        if not self.seen_estimate:
+            self.seen_estimate = True
+            self.sched.reset_conditioning()   # never mix truth and estimate samples in one window
+            self.sched.last_pose_t = -math.inf
+        self._pose(msg.t, msg.thigh_angle_deg, msg.hip_height_m, msg.sensor_t, msg.phase, "")
+
+    def on_truth(self, msg: TruthLeg) -> None:
+        if self.sched is None or (self.seen_estimate and self.cfg["gp.pose_source"] == "auto"):
+            return
+        self.truth_used += 1
+        note = "truth/leg stands in for estimate/leg" if self.cfg["gp.pose_source"] == "auto" else ""
+        self._pose(msg.t, msg.thigh_angle_deg, msg.hip_height_m, 0.0, msg.phase, note)
+
+    def _pose(self, t, thigh_deg, hip_m, sensor_t, phase, note) -> None:
+        c0 = time.perf_counter()   # wall clock for the cost counter only, never for logic
+        try:
+            out = self.sched.pose(float(t), float(thigh_deg) * RAD, float(hip_m), float(sensor_t or 0.0), phase)
+        except ValueError as e:
+            self.set_state("degraded", f"forecast refused: {e}")
+            return
+        if out is None:
+            return
+        self.compute_us.append(1e6 * (time.perf_counter() - c0))
+        if not out.forecast.finite():
+            self.dropped_nonfinite += 1
+            self.set_state("degraded", "non-finite forecast dropped")
+            return
+        self.pub.put(self.message(out, note))
+        self.published += 1
+        if self.state != "ok":
+            self.set_state("ok", "")
+
+    @staticmethod
+    def message(out: Output, extra_note: str = "") -> PredictHip:
+        f = out.forecast
+        note = "; ".join(x for x in (out.note, extra_note) if x)
+        return PredictHip(
+            t=out.t, swing_time=out.swing_time, horizon_s=f.t_s.tolist(),
+            thigh_angle_deg=(f.thigh_mean * DEG).tolist(), thigh_angle_std=(f.thigh_std * DEG).tolist(),
+            hip_height_m=f.height_mean.tolist(), hip_height_std=f.height_std.tolist(), swing=out.swing,
+            n_conditioning=f.n_conditioning, cond_time_s=out.cond_t_s.tolist(),
+            cond_thigh_angle_deg=(out.cond_thigh_rad * DEG).tolist(), cond_hip_height_m=out.cond_height_m.tolist(),
+            stale=out.stale, note=note, sensor_t=out.sensor_t)

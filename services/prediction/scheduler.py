@@ -1,0 +1,162 @@
+"""When to forecast, on what, and how far: the prediction service's logic without any I/O.
+
+Rig time only.  A swing starts at ``toe_off`` and ends at ``heel_strike`` /
+``toe_strike`` (gait events; while none has ever been seen, the pose's
+``phase`` changes stand in).  In swing, the first pose at or after each 10 ms
+tick from toe-off is a conditioning sample (100 Hz), and each one triggers a
+forecast over the planner's horizon: ``horizon_samples`` times from now to the
+expected end of swing, 60 % of the previous stance (the planner's own rule,
+:meth:`MinJerkPlanner.swing_duration`), and at least ``min_horizon_s`` ahead
+once the swing outlasts that.
+
+Degraded inputs are said, never hidden:
+
+* fewer than ``max_conditioning`` samples so far: forecast from fewer, ``note``;
+* a pose gap longer than ``stale_after_ms`` (rig time) before this sample, a
+  gap that long inside the conditioning window, or a pose built on sensor data
+  older than that (``sensor_t``): ``stale = True`` and ``note`` says which.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.prediction.hip_predictor import MAX_CONDITIONING, Forecast, HipPredictor
+
+
+@dataclass
+class SchedulerParams:
+    rate_hz: float = 100.0
+    max_conditioning: int = 10
+    horizon_samples: int = 20
+    min_horizon_s: float = 0.05
+    stale_after_s: float = 0.020
+
+    @classmethod
+    def from_config(cls, cfg) -> "SchedulerParams":
+        return cls(rate_hz=float(cfg["gp.condition_rate_hz"]),
+                   max_conditioning=min(int(cfg["gp.max_conditioning"]), MAX_CONDITIONING),
+                   horizon_samples=int(cfg["gp.horizon_samples"]), min_horizon_s=float(cfg["gp.min_horizon_s"]),
+                   stale_after_s=float(cfg["gp.stale_after_ms"]) / 1e3)
+
+
+@dataclass
+class Output:
+    """One forecast, ready for ``predict/hip``."""
+    t: float                 # rig time of the newest conditioning sample
+    swing: int
+    swing_time: float
+    forecast: Forecast
+    cond_t_s: np.ndarray
+    cond_thigh_rad: np.ndarray
+    cond_height_m: np.ndarray
+    stale: bool
+    note: str
+    sensor_t: float
+
+
+class ForecastScheduler:
+    def __init__(self, predictor: HipPredictor, params: SchedulerParams, swing_duration):
+        """``swing_duration(prev_stance_s | None) -> s``: the planner's expected swing duration."""
+        self.pred = predictor
+        self.p = params
+        self.swing_duration = swing_duration
+        self.in_swing = False
+        self.swing = -1
+        self.t_toe_off = math.nan
+        self.t_stance = math.nan          # start of the last stance (the last strike)
+        self.duration = math.nan
+        self.next_tick = math.inf
+        self.events_seen = False
+        self.last_phase = ""
+        self.last_pose_t = -math.inf
+        self.buf: deque = deque(maxlen=MAX_CONDITIONING)
+        # counters
+        self.forecasts = 0
+        self.stale_count = 0
+        self.out_of_order = 0
+        self.missed_ticks = 0
+
+    # ------------------------------------------------------------ gait
+    def event(self, kind: str, t: float, swing: int) -> None:
+        self.events_seen = True
+        self._event(kind, t, swing)
+
+    def _event(self, kind: str, t: float, swing: int) -> None:
+        if kind == "toe_off":
+            prev = t - self.t_stance if math.isfinite(self.t_stance) else None
+            self.in_swing = True
+            self.swing = swing
+            self.t_toe_off = t
+            self.duration = float(self.swing_duration(prev))
+            self.next_tick = t
+            self.buf.clear()
+        elif kind in ("heel_strike", "toe_strike"):
+            if self.in_swing or not math.isfinite(self.t_stance) or t > self.t_stance:
+                self.t_stance = t
+            self.in_swing = False
+            self.next_tick = math.inf
+
+    def reset_conditioning(self) -> None:
+        """Drop the samples so far (e.g. when the pose source changes mid-swing)."""
+        self.buf.clear()
+
+    # ------------------------------------------------------------ poses
+    def pose(self, t: float, thigh_rad: float, height_m: float, sensor_t: float = 0.0,
+             phase: str = "") -> Output | None:
+        if not (math.isfinite(t) and math.isfinite(thigh_rad) and math.isfinite(height_m)):
+            return None
+        if t <= self.last_pose_t:
+            self.out_of_order += 1
+            return None
+        gap = t - self.last_pose_t
+        self.last_pose_t = t
+        if not self.events_seen and phase and phase != self.last_phase:
+            # no gait events on the bus: the estimator's (or the sim's) phase marks the swing
+            if self.last_phase:
+                if phase == "swing":
+                    self._event("toe_off", t, self.swing + 1)
+                elif phase == "stance":
+                    self._event("heel_strike", t, self.swing)
+            self.last_phase = phase
+        if not self.in_swing or t < self.next_tick:
+            return None
+        dt = 1.0 / self.p.rate_hz
+        k = math.floor((t - self.t_toe_off) / dt + 1e-9)
+        skipped = k - round((self.next_tick - self.t_toe_off) / dt)
+        if skipped > 0:
+            self.missed_ticks += skipped
+        self.next_tick = self.t_toe_off + (k + 1) * dt
+        st = t - self.t_toe_off
+        self.buf.append((st, thigh_rad, height_m))
+        return self._forecast(t, st, gap, sensor_t)
+
+    def _forecast(self, t: float, st: float, gap: float, sensor_t: float) -> Output:
+        p = self.p
+        n = min(len(self.buf), p.max_conditioning)
+        cond = np.array(list(self.buf)[-n:])
+        end = max(self.duration, st + p.min_horizon_s)
+        horizon = st + (end - st) * np.arange(1, p.horizon_samples + 1) / p.horizon_samples
+        f = self.pred.forecast(cond[:, 0], cond[:, 1], cond[:, 2], horizon)
+        notes = []
+        if n < p.max_conditioning:
+            notes.append(f"conditioned on {n} of {p.max_conditioning} samples (early swing)")
+        stale = False
+        if math.isfinite(gap) and gap > p.stale_after_s:
+            stale = True
+            notes.append(f"stale: pose gap {1e3 * gap:.0f} ms before this sample")
+        elif n > 1:
+            worst = float(np.max(np.diff(cond[:, 0])))
+            if worst > 1.0 / p.rate_hz + p.stale_after_s:
+                stale = True
+                notes.append(f"stale: {1e3 * worst:.0f} ms gap inside the conditioning window")
+        if sensor_t > 0 and t - sensor_t > p.stale_after_s:
+            stale = True
+            notes.append(f"stale: pose built on sensor data {1e3 * (t - sensor_t):.0f} ms old")
+        self.forecasts += 1
+        self.stale_count += stale
+        return Output(t, self.swing, st, f, cond[:, 0], cond[:, 1], cond[:, 2], stale, "; ".join(notes),
+                      sensor_t if sensor_t > 0 else t)
