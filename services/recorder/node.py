@@ -9,14 +9,14 @@
 * **Full disk** (any OSError while writing): the recording stops, status state ``error`` with the
   reason, messages are counted as ``lost_disk``; the service keeps running and never touches the
   other services.
-* **Control** on ``swingsafe/{rig}/recorder/control`` (JSON)::
-
-      {"cmd": "start", "session": "name", "notes": "free text", "request_id": "..."}
-      {"cmd": "stop", "request_id": "..."}
-      {"cmd": "status", "request_id": "..."}
-
-  answered on ``swingsafe/{rig}/recorder/state`` with
-  ``{"recording", "path", "session", "notes", "messages", "error", "request_id", "ok", "reason", "wall_time"}``.
+* **Control** (the dashboard's protocol, ``web/recording.py``): on ``swingsafe/{rig}/recorder/control`` a
+  signed :class:`schemas.messages.ParamSet` (lab-secret HMAC, checked by the node's
+  :class:`~services.common.auth.RequestVerifier` like every parameter change) with
+  ``key = "recorder.control"`` and ``value = {"cmd": "start"|"stop"|"status", "session": str, "notes": str}``.
+  Unsigned, stale, replayed or malformed requests change nothing and are counted (``control_rejected``).
+  The state goes out on ``swingsafe/{rig}/recorder/state`` on every change and with each heartbeat, as
+  JSON ``{recording, session, notes, path, messages, bytes, started_wall, error, last_request, last_ok,
+  last_reason, wall_time}``.
 * Counters in ``status/recorder``: ``recv.<topic>`` per topic received (``<rig>/<topic>`` with all rigs),
   ``written``, ``lost_disk``, ``recording`` (0/1), ``bytes``, ``control_rejected``.
 """
@@ -36,6 +36,7 @@ from typing import Any
 import msgspec
 
 from schemas import topics
+from schemas.messages import ParamSet
 from services.common.mcap_io import McapWriter
 from services.common.runtime import Node
 
@@ -47,6 +48,8 @@ class _T(msgspec.Struct):
 
 
 _T_DECODER = msgspec.json.Decoder(_T)
+_PARAMSET = msgspec.json.Decoder(ParamSet)
+CONTROL_KEY = "recorder.control"
 _ANY = msgspec.json.Decoder()
 
 
@@ -100,6 +103,8 @@ class RecorderNode(Node):
         self.last_pub: dict[str, dict[str, float]] = {}   # service → latest counters of its status
         self._last_rig_t = 0.0
         self._state_pub = self.publisher("recorder/state")
+        self._last = ("", True, "")
+        self.started_wall = 0.0
         self.subscribe_raw(self.pattern, self.on_sample)
         if c["recorder.autostart"] or c["recorder.out"]:
             self.start(c["recorder.session"], c["recorder.notes"], c["recorder.out"] or None)
@@ -154,31 +159,43 @@ class RecorderNode(Node):
                 w.close()
             except Exception:  # noqa: BLE001 - the disk is full; the file may stay unfinished (recoverable)
                 pass
-        self._announce(ok=False, reason=self.error)
+        self._announce(ok=False, reason=self.error, request_id="")
 
     # ------------------------------------------------------------ control
     def on_control(self, payload: bytes) -> None:
+        rid = ""
         try:
-            cmd = _ANY.decode(payload)
-            if not isinstance(cmd, dict) or cmd.get("cmd") not in ("start", "stop", "status"):
-                raise ValueError("expected {\"cmd\": \"start\"|\"stop\"|\"status\", ...}")
-        except (msgspec.DecodeError, ValueError) as e:
-            self.control_rejected += 1
-            self._announce(ok=False, reason=f"bad control command: {e}"[:200])
+            req = _PARAMSET.decode(payload)
+        except (msgspec.DecodeError, msgspec.ValidationError) as e:
+            self._reject("", f"undecodable control request: {e}"[:200])
             return
-        rid = str(cmd.get("request_id", ""))
-        if cmd["cmd"] == "start":
+        rid = req.request_id
+        reason = self.verifier.check(req)
+        if not reason and req.key != CONTROL_KEY:
+            reason = f"not a recorder control request (key {req.key!r})"
+        cmd = req.value.get("cmd") if isinstance(req.value, dict) else None
+        if not reason and cmd not in ("start", "stop", "status"):
+            reason = f"unknown recorder command {cmd!r}; expected start, stop or status"
+        if reason:
+            self._reject(rid, reason)
+            return
+        if cmd == "start":
             if self.writer is not None:
                 self._announce(ok=False, reason=f"already recording to {self.path}", request_id=rid)
                 return
-            self.start(str(cmd.get("session", "")), str(cmd.get("notes", "")), None, request_id=rid)
-        elif cmd["cmd"] == "stop":
+            self.start(str(req.value.get("session", "")), str(req.value.get("notes", "")), None, request_id=rid)
+        elif cmd == "stop":
             if self.writer is None:
                 self._announce(ok=False, reason="not recording", request_id=rid)
                 return
             self.stop(request_id=rid)
         else:
             self._announce(ok=True, request_id=rid)
+
+    def _reject(self, rid: str, reason: str) -> None:
+        self.control_rejected += 1
+        self.log.warning("refused recorder control: %s", reason)
+        self._announce(ok=False, reason=reason, request_id=rid)
 
     def _new_path(self, session: str) -> Path:
         stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
@@ -212,6 +229,7 @@ class RecorderNode(Node):
         self.path = str(p)
         self.error = ""
         self.written = 0
+        self.started_wall = time.time()
         self.set_state("ok", "")
         self.log.info("recording %s to %s", self.pattern, p)
         self._announce(ok=True, request_id=request_id)
@@ -237,11 +255,21 @@ class RecorderNode(Node):
         self._announce(ok=True, request_id=request_id)
         return self.path
 
-    def _announce(self, ok: bool = True, reason: str = "", request_id: str = "") -> None:
+    def _announce(self, ok: bool = True, reason: str = "", request_id: str | None = None) -> None:
+        if request_id is not None:
+            self._last = (request_id, ok, reason)
+        rid, lok, lreason = self._last
         try:
-            self._state_pub.put({"recording": self.writer is not None, "path": self.path, "session": self.session_name,
-                                 "notes": self.notes, "messages": self.written, "error": self.error,
-                                 "request_id": request_id, "ok": ok, "reason": reason, "wall_time": time.time()})
+            size = os.path.getsize(self.path) if self.writer is not None else 0
+        except OSError:
+            size = 0
+        try:
+            self._state_pub.put({"recording": self.writer is not None, "session": self.session_name,
+                                 "notes": self.notes, "path": self.path,
+                                 "messages": self.writer.messages if self.writer is not None else self.written,
+                                 "bytes": size, "started_wall": self.started_wall, "error": self.error,
+                                 "last_request": rid, "last_ok": lok, "last_reason": lreason,
+                                 "wall_time": time.time()})
         except Exception:  # noqa: BLE001 - a state message is best effort
             pass
 
@@ -253,6 +281,7 @@ class RecorderNode(Node):
                 w.flush_if_due()
             except OSError as e:
                 self._disk_error(e)
+        self._announce()
         out = {f"recv.{k}": float(v) for k, v in self.recv.items()}
         out.update(written=float(self.written), lost_disk=float(self.lost_disk),
                    recording=1.0 if self.writer is not None else 0.0, control_rejected=float(self.control_rejected))

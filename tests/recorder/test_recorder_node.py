@@ -5,7 +5,7 @@ import json
 import os
 
 from schemas import messages as m
-from services.common import mcap_io
+from services.common import auth, mcap_io
 from services.common.config import Config
 from services.common.lockstep import LocalBus, build_nodes
 from services.recorder.node import RecorderNode
@@ -74,33 +74,57 @@ def test_rig_log_time(tmp_path):
     assert [lt for _, tp, _, lt in mcap_io.read_messages(out) if tp == "sensors/imu"] == [2_500_000_000, 2_501_000_000]
 
 
-def test_control_start_stop(tmp_path):
+SECRET = b"test-lab-secret"
+
+
+def _ctl(cmd, **kw):
+    return auth.make_request("recorder.control", {"cmd": cmd, **kw}, SECRET, session="clinician-1")
+
+
+def test_control_start_stop(tmp_path, monkeypatch):
+    monkeypatch.setenv(auth.SECRET_ENV, SECRET.decode())
     bus, node = _node(_cfg(tmp_path))
     states = []
     bus.subscribe_raw("swingsafe/sim0/recorder/state", lambda k, p: states.append(json.loads(p)))
     _publish(bus, "sensors/imu", [_imu(0.0)])          # not recording yet
     assert node.writer is None
     ctl = bus.publisher("recorder/control")
-    ctl.put({"cmd": "start", "session": "trial 3/a", "notes": "elicitation", "request_id": "r1"})
+    req = _ctl("start", session="trial 3/a", notes="elicitation")
+    ctl.put(req)
     bus.drain()
-    assert node.writer is not None and states[-1]["ok"] and states[-1]["request_id"] == "r1"
+    assert node.writer is not None and states[-1]["last_ok"] and states[-1]["last_request"] == req.request_id
+    assert states[-1]["recording"] is True and states[-1]["session"] == "trial 3/a"
     path = states[-1]["path"]
     assert os.path.basename(path).startswith("trial_3_a_sim0_")
-    ctl.put({"cmd": "start"})
+    ctl.put(_ctl("start"))
     bus.drain()
-    assert states[-1]["ok"] is False and "already recording" in states[-1]["reason"]
+    assert states[-1]["last_ok"] is False and "already recording" in states[-1]["last_reason"]
     _publish(bus, "sensors/imu", [_imu(0.001), _imu(0.002)])
-    ctl.put({"cmd": "stop", "request_id": "r2"})
+    ctl.put(req)                                       # the same request again: a replay, refused
     bus.drain()
-    assert node.writer is None and states[-1]["recording"] is False and states[-1]["request_id"] == "r2"
+    assert states[-1]["last_ok"] is False and "replayed" in states[-1]["last_reason"]
+    stop = _ctl("stop")
+    ctl.put(stop)
+    bus.drain()
+    assert node.writer is None and states[-1]["recording"] is False and states[-1]["last_request"] == stop.request_id
     got = [g for g in mcap_io.read_messages(path) if g[1] == "sensors/imu"]
     assert len(got) == 2 and mcap_io.summary_ok(path)
     assert mcap_io.read_metadata(path)["session"]["notes"] == "elicitation"
-    bus._queue.append(("swingsafe/sim0/recorder/control", b"{nonsense"))  # raw garbage on the control key
+    # refused: garbage, an unknown command, an unsigned request, one signed with another secret
+    bus._queue.append(("swingsafe/sim0/recorder/control", b"{nonsense"))
     bus.drain()
-    ctl.put({"cmd": "explode"})
+    ctl.put(_ctl("explode"))
     bus.drain()
-    assert node.counters()["control_rejected"] == 2 and states[-1]["ok"] is False
+    assert "unknown recorder command" in states[-1]["last_reason"]
+    unsigned = _ctl("start")
+    unsigned.signature = ""
+    ctl.put(unsigned)
+    bus.drain()
+    assert "unsigned" in states[-1]["last_reason"]
+    ctl.put(auth.make_request("recorder.control", {"cmd": "start"}, b"other-secret"))
+    bus.drain()
+    assert "bad signature" in states[-1]["last_reason"]
+    assert node.writer is None and node.counters()["control_rejected"] == 5
 
 
 def test_full_disk_at_start_is_reported_not_raised(tmp_path):
@@ -128,11 +152,8 @@ def test_disk_full_mid_recording(tmp_path):
     node.close()
     # what reached the disk before is readable
     assert len(list(mcap_io.read_messages(out))) >= 50
-    # a new start command after the operator freed space works
-    ctl = bus.publisher("recorder/control")
-    ctl.put({"cmd": "start", "session": "again"})
-    bus.drain()
-    assert node.writer is not None and node.state == "ok"
+    # a new recording after the operator freed space works
+    assert node.start("again") and node.writer is not None and node.state == "ok"
     node.close()
 
 
