@@ -47,6 +47,52 @@ _END = {0: np.stack([basis(0.0, d) for d in range(3)]), 1: np.stack([basis(1.0, 
 _POW = np.arange(6)
 
 
+class _Unit:
+    """Matrices of one knot pattern on a unit span, cached: with the knots and samples at fixed
+    fractions of the remaining swing (the planner's case) every row and Gram matrix is a constant
+    times a power of the span S, so a cycle only rescales them."""
+
+    _cache: dict = {}
+
+    @classmethod
+    def get(cls, pattern: np.ndarray) -> "_Unit":
+        key = pattern.tobytes()
+        u = cls._cache.get(key)
+        if u is None:
+            if len(cls._cache) > 64:
+                cls._cache.clear()
+            u = cls._cache[key] = cls(pattern)
+        return u
+
+    def __init__(self, pattern: np.ndarray):
+        self.knots = pattern
+        self.dT = np.diff(pattern)
+        self.K0 = np.kron(np.diag(self.dT), _GRAM0)                 # ∫ b bᵀ dt, span 1
+        self.K3 = np.kron(np.diag(self.dT ** -5.0), _GRAM3)          # ∫ b''' b'''ᵀ dt, span 1
+        self.gl_t = (pattern[:3, None] + _GL_TAU[None, :] * self.dT[:, None]).reshape(-1)
+        self.gl_w = (self.dT[:, None] * _GL_W[None, :])              # (3, 8)
+        # θ, θ̇, θ̈ rows at τ = 0 / 1 of each segment, span 1: (3 seg, 2 ends, 3 orders, 18)
+        self.end = np.zeros((3, 2, 3, 18))
+        for seg in range(3):
+            for e in (0, 1):
+                self.end[seg, e, :, 6 * seg:6 * seg + 6] = _END[e] / self.dT[seg] ** np.arange(3)[:, None]
+        self.rows: dict = {}
+
+    def sample_rows(self, u: np.ndarray, deriv: int) -> np.ndarray:
+        key = (u.tobytes(), deriv)
+        r = self.rows.get(key)
+        if r is None:
+            if len(self.rows) > 256:
+                self.rows.clear()
+            seg = np.minimum(np.maximum(np.searchsorted(self.knots, u, side="right") - 1, 0), 2)
+            tau = (u - self.knots[seg]) / self.dT[seg]
+            B = basis(tau, deriv) / self.dT[seg][:, None] ** deriv
+            r = np.zeros((u.size, 18))
+            r[np.arange(u.size)[:, None], 6 * seg[:, None] + _POW] = B
+            self.rows[key] = r
+        return r
+
+
 @dataclass
 class JointVar:
     """One joint's 3 × 6 τ-coefficients inside the QP vector x, at ``offset``."""
@@ -62,41 +108,41 @@ class JointVar:
         if self.knots.shape != (4,) or np.any(np.diff(self.knots) <= 0) or not np.all(np.isfinite(self.knots)):
             raise ValueError(f"JointVar {self.name}: need 4 increasing finite knots, got {self.knots}")
         self.dT = np.diff(self.knots)
+        self.t0 = float(self.knots[0])
+        self.span = float(self.knots[3] - self.knots[0])
+        # rounding makes equal patterns (e.g. uniform knots) share one cache entry
+        self.unit = _Unit.get(np.round((self.knots - self.t0) / self.span, 12))
         self._cache: dict = {}
 
     @property
     def cols(self) -> slice:
         return slice(self.offset, self.offset + self.SIZE)
 
-    def rows(self, t, deriv: int, nx: int) -> np.ndarray:
-        """Rows r with r·x = θ^(deriv)(t) (physical-time derivative), (len(t), nx).
+    def _place(self, block: np.ndarray, nx: int) -> np.ndarray:
+        if nx == self.SIZE and self.offset == 0:
+            return block
+        out = np.zeros((block.shape[0], nx))
+        out[:, self.cols] = block
+        return out
 
-        Cached per (array, order): the same sample rows serve several constraints.
-        """
+    def rows(self, t, deriv: int, nx: int) -> np.ndarray:
+        """Rows r with r·x = θ^(deriv)(t) (physical-time derivative), (len(t), nx)."""
         key = (id(t), deriv, nx)
         hit = self._cache.get(key)
         if hit is not None and hit[0] is t:
             return hit[1]
-        tt = np.asarray(t, float).reshape(-1)
-        seg = np.searchsorted(self.knots, tt, side="right") - 1
-        seg = np.minimum(np.maximum(seg, 0), 2)
-        tau = (tt - self.knots[seg]) / self.dT[seg]
-        m = tt.size
+        u = np.round((np.asarray(t, float).reshape(-1) - self.t0) / self.span, 12)
+        r = self.unit.sample_rows(u, deriv)
         if deriv:
-            B = tau[:, None] ** np.maximum(_POW - deriv, 0) * (_FALL[deriv] / self.dT[seg][:, None] ** deriv)
-        else:
-            B = tau[:, None] ** _POW
-        out = np.zeros((m, nx))
-        out[np.arange(m)[:, None], self.offset + 6 * seg[:, None] + _POW] = B
+            r = r * self.span ** -deriv
+        out = self._place(r, nx)
         self._cache[key] = (t, out)
         return out
 
     def end_rows(self, seg: int, end: int, nx: int) -> np.ndarray:
         """Rows for θ, θ̇, θ̈ at τ = end (0 or 1) of segment ``seg``, (3, nx)."""
-        out = np.zeros((3, nx))
-        c = self.offset + 6 * seg
-        out[:, c:c + 6] = _END[end] * (1.0 / self.dT[seg] ** np.arange(3))[:, None]
-        return out
+        r = self.unit.end[seg, end] * (self.span ** -np.arange(3.0))[:, None]
+        return self._place(r, nx)
 
     def spline(self, x: np.ndarray) -> PiecewiseQuintic:
         return PiecewiseQuintic(self.knots.copy(), np.asarray(x[self.cols], float).reshape(3, 6).copy())
@@ -114,14 +160,13 @@ class AngleCost:
 
     def terms(self, nx: int) -> tuple[np.ndarray, np.ndarray]:
         v = self.var
-        scale = self.weight * v.dT / self.duration                       # (3,)
+        s = 2 * self.weight * v.span / self.duration
         P = np.zeros((nx, nx))
-        P[v.cols, v.cols] = np.kron(np.diag(2 * scale), _GRAM0)
+        P[v.cols, v.cols] = s * v.unit.K0
         c = np.zeros(nx)
         if self.ref is not None:
-            tq = (v.knots[:3, None] + _GL_TAU[None, :] * v.dT[:, None]).reshape(-1)
-            r = np.asarray(self.ref(tq), float).reshape(3, -1)           # (3, 8)
-            c[v.cols] = (-2 * scale[:, None] * (r @ _GL_WB0)).reshape(-1)
+            r = np.asarray(self.ref(v.t0 + v.span * v.unit.gl_t), float).reshape(3, -1)   # (3, 8)
+            c[v.cols] = (-s * ((r * v.unit.gl_w) @ _B0)).reshape(-1)
         return P, c
 
 
@@ -136,9 +181,8 @@ class JerkCost:
     def terms(self, nx: int) -> tuple[np.ndarray, np.ndarray]:
         v = self.var
         D = self.duration
-        scale = 2 * self.weight * (v.dT / D) * D ** 6 / v.dT ** 6
         P = np.zeros((nx, nx))
-        P[v.cols, v.cols] = np.kron(np.diag(scale), _GRAM3)
+        P[v.cols, v.cols] = (2 * self.weight * D ** 5 / v.span ** 5) * v.unit.K3
         return P, np.zeros(nx)
 
 
