@@ -74,8 +74,10 @@ class PlanningNode(Node):
         old = getattr(self, "planner", None)
         self.planner = SwingPlanner.from_config(self.cfg)
         if old is not None:
-            # live tuning must not reset the counters the lead reports
+            # live tuning must neither reset the counters nor forget the swing in progress
             self.planner.qp_failures, self.planner.soft_count = old.qp_failures, old.soft_count
+            self.planner.reference, self.planner.knee, self.planner.ankle = old.reference, old.knee, old.ankle
+            self.planner._last_t, self.planner._duration = old._last_t, old._duration
         self.period = 1.0 / self.cfg["planner.rate_hz"]
 
     def on_params(self, changed: dict) -> None:

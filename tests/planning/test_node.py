@@ -141,3 +141,16 @@ def test_truth_pose_source_is_opt_in():
     bus.publisher("estimate/leg").put(_est(1.0, 0))
     bus.drain()
     assert node.pose_t == -math.inf       # estimate/leg is not listened to in truth mode
+
+
+def test_live_mode_change_keeps_the_swing_and_counters():
+    bus = LocalBus()
+    node = PlanningNode(bus, Config(), strict=True)
+    node.setup()
+    node.planner.start_swing(0.4, (0.6, 4.0, 0.0), (-0.2, 1.0, 0.0))
+    node.planner.qp_failures = 3
+    ref = node.planner.reference
+    node.cfg.set("planner.mode", "joint")
+    node.on_params({"planner.mode": "joint"})
+    assert node.planner.p.mode == "joint"
+    assert node.planner.qp_failures == 3 and node.planner.reference is ref
