@@ -13,12 +13,14 @@ Z3 = [0.0, 0.0, 0.0]
 
 
 def truth(t, thigh_rad, hip, phase="swing", swing=0):
+    t, thigh_rad, hip = float(t), float(thigh_rad), float(hip)
     return m.TruthLeg(t=t, phase=phase, swing=swing, controller="minjerk", hip=[0.0, 0.0, hip], knee=Z3,
                       ankle=Z3, heel=Z3, toe=Z3, thigh_angle_deg=math.degrees(thigh_rad), hip_height_m=hip,
                       knee_deg=5.0, ankle_deg=0.0, grf_n=Z3)
 
 
 def estimate(t, thigh_rad, hip, phase="swing"):
+    t, thigh_rad, hip = float(t), float(thigh_rad), float(hip)
     return m.EstimateLeg(t=t, q=[1.0, 0.0, 0.0, 0.0], p=Z3, v=Z3, hip=[0.0, 0.0, hip], knee=Z3, ankle=Z3,
                          heel=Z3, toe=Z3, thigh_angle_deg=math.degrees(thigh_rad), hip_height_m=hip,
                          cov_diag=[1e-4] * 10, phase=phase)

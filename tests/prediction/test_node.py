@@ -3,14 +3,14 @@ from __future__ import annotations
 
 import math
 
+import msgspec
 import numpy as np
 import pytest
 
-from schemas.messages import GaitEvent
+from schemas.messages import GaitEvent, PredictHip
+from services.common.bus import encode
 from services.common.config import Config
 from services.common.lockstep import LocalBus
-from services.prediction import model_file
-from services.prediction.hip_predictor import HipPredictor
 from services.prediction.node import PredictionNode
 from services.prediction.synth import synthetic_swings
 from tests.prediction.recording import estimate, truth
@@ -19,11 +19,9 @@ T0 = 30.0
 STANCE = 0.7
 
 
-@pytest.fixture(scope="module")
-def model_path(tmp_path_factory):
-    pred = HipPredictor.fit(synthetic_swings(8, 21, rate_hz=200) + synthetic_swings(8, 22, rate_hz=200, trip=True),
-                            n_inducing=10, maxiter=80)
-    return str(model_file.save(tmp_path_factory.mktemp("gp") / "model.json", pred))
+@pytest.fixture
+def model_path(gp_model_path):
+    return gp_model_path
 
 
 SWING = synthetic_swings(1, 5, rate_hz=1000)[0]
@@ -90,6 +88,8 @@ def test_publishes_at_100hz_with_planner_horizon(model_path):
         arrs = [m.thigh_angle_deg, m.thigh_angle_std, m.hip_height_m, m.hip_height_std]
         assert all(len(x) == len(m.horizon_s) and np.all(np.isfinite(x)) for x in arrs)
     assert node.counters()["published"] == len(fc)
+    for m in fc:   # LocalBus does not encode: make sure the wire would take them (no numpy scalars)
+        assert msgspec.json.decode(encode(m), type=PredictHip) == m
 
 
 def test_forecast_follows_the_measured_trajectory(model_path):
