@@ -17,7 +17,7 @@ Definitions
 * ``toe_vs_hip_height_slope``: least-squares slope of mean toe height against mean hip height per swing.
 * ``counterfactual_trip_rate``: the swing's true thigh angle and hip height (truth/leg) with the
   controller's desired joint trajectory followed perfectly — at each instant the newest plan on
-  ``plan/trajectory`` of that swing, evaluated at its swing time — through ``LegModel.planar``;
+  ``plan/trajectory`` of that swing, evaluated at swing time since toe-off — through ``LegModel.planar``;
   a contact is toe or heel below −``analysis.cf_tolerance_m`` between ``cf_start_frac`` and
   ``cf_end_frac`` of the true swing (after that is the landing phase).  For reactive swings the
   planner's minimum-jerk reference (``plan/bounds``) gives ``counterfactual_minjerk_trip_rate``: the
@@ -124,10 +124,11 @@ def toe_hip_means(s: Session, t0: float, t1: float) -> tuple[float, float]:
     return math.nan, math.nan
 
 
-def desired_joint_angles(plans: list, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def desired_joint_angles(plans: list, t: np.ndarray, t_toe_off: float) -> tuple[np.ndarray, np.ndarray]:
     """Knee and ankle (rad) commanded at rig times ``t`` by a sequence of plans (sorted by ``plan.t``):
-    at each instant the newest plan issued at or before it (the first before any), evaluated at its
-    swing time ``t − (plan.t − plan.swing_time)``."""
+    at each instant the newest plan issued at or before it (the first before any), evaluated at swing
+    time (knots are swing time since toe-off).  Toe-off is ``plan.t − plan.swing_time`` when the plan
+    states its swing time, else ``t_toe_off`` (the gait event)."""
     from services.planning.spline import PiecewiseQuintic
 
     pt = np.array([p.t for p in plans])
@@ -137,7 +138,8 @@ def desired_joint_angles(plans: list, t: np.ndarray) -> tuple[np.ndarray, np.nda
     for j in np.unique(which):
         p = plans[j]
         sel = which == j
-        s = t[sel] - (p.t - p.swing_time)
+        t0 = p.t - p.swing_time if p.swing_time > 0 else t_toe_off
+        s = t[sel] - t0
         knee[sel] = PiecewiseQuintic.from_msg(p.knee).eval(s)
         ankle[sel] = PiecewiseQuintic.from_msg(p.ankle).eval(s)
     return knee, ankle
@@ -193,7 +195,7 @@ def counterfactual(s: Session, w: Swing, model: LegModel, cfg: Mapping[str, Any]
     plans = [p for p in s.plans if p.swing == w.index and p.controller == w.controller
              and w.t0 - 0.05 <= p.t <= w.t1]
     if plans:
-        k, a = desired_joint_angles(plans, t)
+        k, a = desired_joint_angles(plans, t, w.t0)
         low = lowest_point(model, th, hh, k, a)
         w.cf_clearance_m = float(np.min(low))
         w.cf_contact = bool(w.cf_clearance_m < -tol)

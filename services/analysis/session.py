@@ -136,11 +136,11 @@ class Session:
     @property
     def elicitation(self) -> bool | None:
         """Trip elicitation in force during the session, from its metadata (None if unknown)."""
-        for rec in ("session", "simulation", "config"):
+        for rec in ("swingsafe.simulate", "session", "simulation", "config"):
             d = self.metadata.get(rec, {})
-            for k in ("trip_elicitation", "trip.elicitation", "trip.enabled", "elicitation"):
+            for k in ("trip_elicitation", "trip.enabled", "elicitation"):
                 if k in d:
-                    return d[k].strip().lower() in ("true", "1", "yes", "on")
+                    return str(d[k]).strip().strip('"').lower() in ("true", "1", "yes", "on")
         return None
 
     @classmethod

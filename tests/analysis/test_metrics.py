@@ -184,3 +184,23 @@ def test_same_answer_through_an_mcap_file(tmp_path, truth_session, cfg):
     b = metrics.analyze([truth_session], cfg, estimation=False)
     a.pop("sessions"), b.pop("sessions")
     assert a == b
+
+
+def test_desired_angles_follow_the_newest_plan_in_swing_time():
+    from schemas import messages as m
+    from services.planning.spline import PiecewiseQuintic
+
+    ramp = PiecewiseQuintic(np.array([0.0, 0.4]), np.radians([[0, 40, 0, 0, 0, 0]]))   # 0→40° over the swing
+    flat = PiecewiseQuintic.constant(math.radians(7.0), 0.0, 0.4)
+    t0 = 10.0
+
+    def plan(t, spl, swing_time):
+        return m.PlanTrajectory(t=t, swing=0, controller="reactive", status="ok", knee=spl.to_msg(),
+                                ankle=flat.to_msg(), solve_ms=0.1, swing_time=swing_time)
+
+    t = np.array([10.05, 10.1, 10.2, 10.3])
+    for st in (0.0, 0.1):   # the second plan states its swing time, or leaves it at 0 (the gait event is used)
+        plans = [plan(t0, flat, 0.0), plan(t0 + 0.1, ramp, st)]
+        k, a = metrics.desired_joint_angles(plans, t, t0)
+        assert np.degrees(k) == pytest.approx([7.0, 10.0, 20.0, 30.0])
+        assert np.degrees(a) == pytest.approx([7.0] * 4)
