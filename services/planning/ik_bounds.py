@@ -30,6 +30,7 @@ z ≥ margin instead of z ≥ 0, which is the same as lowering the hip by it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -83,60 +84,73 @@ class ContactRoots:
     never_clear: np.ndarray   # (N,) no root, and the point is below ground at every angle
 
 
-def _classify(roots: np.ndarray, slopes: np.ndarray, exists: np.ndarray, z_any: np.ndarray) -> ContactRoots:
-    # At a transversal crossing one root rises through z = 0 and the other falls.
-    first_lower = slopes[:, 0] > 0
-    lo = np.where(first_lower, roots[:, 0], roots[:, 1])
-    up = np.where(first_lower, roots[:, 1], roots[:, 0])
-    nan = np.nan
-    lo = np.where(exists, lo, nan)
-    up = np.where(exists, up, nan)
-    return ContactRoots(lo, up, ~exists & (z_any >= 0), ~exists & (z_any < 0))
+@lru_cache(maxsize=16)
+def _feet(p: LegParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Foot-point offsets f (toe, heel), and R = √(f² + a_h²), β = atan2(a_h, f) for the ankle solution."""
+    F = np.array([p.toe_forward_m, -p.heel_back_m])
+    return F, np.hypot(F, p.ankle_height_m), np.arctan2(p.ankle_height_m, F)
+
+
+def _roots_both(p: LegParams, joint: str, thigh, hip_eff, other, centre: float):
+    """Roots for toe and heel at once: (lower, upper, exists), each (N, 2), columns toe, heel.
+
+    ``hip_eff`` is the hip height less the required clearance.  One root rises through
+    z = 0 (a lower bound) and the other falls (an upper bound); the sign of ∂z/∂θ at
+    the first root tells which is which.
+    """
+    F, R, beta = _feet(p)
+    th = thigh[:, None]
+    ah = p.ankle_height_m
+    if joint == "knee":
+        a = other[:, None]
+        ca, sa = np.cos(a), np.sin(a)
+        A = (F * sa - ah * ca) - p.shank_length_m
+        B = F * ca + ah * sa
+        ratio = (p.thigh_length_m * np.cos(th) - hip_eff[:, None]) / np.hypot(A, B)
+        d = np.arccos(np.minimum(np.maximum(ratio, -1.0), 1.0))
+        base = th - np.arctan2(B, A)
+        r0 = _wrap(base - d, centre)
+        r1 = _wrap(base + d, centre)
+        s0 = th - r0
+        phi0 = s0 + a
+        slope0 = -(p.shank_length_m * np.sin(s0) + F * np.cos(phi0) + ah * np.sin(phi0))
+    else:
+        s = th - other[:, None]
+        ratio = (p.thigh_length_m * np.cos(th) + p.shank_length_m * np.cos(s) - hip_eff[:, None]) / R
+        asn = np.arcsin(np.minimum(np.maximum(ratio, -1.0), 1.0))
+        phi0 = beta + asn
+        r0 = _wrap(phi0 - s, centre)
+        r1 = _wrap((beta + np.pi) - asn - s, centre)
+        slope0 = F * np.cos(phi0) + ah * np.sin(phi0)
+    exists = np.abs(ratio) <= 1.0
+    rising = slope0 > 0
+    lower = np.where(exists, np.where(rising, r0, r1), np.nan)
+    upper = np.where(exists, np.where(rising, r1, r0), np.nan)
+    return lower, upper, exists
+
+
+def _contact(p, joint, thigh, hip_h, other, point, centre, margin) -> ContactRoots:
+    thigh = np.asarray(thigh, float).reshape(-1)
+    zeros = np.zeros_like(thigh)
+    other = np.asarray(other, float) + zeros
+    zeff = np.asarray(hip_h, float) - margin + zeros
+    lower, upper, exists = _roots_both(p, joint, thigh, zeff, other, centre)
+    _foot_offset(p, point)  # refuses an unknown point by name
+    j = POINTS.index(point)
+    z_any = (point_height(p, thigh, zeff, centre, other, point) if joint == "knee"
+             else point_height(p, thigh, zeff, other, centre, point))
+    ex = exists[:, j]
+    return ContactRoots(lower[:, j], upper[:, j], ~ex & (z_any >= 0), ~ex & (z_any < 0))
 
 
 def knee_roots(p: LegParams, thigh, hip_h, ankle, point: str, centre: float, margin=0.0) -> ContactRoots:
     """Eq. 27/28 for the knee given the ankle; roots wrapped into [centre − π, centre + π)."""
-    f = _foot_offset(p, point)
-    thigh = np.asarray(thigh, float).reshape(-1)
-    ankle = np.asarray(ankle, float) + np.zeros_like(thigh)
-    zh = np.asarray(hip_h, float) - margin + np.zeros_like(thigh)
-    ca, sa = np.cos(ankle), np.sin(ankle)
-    ah = p.ankle_height_m
-    A = -p.shank_length_m + f * sa - ah * ca
-    B = f * ca + ah * sa
-    C = p.thigh_length_m * np.cos(thigh) - zh
-    ratio = C / np.hypot(A, B)
-    exists = np.abs(ratio) <= 1.0
-    d = np.arccos(np.clip(ratio, -1.0, 1.0))
-    base = thigh - np.arctan2(B, A)
-    roots = _wrap(np.stack([base - d, base + d], axis=1), centre)
-    # ∂z/∂θk = −(L_s sin s + f cos φ + a_h sin φ); its sign at the first root decides the kind
-    s0 = thigh - roots[:, 0]
-    phi0 = s0 + ankle
-    slope0 = -(p.shank_length_m * np.sin(s0) + f * np.cos(phi0) + ah * np.sin(phi0))
-    z_any = point_height(p, thigh, zh, centre, ankle, point)
-    return _classify(roots, slope0[:, None], exists, z_any)
+    return _contact(p, "knee", thigh, hip_h, ankle, point, centre, margin)
 
 
 def ankle_roots(p: LegParams, thigh, hip_h, knee, point: str, centre: float, margin=0.0) -> ContactRoots:
     """Eq. 27/28 for the ankle given the knee; roots wrapped into [centre − π, centre + π)."""
-    f = _foot_offset(p, point)
-    thigh = np.asarray(thigh, float).reshape(-1)
-    knee = np.asarray(knee, float) + np.zeros_like(thigh)
-    zh = np.asarray(hip_h, float) - margin + np.zeros_like(thigh)
-    s = thigh - knee
-    ah = p.ankle_height_m
-    Cp = p.thigh_length_m * np.cos(thigh) + p.shank_length_m * np.cos(s) - zh
-    ratio = Cp / float(np.hypot(f, ah))
-    exists = np.abs(ratio) <= 1.0
-    a = np.arcsin(np.clip(ratio, -1.0, 1.0))
-    beta = float(np.arctan2(ah, f))
-    phi = np.stack([beta + a, beta + np.pi - a], axis=1)
-    roots = _wrap(phi - s[:, None], centre)
-    # ∂z/∂θa = f cos φ + a_h sin φ at the first root
-    slope0 = f * np.cos(phi[:, 0]) + ah * np.sin(phi[:, 0])
-    z_any = point_height(p, thigh, zh, knee, centre, point)
-    return _classify(roots, slope0[:, None], exists, z_any)
+    return _contact(p, "ankle", thigh, hip_h, knee, point, centre, margin)
 
 
 @dataclass
@@ -171,29 +185,29 @@ def joint_bounds(p: LegParams, joint: str, thigh, hip_h, other, lo: float, hi: f
     thigh = np.asarray(thigh, float).reshape(-1)
     n = thigh.size
     zeros = np.zeros(n)
-    hip_h = np.asarray(hip_h, float) + zeros
+    zeff = np.asarray(hip_h, float) - margin + zeros
     other = np.asarray(other, float) + zeros
-    margin = np.asarray(margin, float) + zeros
     ground = np.asarray(ground, bool) | np.zeros(n, bool)
     centre = 0.5 * (lo + hi)
-    fn = knee_roots if joint == "knee" else ankle_roots
-    toe = fn(p, thigh, hip_h, other, "toe", centre, margin)
-    heel = fn(p, thigh, hip_h, other, "heel", centre, margin)
+    lower, upper, _ = _roots_both(p, joint, thigh, zeff, other, centre)
+    # no-root samples are all-clear or all-blocked; the midpoint test below tells which
+    nan_c = np.full(n, False)
+    toe = ContactRoots(lower[:, 0], upper[:, 0], nan_c, nan_c)
+    heel = ContactRoots(lower[:, 1], upper[:, 1], nan_c, nan_c)
 
     # Elementary intervals between every candidate breakpoint, each tested at its midpoint:
     # this is the "sort the bounds and take regions between successive bounds" step.
-    cand = np.stack([toe.lower, toe.upper, heel.lower, heel.upper], axis=1)
-    with np.errstate(invalid="ignore"):
-        keep = ground[:, None] & (cand > lo) & (cand < hi)
-    cand = np.where(keep, cand, hi)
     pts = np.empty((n, 6))
     pts[:, 0] = lo
-    pts[:, 1:5] = cand
+    pts[:, 1:3] = lower
+    pts[:, 3:5] = upper
     pts[:, 5] = hi
+    with np.errstate(invalid="ignore"):
+        out = ~ground[:, None] | ~((pts[:, 1:5] > lo) & (pts[:, 1:5] < hi))
+    pts[:, 1:5][out] = hi
     pts.sort(axis=1)
     a, b = pts[:, :-1], pts[:, 1:]
     mid = 0.5 * (a + b)
-    zeff = (hip_h - margin)[:, None]
     th = thigh[:, None]
     oth = other[:, None]
     # toe and heel heights at the midpoints, sharing the trigonometry
@@ -203,11 +217,9 @@ def joint_bounds(p: LegParams, joint: str, thigh, hip_h, other, lo: float, hi: f
     else:
         s = th - oth
         phi = s + mid
-    sp, cp = np.sin(phi), np.cos(phi)
-    base = zeff - p.thigh_length_m * np.cos(th) - p.shank_length_m * np.cos(s) - p.ankle_height_m * cp
-    zt = base + p.toe_forward_m * sp
-    zl = base - p.heel_back_m * sp
-    ok = (b > a) & (~ground[:, None] | ((zt >= 0) & (zl >= 0)))
+    sp = np.sin(phi)
+    base = (zeff[:, None] - p.thigh_length_m * np.cos(th)) - p.shank_length_m * np.cos(s) - p.ankle_height_m * np.cos(phi)
+    ok = (b > a) & (~ground[:, None] | ((base + p.toe_forward_m * sp >= 0) & (base - p.heel_back_m * sp >= 0)))
     # merge runs of valid elementary intervals, then compact them to the left (vectorised)
     prev = np.zeros_like(ok)
     prev[:, 1:] = ok[:, :-1]
@@ -215,12 +227,19 @@ def joint_bounds(p: LegParams, joint: str, thigh, hip_h, other, lo: float, hi: f
     nxt[:, :-1] = ok[:, 1:]
     starts = ok & ~prev
     ends = ok & ~nxt
-    order_s = np.argsort(~starts, axis=1, kind="stable")
-    order_e = np.argsort(~ends, axis=1, kind="stable")
     cnt = starts.sum(axis=1)
-    width = max(1, int(cnt.max(initial=0)))
-    cols = np.arange(width)[None, :]
-    valid = cols < cnt[:, None]
-    ilo = np.where(valid, np.take_along_axis(a, order_s[:, :width], axis=1), np.nan)
-    ihi = np.where(valid, np.take_along_axis(b, order_e[:, :width], axis=1), np.nan)
+    width = max(1, int(cnt.max()))
+    if width == 1:
+        # the common case: one interval per sample; argmax finds its ends
+        ilo = a[np.arange(n), starts.argmax(axis=1)]
+        ihi = b[np.arange(n), ends.argmax(axis=1)]
+        empty = cnt == 0
+        ilo = np.where(empty, np.nan, ilo)[:, None]
+        ihi = np.where(empty, np.nan, ihi)[:, None]
+    else:
+        order_s = np.argsort(~starts, axis=1, kind="stable")[:, :width]
+        order_e = np.argsort(~ends, axis=1, kind="stable")[:, :width]
+        valid = np.arange(width)[None, :] < cnt[:, None]
+        ilo = np.where(valid, np.take_along_axis(a, order_s, axis=1), np.nan)
+        ihi = np.where(valid, np.take_along_axis(b, order_e, axis=1), np.nan)
     return JointBoundSet(joint, ground.copy(), toe, heel, ilo, ihi)

@@ -420,14 +420,15 @@ class SwingPlanner:
                     gk, ga, _ = point_height_grad(self.leg, thigh[ground], zh[ground], kg, ag, pt)
                     ineqs.append(LinearClearance(kv, av, tg, gk, ga, mg - z + gk * kg + ga * ag))
             qp = SplineQP(nx, costs, eqs, ineqs)
-            sol = qp.solve()
+            # once the hard problem was infeasible, later iterations go straight to the soft one
+            sol = qp.solve(soft=True) if soft_used else qp.solve()
             qp_ms += sol.qp_ms
             n_qp += 1
-            if not sol.ok and p.soft_fallback:
+            if not sol.ok and p.soft_fallback and not soft_used:
                 sol = qp.solve(soft=True)
                 qp_ms += sol.qp_ms
                 n_qp += 1
-                soft_used = soft_used or (sol.ok and sol.slack_max > 1e-6)
+                soft_used = sol.ok
             if not sol.ok:
                 break
             best = sol

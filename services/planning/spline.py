@@ -81,17 +81,29 @@ class PiecewiseQuintic:
         if self.knots.size < 2 or self.coeffs.shape[0] != self.knots.size - 1:
             raise ValueError(f"PiecewiseQuintic: {self.knots.size} knots need {self.knots.size - 1} "
                              f"segments, got {self.coeffs.shape[0]}")
-        if not (np.all(np.isfinite(self.knots)) and np.all(np.isfinite(self.coeffs))):
+        if not (np.isfinite(self.knots).all() and np.isfinite(self.coeffs).all()):
             raise ValueError("PiecewiseQuintic: knots and coefficients must be finite")
-        if np.any(np.diff(self.knots) <= 0):
-            raise ValueError(f"PiecewiseQuintic: knots must be strictly increasing, got {self.knots.tolist()}")
-        # Derivative coefficients in τ, per order, and plain-Python copies: evaluation runs
-        # thousands of times per swing, and numpy's per-call overhead dominates at this size.
         self._dT = np.diff(self.knots)
-        self._dc = [self.coeffs[:, d:] * FALL[d, d:] for d in range(6)]
+        if (self._dT <= 0).any():
+            raise ValueError(f"PiecewiseQuintic: knots must be strictly increasing, got {self.knots.tolist()}")
+        # Derivative coefficients in τ per order, built on first use, with plain-Python copies:
+        # evaluation runs thousands of times per swing and numpy's per-call overhead dominates.
+        self._dcs: dict[int, np.ndarray] = {}
+        self._dcls: dict[int, list] = {}
         self._kl = self.knots.tolist()
-        self._dcl = [dc.tolist() for dc in self._dc]
         self._dTl = self._dT.tolist()
+
+    def _dc(self, d: int) -> np.ndarray:
+        c = self._dcs.get(d)
+        if c is None:
+            c = self._dcs[d] = self.coeffs[:, d:] * FALL[d, d:]
+        return c
+
+    def _dcl(self, d: int) -> list:
+        c = self._dcls.get(d)
+        if c is None:
+            c = self._dcls[d] = self._dc(d).tolist()
+        return c
 
     # ------------------------------------------------------------ evaluation
     @property
@@ -112,7 +124,7 @@ class PiecewiseQuintic:
         seg = min(max(bisect_right(kl, t) - 1, 0), len(kl) - 2)
         dT = self._dTl[seg]
         tau = (t - kl[seg]) / dT
-        c = self._dcl[deriv][seg]
+        c = self._dcl(deriv)[seg]
         v = 0.0
         for a in reversed(c):
             v = v * tau + a
@@ -132,7 +144,7 @@ class PiecewiseQuintic:
         seg = np.minimum(np.maximum(seg, 0), len(self.coeffs) - 1)
         dT = self._dT[seg]
         tau = (tc - self.knots[seg]) / dT
-        c = self._dc[deriv][seg]
+        c = self._dc(deriv)[seg]
         val = c[..., -1]
         for j in range(c.shape[-1] - 2, -1, -1):
             val = val * tau + c[..., j]
