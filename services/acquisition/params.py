@@ -26,12 +26,12 @@ PARAMS = [
     Param("gait.variability", 1.0, "", "multiplies the calibrated stride-to-stride standard deviations", 0.0, 5.0, service=A),
     # trip elicitation
     Param("trip.enabled", False, "", "lower the hip on every swing (the paper's trip-elicitation protocol)", service=A),
-    Param("trip.depth_mean_m", 0.022, "m", "mean hip drop depth", 0.0, 0.15, tunable=True, service=A),
+    Param("trip.depth_mean_m", 0.025, "m", "mean hip drop depth", 0.0, 0.15, tunable=True, service=A),
     Param("trip.depth_sd_m", 0.010, "m", "standard deviation of the drop depth", 0.0, 0.1, tunable=True, service=A),
     Param("trip.depth_max_m", 0.08, "m", "largest drop", 0.0, 0.2, service=A),
-    Param("trip.onset_frac", [0.10, 0.35], "", "drop onset, uniform range, fraction of the user's swing", 0.0, 1.0, service=A),
+    Param("trip.onset_frac", [0.10, 0.45], "", "drop onset, uniform range, fraction of the user's swing", 0.0, 1.0, service=A),
     Param("trip.fall_s", [0.06, 0.12], "s", "time to reach the full drop, uniform range", 0.01, 1.0, service=A),
-    Param("trip.hold_frac", [0.15, 0.50], "", "time at full depth, uniform range, fraction of the swing", 0.0, 2.0, service=A),
+    Param("trip.hold_frac", [0.15, 0.60], "", "time at full depth, uniform range, fraction of the swing", 0.0, 2.0, service=A),
     Param("trip.recovery_s", [0.08, 0.20], "s", "time to come back up, uniform range", 0.01, 1.0, service=A),
     # rig
     Param("rig.knee_kp", 300.0, "N·m/rad", "knee PD stiffness", 10.0, 2000.0, tunable=True, service=A),
@@ -56,6 +56,8 @@ PARAMS = [
     Param("rig.toeoff_ankle_deg", -10.0, "deg", "ankle push-off angle at toe-off", -30.0, 10.0, service=A),
     Param("rig.heel_rise_frac", 0.40, "", "fraction of stance from heel rise to toe-off", 0.1, 0.7, service=A),
     Param("rig.double_support_s", 0.10, "s", "load share ramps at each end of stance", 0.01, 0.3, service=A),
+    Param("rig.catch_s", 0.04, "s", "a contact before the landing window lasting this long ends the swing (a catch)",
+          0.005, 0.5, service=A),
     Param("rig.contact_force_n", 1.0, "N", "foot–ground normal force that counts as contact", 0.01, 50.0, service=A),
     # sensors
     Param("sensors.imu.gyro_noise_dps", 0.5, "deg/s", "gyro white noise per 1 kHz sample (rms)", 0.0, 20.0, service=A),

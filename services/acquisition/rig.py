@@ -69,8 +69,10 @@ the landing window (``rig.landing_window_frac`` of the user's swing) an
 episode is a ``scuff`` (published when it ends, with its impulse and the
 first foot point that touched).  The first contact in the window is the
 landing: on the toe it is a ``toe_strike`` (a trip, with the impulse of the
-landing episode so far); on the heel it is a normal ``heel_strike``.  If the
-user's swing is over and the foot is still in the air, the user lowers onto
+landing episode so far); on the heel it is a normal ``heel_strike``.  An
+episode before the window that lasts ``rig.catch_s`` is not a brush but a
+catch: the swing ends there, prematurely — a ``toe_strike`` if the toe caught
+(the paper's large-knee-flexion landing).  If the user's swing is over and the foot is still in the air, the user lowers onto
 the prosthesis (thigh held, hip descending) until it lands.
 """
 from __future__ import annotations
@@ -114,6 +116,7 @@ class RigParams:
     heel_rise_frac: float = 0.40
     double_support_s: float = 0.10
     contact_force_n: float = 1.0
+    catch_s: float = 0.04
     walking_speed_m_s: float = 1.25
     controller: str = "minjerk"
 
@@ -185,7 +188,8 @@ class RigSimulator:
         self.step_index = 0
         self.swing_index = 0                 # swings completed + current
         self.phase = "stance"
-        self.controller = self._draw_controller()   # of the next / current swing
+        self.controller = self._draw_controller()   # of the current (or last) swing
+        self.next_controller = self.controller        # drawn during each stance, applied at toe-off
         self.events: list[Event] = []
         self.trips: list[Trip] = []
         self.last_stance_s: float | None = None
@@ -425,6 +429,7 @@ class RigSimulator:
                     "thigh_acc": np.gradient(thv, DT), "x": x, "z": z, "vx": vx, "vz": vz,
                     "ax": ax, "az": np.gradient(vz, DT), "user_swing_s": user_swing_s}
         self.phase = "swing"
+        self.controller = self.next_controller
         self.swing_index += 1
         self.counts["swings"] += 1
         self.swing_time = 0.0
@@ -508,6 +513,9 @@ class RigSimulator:
             ep.quiet = 0
             if in_window:
                 self._land(ep)
+            elif self.t - ep.t0 >= p.catch_s - 1e-9:
+                # Not a brush but a catch: the foot is stuck on the ground, the swing is over.
+                self._land(ep, caught=True)
             return
         if ep is not None:
             ep.quiet += 1
@@ -539,13 +547,14 @@ class RigSimulator:
             self._swing_tripped = True
             self.counts["tripped_swings"] += 1
 
-    def _land(self, ep: _Episode) -> None:
-        # A scuff that began before the window and dragged into it is still a scuff.
+    def _land(self, ep: _Episode, caught: bool = False) -> None:
+        point = ep.point
+        # A scuff that began before the window and dragged into it is still a scuff; a premature
+        # catch is a toe strike if the toe caught, else a scuff that ended the swing on the heel.
         began_early = ep.t0 < self.t - 1e-9 and (ep.t0 - (self.t - self.swing_time)) < \
             self.p.landing_window_frac * self._sw["user_swing_s"]
-        if began_early:
+        if (began_early and not caught) or (caught and point == "heel"):
             self._trip(Trip(ep.t0, self.swing_index, self.controller, "scuff", ep.point, ep.impulse, ep.position))
-        point = ep.point
         kind = "toe_strike" if point == "toe" else "heel_strike"
         if kind == "toe_strike":
             self._trip(Trip(self.t, self.swing_index, self.controller, "toe_strike", "toe", ep.impulse,
@@ -559,7 +568,6 @@ class RigSimulator:
         pos = np.array(self.points[point], float)
         self._begin_stance(self.hip.copy(), self.thigh, self.knee, self.ankle, float(self.hip_vel[0]),
                            float(self.hip_vel[2]), pivot=point, pivot_pos=pos)
-        self.controller = self._draw_controller()
 
     # ------------------------------------------------------------ public
     def step(self, command=None) -> None:
@@ -578,6 +586,8 @@ class RigSimulator:
             self._advance_user()
             if st["i"] == st["n_anchor"]:
                 self.events.append(Event(self.t, "stance_anchor", self.swing_index, self.controller))
+                # The A/B choice for the next swing is made here, in stance, unseen by the user model.
+                self.next_controller = self._draw_controller()
             if st["i"] >= st["n"]:
                 st["i"] = st["n"] - 1
                 self._apply_stance_sample()

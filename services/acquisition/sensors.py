@@ -13,7 +13,7 @@ Defaults are plausible for the paper's hardware (values per 1 kHz sample):
 * **1-D LIDAR** (SICK OD1000-6001): a pybullet ray cast from Lid0 along the
   beam (so it sees the ground, or the prosthesis' own foot if it swings into
   the beam), range 0.05–6 m, 2 mm rms noise, 0.2% random dropouts; invalid
-  readings are NaN with ``valid = False``.
+  readings have ``valid = False`` and ``range_m = 0`` (JSON cannot carry NaN).
 * **Encoders**: knee Renishaw RESOLUTE absolute, 19 bit here (0.0007°), ankle
   Netzer DS-25, 17 bit (0.0027°); velocity is the drive's first difference of
   the quantised angle, low-passed at 150 Hz (first order).
@@ -35,6 +35,7 @@ from services.common.leg_model import LegModel
 
 G = 9.81
 BLOCK = 1024
+INVALID_RANGE = 0.0   # range_m of a reading with valid = False
 
 
 @dataclass(frozen=True)
@@ -202,7 +203,9 @@ class SensorSuite:
         rng_m = true_range + n[12] * p.lidar_noise_m
         valid = bool(p.lidar_min_m <= rng_m <= p.lidar_max_m and u[0] >= p.lidar_dropout)
         if not valid:
-            rng_m = math.nan
+            # Not NaN: JSON has no NaN (msgspec writes null, which no longer decodes as a float),
+            # and a dropout is normal operation that a recording must keep.
+            rng_m = INVALID_RANGE
 
         knee = round(rig.knee / self.q_knee) * self.q_knee
         ankle = round(rig.ankle / self.q_ankle) * self.q_ankle
@@ -225,8 +228,8 @@ class SensorSuite:
             if u[1] < p.nan_rate:
                 gyro_l = [math.nan] * 3
                 accel_l = [math.nan] * 3
-            if u[2] < p.nan_rate:
-                rng_m, valid = math.nan, False
+            if u[2] < p.nan_rate and valid:
+                rng_m = math.nan     # the nasty kind: NaN flagged valid
             if u[3] < p.nan_rate:
                 knee_deg = kv = math.nan
             if u[4] < p.nan_rate:

@@ -62,6 +62,10 @@ def simulate(cfg, minutes: float, out: str | Path, progress: bool = True) -> dic
     if out.parent and not out.parent.exists():
         raise UserError(f"--out {out}: directory {out.parent} does not exist")
     classes, missing = _node_classes(cfg["rig.controller"])
+    if "services.estimation.node.EstimationNode" in missing:
+        # No estimator yet: the planner may take the pose from truth (sim only), as documented there.
+        cfg = cfg.copy()
+        cfg.set("planner.pose_source", "truth")
     t_end = minutes * 60.0
     writer = mcap_io.McapWriter(out, metadata={"swingsafe.simulate": {
         "minutes": repr(minutes), "controller": cfg["rig.controller"], "seed": str(cfg["rig.seed"]),

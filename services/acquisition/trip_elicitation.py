@@ -29,12 +29,12 @@ from services.acquisition.gait_model import cfg_get, smoothstep
 
 @dataclass(frozen=True)
 class ElicitationParams:
-    depth_mean_m: float = 0.035
-    depth_sd_m: float = 0.012
+    depth_mean_m: float = 0.025
+    depth_sd_m: float = 0.010
     depth_max_m: float = 0.08
-    onset_frac: tuple[float, float] = (0.10, 0.35)
+    onset_frac: tuple[float, float] = (0.10, 0.45)
     fall_s: tuple[float, float] = (0.06, 0.12)
-    hold_frac: tuple[float, float] = (0.15, 0.50)
+    hold_frac: tuple[float, float] = (0.15, 0.60)
     recovery_s: tuple[float, float] = (0.08, 0.20)
 
     @classmethod
