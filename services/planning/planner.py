@@ -296,14 +296,13 @@ class SwingPlanner:
         return self.p.uncertainty_k * self._sigma_z(thigh, zh, sth, szh, knee, ankle)
 
     # ------------------------------------------------------------ one joint (alternating)
-    def _solve_joint(self, joint: str, t0, tf, ts, ground, knots, thigh, zh, other_vals, margin,
+    def _solve_joint(self, joint: str, t0, tf, ts, ground, var: JointVar, thigh, zh, other_vals, margin,
                      state, final, ref: PiecewiseQuintic, last: PiecewiseQuintic):
         lim = self.knee_lim if joint == "knee" else self.ankle_lim
         bset = joint_bounds(self.leg, joint, thigh, zh, other_vals, lim.lo, lim.hi, ground, margin)
         ref_vals = ref.eval(ts) if self.p.angle_reference == "minjerk" else np.zeros_like(ts)
         path = choose_path(ts, bset.intervals_lo, bset.intervals_hi, state[0], final, ref_vals, t0, tf,
                            self.p.buffer, self.p.region_volume_weight)
-        var = JointVar(joint, knots)
         costs = [AngleCost(var, tf, ref.eval if self.p.angle_reference == "minjerk" else None),
                  JerkCost(var, tf, self.p.jerk_weight)]
         eqs = [InitialState(var, state), FinalState(var, final), Continuity(var)]
@@ -370,11 +369,13 @@ class SwingPlanner:
         knee_prev = self.knee.eval(ts)
         ankle_prev = self.ankle.eval(ts)
         margin = self._margin(thigh, zh, sth, szh, knee_prev, ankle_prev)
+        # one coefficient layout for both joints: the sample rows are built once per cycle
+        var = JointVar("joint", knots)
         ankle, st_a, info_a, qa, na, why_a = self._solve_joint(
-            "ankle", t0, tf, ts, ground, knots, thigh, zh, knee_prev, margin, as_, aF, ref.ankle, self.ankle)
+            "ankle", t0, tf, ts, ground, var, thigh, zh, knee_prev, margin, as_, aF, ref.ankle, self.ankle)
         ankle_vals = ankle.eval(ts)
         knee, st_k, info_k, qk, nk, why_k = self._solve_joint(
-            "knee", t0, tf, ts, ground, knots, thigh, zh, ankle_vals, margin, ks, kF, ref.knee, self.knee)
+            "knee", t0, tf, ts, ground, var, thigh, zh, ankle_vals, margin, ks, kF, ref.knee, self.knee)
         statuses = (st_a, st_k)
         status = "reused" if "reused" in statuses else ("soft" if "soft" in statuses else "ok")
         if st_a != "reused":

@@ -62,13 +62,16 @@ class FollowResult:
 
 
 def follow(planner, swing: Swing, forecast_std_deg: float = 2.0, forecast_std_m: float = 0.01,
-           oracle: bool = True, rate_hz: float = 100.0, reactive: bool = True) -> FollowResult:
+           oracle: bool = True, rate_hz: float = 100.0, reactive: bool = True,
+           forecast: str | None = None) -> FollowResult:
     """Replan at ``rate_hz`` with the joints following the plan perfectly; clearance at 1 kHz.
 
     ``planner`` is a :class:`~services.planning.planner.SwingPlanner`; with
     ``reactive=False`` the minimum-jerk plan from toe-off is followed instead.
-    ``oracle``: the forecast is the true future hip (else the no-drop swing, i.e. a
-    forecast that never sees the dip).
+    ``forecast``: ``"oracle"`` (the true future hip; the default, or ``oracle=True``),
+    ``"nominal"`` (the no-drop swing: a forecast that never sees the dip) or
+    ``"offset"`` (the no-drop swing shifted by the hip's current deviation from it — a
+    crude stand-in for a forecast conditioned on the latest measurements).
     """
     from services.planning.minjerk import MinJerkPlanner  # local: avoid a cycle at import
 
@@ -82,7 +85,10 @@ def follow(planner, swing: Swing, forecast_std_deg: float = 2.0, forecast_std_m:
     if reactive:
         planner.reset()
         planner.start_swing(D, ks, as_)
-    base = synthetic_swing(0.0, duration_s=D, leg=planner.leg) if not oracle else swing
+    kind = forecast or ("oracle" if oracle else "nominal")
+    if kind not in ("oracle", "nominal", "offset"):
+        raise ValueError(f"forecast must be oracle, nominal or offset, got {kind!r}")
+    nominal = synthetic_swing(0.0, duration_s=D, leg=planner.leg)
     n_end = int(round(D * 1000))
     knee = np.empty(n_end + 1)
     ankle = np.empty(n_end + 1)
@@ -93,9 +99,15 @@ def follow(planner, swing: Swing, forecast_std_deg: float = 2.0, forecast_std_m:
         if reactive and i % step == 0 and i < n_end:
             st_k = (knee_s.eval(t), knee_s.eval(t, 1))
             st_a = (ankle_s.eval(t), ankle_s.eval(t, 1))
-            ft = base.t[i:]
-            res = planner.plan(t, D, st_k, st_a, ft, base.thigh[i:], np.full(ft.size, math.radians(forecast_std_deg)),
-                               base.hip[i:], np.full(ft.size, forecast_std_m), with_bounds=False)
+            ft = swing.t[i::5]
+            if kind == "oracle":
+                hip = swing.hip[i::5]
+            elif kind == "nominal":
+                hip = nominal.hip[i::5]
+            else:
+                hip = nominal.hip[i::5] + (swing.hip[i] - nominal.hip[i])
+            res = planner.plan(t, D, st_k, st_a, ft, swing.thigh[i::5], np.full(ft.size, math.radians(forecast_std_deg)),
+                               hip, np.full(ft.size, forecast_std_m), with_bounds=False)
             knee_s, ankle_s = res.knee, res.ankle
             statuses.append(res.status)
             cyc.append(res.cycle_ms)
