@@ -3,7 +3,7 @@
 ``python -m services.lab.provision OUT_DIR [--hosts router,localhost,127.0.0.1]
 [--prefix /etc/swingsafe/secrets] [--router tls/router:7447] [--keep-existing]``
 
-writes into OUT_DIR (mode 0700):
+writes into OUT_DIR (mode 0711; every secret in it 0600):
 
 * ``ca.pem`` / ``ca.key``: the lab CA (keep ``ca.key`` off the service hosts);
 * ``router.pem`` / ``router.key``: the router certificate, valid for ``--hosts``;
@@ -130,7 +130,9 @@ def provision(out_dir: str | Path, hosts: list[str] | tuple[str, ...] = ("router
     if keep_existing and (out / "users.txt").exists() and (out / "lab-secret").exists():
         return load(out)
     out.mkdir(parents=True, exist_ok=True)
-    os.chmod(out, 0o700)
+    # 0711: other users (the proxy's worker) may open a file by name if the file allows it;
+    # only the certificates and the hashed proxy-htpasswd do (0644), every secret is 0600
+    os.chmod(out, 0o711)
     make_certs(out, list(hosts), list(dashboard_hosts) if dashboard_hosts else None)
     prefix = prefix or str(out)
     passwords = {u: secrets.token_urlsafe(24) for u in users}
