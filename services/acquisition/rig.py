@@ -568,6 +568,9 @@ class RigSimulator:
         pos = np.array(self.points[point], float)
         self._begin_stance(self.hip.copy(), self.thigh, self.knee, self.ankle, float(self.hip_vel[0]),
                            float(self.hip_vel[2]), pivot=point, pivot_pos=pos)
+        # From this tick on the truth is the planted leg (the swing step left the sole a
+        # fraction of a millimetre inside pybullet's soft contact).
+        self._apply_stance_sample()
 
     # ------------------------------------------------------------ public
     def step(self, command=None) -> None:
@@ -578,8 +581,8 @@ class RigSimulator:
         step (so a trajectory is sampled at the right time even on the toe-off step), or None
         (hold the current angles).  Every command passes the :class:`CommandLimiter`.
         """
-        self.t = (self.step_index + 1) * DT
         self.step_index += 1
+        self.t = self.step_index / RIG_HZ
         if self.phase == "stance":
             st = self._st
             st["i"] += 1
