@@ -1,0 +1,104 @@
+"""The acquisition node in lockstep: topics at their rates, plan fallback, replay, and `simulate` to MCAP."""
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from schemas.topics import TOPICS
+from services.acquisition.node import RIG_TOPICS, AcquisitionNode
+from services.acquisition.simulate_cmd import simulate
+from services.common import mcap_io
+from services.common.config import Config
+from services.common.lockstep import run_batch
+
+
+def _cfg(**kw):
+    cfg = Config()
+    cfg.update(kw)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "r.mcap"
+    cfg = _cfg(**{"rig.seed": 4, "rig.controller": "ab", "trip.enabled": True})
+    summary = simulate(cfg, 2.5 / 60, out, progress=False)
+    return out, summary, cfg
+
+
+def test_simulate_writes_every_rig_topic_at_its_rate(recording):
+    path, summary, _ = recording
+    counts, times = Counter(), {}
+    events = []
+    for rig, topic, msg, lt in mcap_io.read_messages(path):
+        counts[topic] += 1
+        if topic in RIG_TOPICS and TOPICS[topic].rate_hz == 1000:
+            times.setdefault(topic, []).append(msg.t)
+        if topic == "gait/events":
+            events.append(msg.kind)
+    n = round(summary["sim_s"] * 1000)
+    for topic in RIG_TOPICS:
+        assert counts[topic] == summary["published"][topic], topic      # lossless
+        if TOPICS[topic].rate_hz == 1000:
+            assert counts[topic] == n
+            assert np.allclose(np.diff(times[topic]), 1e-3)
+    assert {"toe_off", "heel_strike", "stance_anchor"} <= set(events)
+    assert counts["plan/trajectory"] > 0 and counts["status/acquisition"] >= 4
+    meta = mcap_io.read_metadata(path)
+    assert meta["swingsafe.simulate"]["controller"] == "ab"
+
+
+def test_simulate_is_deterministic_per_seed(recording, tmp_path):
+    _, first, cfg = recording
+    again = simulate(cfg, 2.5 / 60, tmp_path / "again.mcap", progress=False)
+    keys = ("swings", "tripped_swings", "scuffs", "toe_strikes", "published", "plans", "fallbacks")
+    assert {k: again[k] for k in keys} == {k: first[k] for k in keys}
+    a = [m.knee_deg for _, _, m, _ in mcap_io.read_messages(recording[0], topics=["sensors/joints"])]
+    b = [m.knee_deg for _, _, m, _ in mcap_io.read_messages(tmp_path / "again.mcap", topics=["sensors/joints"])]
+    assert a == b
+
+
+def _batch(cfg, seconds, classes=(AcquisitionNode,)):
+    seen = []
+    nodes = run_batch(list(classes), cfg, until=lambda ns: ns[0].sim.t >= seconds - 1e-9,
+                      on_message=lambda k, m: seen.append((k, m)), heartbeats=True)
+    return nodes, seen
+
+
+def test_reactive_swing_without_planner_falls_back_to_minjerk_and_says_so():
+    cfg = _cfg(**{"rig.seed": 2, "rig.controller": "reactive"})
+    states = []
+    nodes = run_batch([AcquisitionNode], cfg, until=lambda ns: ns[0].sim.t >= 1.4,
+                      on_step=lambda ns: states.append((ns[0].state, ns[0].state_why)))
+    node = nodes[0]
+    assert node.n_fallbacks >= 1 and node.n_plans == 0
+    why = [w for s, w in states if s == "fallback"]
+    assert why and "no fresh plan" in why[0] and "minimum-jerk" in why[0]
+    # The fallback still swings the knee (the baseline's 65° peak), it does not freeze.
+    assert node.sim.counts["swings"] >= 1
+
+
+def test_minjerk_with_planner_needs_no_fallback():
+    from services.planning.node import PlanningNode
+
+    cfg = _cfg(**{"rig.seed": 2, "rig.controller": "minjerk"})
+    nodes, _ = _batch(cfg, 1.5, (AcquisitionNode, PlanningNode))
+    assert nodes[0].n_plans > 10 and nodes[0].n_fallbacks == 0
+    assert nodes[0].sim.limiter.n_commands > 300
+
+
+def test_replay_source_republishes_the_recording(recording):
+    path, summary, _ = recording
+    cfg = _cfg(**{"acquisition.source": "replay", "acquisition.replay_file": str(path)})
+    out = Counter()
+
+    def on(k, m):
+        out[k.split("/", 2)[2]] += 1
+
+    nodes = run_batch([AcquisitionNode], cfg, until=lambda ns: ns[0].state == "done", on_message=on,
+                      heartbeats=False)
+    for topic in RIG_TOPICS:
+        assert out[topic] == summary["published"][topic], topic
