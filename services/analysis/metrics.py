@@ -18,8 +18,9 @@ Definitions
 * ``counterfactual_trip_rate``: the swing's true thigh angle and hip height (truth/leg) with the
   controller's desired joint trajectory followed perfectly — at each instant the newest plan on
   ``plan/trajectory`` of that swing, evaluated at swing time since toe-off — through ``LegModel.planar``;
-  a contact is toe or heel below −``analysis.cf_tolerance_m`` between ``cf_start_frac`` and
-  ``cf_end_frac`` of the true swing (after that is the landing phase).  For reactive swings the
+  a counterfactual trip is toe or heel below −``analysis.cf_tolerance_m`` between ``cf_start_frac`` and
+  ``cf_end_frac`` of the planned swing duration (a scuff or premature landing), or a landing toe first
+  (first contact in the landing phase, up to the true landing, with the toe lower than the heel).  For reactive swings the
   planner's minimum-jerk reference (``plan/bounds``) gives ``counterfactual_minjerk_trip_rate``: the
   paper's "would the user have tripped with minimum jerk on these steps".
 """
@@ -169,41 +170,62 @@ def lowest_point(model: LegModel, thigh_rad, hip_h, knee_rad, ankle_rad) -> np.n
     return np.minimum(pts["toe"][..., 2], pts["heel"][..., 2])
 
 
-def _cf_window(s: Session, w: Swing, cfg: Mapping[str, Any]):
-    a = w.t0 + cfg["analysis.cf_start_frac"] * w.duration
-    b = w.t0 + cfg["analysis.cf_end_frac"] * w.duration
-    tw = s.truth.window(a, b, inclusive=True)
-    if len(tw) < 2:
-        return None
-    dt = float(np.median(np.diff(tw["t"])))
-    stride = max(1, int(round(cfg["analysis.cf_step_s"] / dt))) if dt > 0 else 1
-    return tw.data[::stride], tw
+def planned_duration(s: Session, w: Swing) -> float:
+    """The swing's planned duration (first plan of the swing), else its true duration."""
+    for p in s.plans:
+        if p.swing == w.index and w.t0 - 0.05 <= p.t <= w.t1 and p.swing_duration_s > 0:
+            return float(p.swing_duration_s)
+    return w.duration
+
+
+def replay_contact(model: LegModel, t: np.ndarray, thigh_rad: np.ndarray, hip_h: np.ndarray, knee_rad: np.ndarray,
+                   ankle_rad: np.ndarray, t_landing: float, tol: float) -> tuple[bool, float]:
+    """Counterfactual trip of one swing: a ground contact (toe or heel below −tol) before ``t_landing``
+    (a scuff or premature landing), or a landing toe first (the first contact after ``t_landing``
+    has the toe lower than the heel).  Returns (trip, lowest toe/heel height before the landing)."""
+    pts = model.planar(thigh_rad, hip_h, knee_rad, ankle_rad)
+    toe, heel = pts["toe"][..., 2], pts["heel"][..., 2]
+    low = np.minimum(toe, heel)
+    before = t <= t_landing
+    clearance = float(np.min(low[before])) if before.any() else math.nan
+    if before.any() and clearance < -tol:
+        return True, clearance
+    land = ~before & (low < -tol)
+    if land.any():
+        j = int(np.argmax(land))
+        return bool(toe[j] < heel[j]), clearance
+    return False, clearance
 
 
 def counterfactual(s: Session, w: Swing, model: LegModel, cfg: Mapping[str, Any]) -> None:
-    """Fill ``w.cf_contact``, ``w.cf_clearance_m`` and ``w.cf_minjerk_contact`` (None where unknown)."""
+    """Fill ``w.cf_contact``, ``w.cf_clearance_m`` and ``w.cf_minjerk_contact`` (None where unknown).
+
+    The replay runs from ``cf_start_frac`` of the planned swing duration to the true landing; the
+    landing phase starts at ``cf_end_frac`` of the planned duration."""
     if not s.has_truth:
         return
-    win = _cf_window(s, w, cfg)
-    if win is None:
+    d = planned_duration(s, w)
+    tw = s.truth.window(w.t0 + cfg["analysis.cf_start_frac"] * d, w.t1, inclusive=True)
+    if len(tw) < 2:
         return
-    data, tw = win
+    dt = float(np.median(np.diff(tw["t"])))
+    stride = max(1, int(round(cfg["analysis.cf_step_s"] / dt))) if dt > 0 else 1
+    data = tw.data[::stride]
     t = data[:, tw.idx["t"]]
     th = np.radians(data[:, tw.idx["thigh_deg"]])
     hh = data[:, tw.idx["hip_h"]]
     tol = cfg["analysis.cf_tolerance_m"]
+    t_land = w.t0 + cfg["analysis.cf_end_frac"] * d
     plans = [p for p in s.plans if p.swing == w.index and p.controller == w.controller
              and w.t0 - 0.05 <= p.t <= w.t1]
     if plans:
         k, a = desired_joint_angles(plans, t, w.t0)
-        low = lowest_point(model, th, hh, k, a)
-        w.cf_clearance_m = float(np.min(low))
-        w.cf_contact = bool(w.cf_clearance_m < -tol)
+        w.cf_contact, w.cf_clearance_m = replay_contact(model, t, th, hh, k, a, t_land, tol)
     if w.controller == "reactive":
         bounds = [b for b in s.bounds if b.swing == w.index and w.t0 - 0.05 <= b.t <= w.t1]
         ref = minjerk_reference_angles(bounds, t, w.t0)
         if ref is not None:
-            w.cf_minjerk_contact = bool(np.min(lowest_point(model, th, hh, *ref)) < -tol)
+            w.cf_minjerk_contact = replay_contact(model, t, th, hh, *ref, t_land, tol)[0]
 
 
 def swing_records(sessions: list[Session], cfg: Mapping[str, Any]) -> list[Swing]:

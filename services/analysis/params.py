@@ -11,12 +11,13 @@ _S = "analysis"
 
 PARAMS = [
     # counterfactual replay (paper III: true hip trajectory, desired joint trajectory followed perfectly)
-    Param("analysis.cf_tolerance_m", 0.005, "m", "counterfactual: toe or heel lower than this below the ground "
+    Param("analysis.cf_tolerance_m", 0.001, "m", "counterfactual: toe or heel lower than this below the ground "
           "counts as a ground contact", 0.0, 0.05, service=_S),
-    Param("analysis.cf_start_frac", 0.05, "", "counterfactual: check from this fraction of the true swing "
+    Param("analysis.cf_start_frac", 0.05, "", "counterfactual: check from this fraction of the planned swing "
           "(the foot has just left the ground at toe-off)", 0.0, 0.5, service=_S),
-    Param("analysis.cf_end_frac", 0.85, "", "counterfactual: check until this fraction of the true swing; the "
-          "rest is the landing phase, where the foot is meant to reach the ground", 0.5, 1.0, service=_S),
+    Param("analysis.cf_end_frac", 0.75, "", "counterfactual: the landing phase starts at this fraction of the "
+          "planned swing (as rig.landing_window_frac for the truth detector); before it any contact is a trip, "
+          "after it only a toe-first landing", 0.5, 1.0, service=_S),
     Param("analysis.cf_step_s", 0.002, "s", "counterfactual: time step of the replay", 0.0005, 0.02, service=_S),
     # trip classification without truth
     Param("analysis.scuff_grf_integral_ns", 4.0, "N·s", "a swing whose ∫|GRF| dt exceeds this scuffed "

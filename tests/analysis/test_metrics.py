@@ -204,3 +204,25 @@ def test_desired_angles_follow_the_newest_plan_in_swing_time():
         k, a = metrics.desired_joint_angles(plans, t, t0)
         assert np.degrees(k) == pytest.approx([7.0, 10.0, 20.0, 30.0])
         assert np.degrees(a) == pytest.approx([7.0] * 4)
+
+
+def test_counterfactual_toe_first_landing(cfg):
+    """Clear through swing, then a landing with the knee flexed and the ankle plantarflexed: toe first."""
+    from schemas import messages as m
+    from services.planning.spline import PiecewiseQuintic
+
+    lm = LegModel()
+    swing = lm.planar(math.radians(10), 0.92, math.radians(60), 0.0)
+    land = lm.planar(math.radians(10), 0.92, math.radians(50), math.radians(-30))
+    assert min(swing["toe"][2], swing["heel"][2]) > 0.005                 # premise: clear in swing
+    assert land["toe"][2] < -0.005 and land["toe"][2] < land["heel"][2]   # premise: toe first at landing
+    msgs = build([S("minjerk", hip_h=0.92, thigh_deg=10)])
+    t0 = next(x[2].t for x in msgs if x[1] == "gait/events")
+    knee = PiecewiseQuintic([0.0, 0.36, 0.4], np.radians([[60, 0, 0, 0, 0, 0], [50, 0, 0, 0, 0, 0]])).to_msg()
+    ankle = PiecewiseQuintic([0.0, 0.36, 0.4], np.radians([[0, 0, 0, 0, 0, 0], [-30, 0, 0, 0, 0, 0]])).to_msg()
+    msgs = [x for x in msgs if x[1] != "plan/trajectory"]
+    msgs.append(("sim0", "plan/trajectory", m.PlanTrajectory(t=t0, swing=0, controller="minjerk", status="minjerk",
+                                                             knee=knee, ankle=ankle, solve_ms=0.1,
+                                                             swing_duration_s=0.4), int(t0 * 1e9)))
+    w = metrics.swing_records([Session.from_messages(msgs)], cfg)[0]
+    assert w.cf_contact is True and w.cf_clearance_m > 0.005   # no contact before the landing phase, yet a trip

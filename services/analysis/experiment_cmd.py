@@ -1,0 +1,204 @@
+"""``swingsafe experiment [--user-gait CSV] [--seed N] [--out DIR] [--json]``: the paper's protocol (II-D).
+
+Batch mode, deterministic for a seed:
+
+1. a minimum-jerk training walk (``analysis.experiment.training_min``, default 3 min, no elicitation);
+2. the hip predictor is trained on it (``train-gp``);
+3. ``analysis.experiment.trials`` (10) trials of ``analysis.experiment.trial_min`` (1 min) with trip
+   elicitation on every swing and the controller drawn at random per swing (``ab``);
+4. analysis of the trial recordings → ``DIR/summary.json`` (the ``analyze --json`` keys plus a
+   ``paper`` block with the paper's figures beside ours), ``DIR/report.html``, ``DIR/figures/``.
+
+Seeds: the training walk uses ``seed``, trial *i* (1-based) uses ``seed · 1000 + i``.
+An optional normal-walking session (``analysis.experiment.normal_min`` > 0; ``ab``, no elicitation)
+feeds the "normal" column of Fig. 5; it is not part of the metrics.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from services.common.errors import UserError
+
+HELP = "the paper's protocol end to end: training walk, GP, 10 trip-elicitation trials, analysis"
+
+PAPER = {
+    "source": "Thatte et al., trip-avoidance paper III and NOTES.md (thesis)",
+    "trials": 10, "trial_minutes": 1.0,
+    "minjerk_trips": 109, "reactive_trips": 35, "trip_reduction": 0.68,
+    "counterfactual_trip_rate": {"minjerk": 0.22, "reactive": 0.05},
+    "heel_toe_rmse_mm": 18.6, "heel_toe_rmse_mm_no_lidar": 46.7,
+    "target_landing_knee_deg": 2.0,
+}
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--user-gait", metavar="CSV", help="user-gait CSV to drive the simulated user")
+    p.add_argument("--seed", type=int, default=0, help="seed of the whole protocol (default 0)")
+    p.add_argument("--out", metavar="DIR", default="experiment", help="output directory (default ./experiment)")
+    p.add_argument("--json", action="store_true", help="print summary.json to stdout")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _simulate(cfg, minutes: float, out: Path, progress: bool) -> dict:
+    from services.acquisition.simulate_cmd import simulate
+
+    return simulate(cfg, minutes, out, progress=progress)
+
+
+def _train_gp(cfg, recordings: list[Path], out: Path) -> dict:
+    from services.prediction import train_cmd
+
+    ns = argparse.Namespace(recordings=[str(r) for r in recordings], out=str(out), source=None, json=True)
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        train_cmd.run(ns, cfg)
+    try:
+        return json.loads(buf.getvalue())
+    except json.JSONDecodeError:
+        return {"model": str(out), "output": buf.getvalue().strip()[-500:]}
+
+
+def paper_block(doc: dict[str, Any]) -> dict[str, Any]:
+    """The paper's figures with ours beside them."""
+    mj, re = doc.get("minjerk", {}), doc.get("reactive", {})
+    est = doc.get("estimation", {})
+    rows = [
+        ("trips, minimum jerk (10 × 1 min)", PAPER["minjerk_trips"], mj.get("trips")),
+        ("trips, proposed", PAPER["reactive_trips"], re.get("trips")),
+        ("trip reduction", PAPER["trip_reduction"], doc.get("trip_reduction")),
+        ("counterfactual trip rate, minimum jerk", PAPER["counterfactual_trip_rate"]["minjerk"],
+         mj.get("counterfactual_trip_rate")),
+        ("counterfactual trip rate, proposed", PAPER["counterfactual_trip_rate"]["reactive"],
+         re.get("counterfactual_trip_rate")),
+        ("heel/toe RMSE with LIDAR, mm", PAPER["heel_toe_rmse_mm"], est.get("heel_toe_rmse_mm")),
+        ("heel/toe RMSE without LIDAR, mm", PAPER["heel_toe_rmse_mm_no_lidar"], est.get("heel_toe_rmse_mm_no_lidar")),
+    ]
+    return {**PAPER, "comparison": [{"quantity": q, "paper": p, "swingsafe": s} for q, p, s in rows]}
+
+
+def experiment(cfg, out_dir: str | Path, *, seed: int = 0, user_gait: str | None = None, progress: bool = True,
+               say: Callable[[str], None] = _say, simulate: Callable | None = None,
+               train_gp: Callable | None = None) -> dict[str, Any]:
+    """Run the protocol; returns the summary (also written to ``out_dir/summary.json``)."""
+    from services.analysis import metrics, plots
+    from services.analysis import report as rep
+    from services.analysis.analyze_cmd import clean, load_sessions
+
+    simulate = simulate or _simulate
+    train_gp = train_gp or _train_gp
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    base = cfg.copy()
+    if user_gait:
+        from services.acquisition.user_gait_csv import load_user_gait_csv
+
+        load_user_gait_csv(user_gait)   # refuse a bad file before anything runs
+        base.set("gait.user_gait_csv", str(user_gait))
+    n_trials = int(base["analysis.experiment.trials"])
+    timing: dict[str, float] = {}
+    runs: dict[str, Any] = {}
+    stages = 4
+    t_all = time.perf_counter()
+
+    # 1. training walk, minimum jerk
+    t = time.perf_counter()
+    c = base.copy()
+    c.update({"rig.controller": "minjerk", "trip.enabled": False, "rig.seed": seed})
+    training = out / "training.mcap"
+    say(f"[1/{stages}] training walk: {base['analysis.experiment.training_min']:g} min, minimum jerk (seed {seed})")
+    runs["training"] = simulate(c, float(base["analysis.experiment.training_min"]), training, progress)
+    timing["training_s"] = time.perf_counter() - t
+
+    # 2. the GP for this user
+    t = time.perf_counter()
+    model = out / "gp_model.json"
+    say(f"[2/{stages}] training the hip predictor on {training.name}")
+    runs["gp"] = train_gp(c, [training], model)
+    timing["train_gp_s"] = time.perf_counter() - t
+
+    # 3. trip-elicitation trials, controller at random per swing
+    t = time.perf_counter()
+    trials = []
+    say(f"[3/{stages}] {n_trials} trials × {base['analysis.experiment.trial_min']:g} min, trip elicitation, "
+        "controller at random per swing")
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_trials, unit="trial", file=sys.stderr, desc="trials", dynamic_ncols=True)
+    runs["trials"] = []
+    for i in range(1, n_trials + 1):
+        c = base.copy()
+        c.update({"rig.controller": "ab", "trip.enabled": True, "rig.seed": seed * 1000 + i,
+                  "gp.model_path": str(model)})
+        p = out / f"trial_{i:02d}.mcap"
+        runs["trials"].append(simulate(c, float(base["analysis.experiment.trial_min"]), p, False))
+        trials.append(p)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    extra_figs = []
+    if base["analysis.experiment.normal_min"] > 0:
+        c = base.copy()
+        c.update({"rig.controller": "ab", "trip.enabled": False, "rig.seed": seed * 1000 + 999,
+                  "gp.model_path": str(model)})
+        p = out / "normal.mcap"
+        say(f"    normal walking: {base['analysis.experiment.normal_min']:g} min, controller at random (Fig. 5)")
+        runs["normal"] = simulate(c, float(base["analysis.experiment.normal_min"]), p, progress)
+        extra_figs.append(p)
+    timing["trials_s"] = time.perf_counter() - t
+
+    # 4. analysis of the trials
+    t = time.perf_counter()
+    say(f"[4/{stages}] analysis of {len(trials)} trial recordings")
+    sessions = load_sessions(trials)
+    doc = metrics.analyze(sessions, base)
+    fig_sessions = sessions + load_sessions(extra_figs)
+    ctx = plots.Context(fig_sessions, metrics.swing_records(fig_sessions, base), base)
+    drawn = plots.draw_all(ctx, out / "figures")
+    doc["figures"] = {d.name: ("ok" if d.png else "skipped") + (f": {d.note}" if d.note else "") for d in drawn}
+    doc["paper"] = paper_block(doc)
+    timing["analysis_s"] = time.perf_counter() - t
+    timing["total_s"] = time.perf_counter() - t_all
+    doc["experiment"] = {
+        "seed": seed, "user_gait": str(user_gait) if user_gait else "default",
+        "training_min": base["analysis.experiment.training_min"], "trials": n_trials,
+        "trial_min": base["analysis.experiment.trial_min"],
+        "recordings": [str(p.name) for p in [training, *trials, *extra_figs]], "gp_model": model.name,
+        "runs": runs, "timing_s": {k: round(v, 2) for k, v in timing.items()},
+    }
+    doc = clean(doc)
+    (out / "summary.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    (out / "report.html").write_text(rep.render(doc, drawn, title=f"SwingSafe experiment (seed {seed})",
+                                                sources=[str(p) for p in trials]))
+    say(f"done in {timing['total_s']:.0f} s: {out / 'summary.json'}, {out / 'report.html'}")
+    return doc
+
+
+def run(args, cfg) -> int:
+    if args.user_gait and not Path(args.user_gait).exists():
+        raise UserError(f"--user-gait {args.user_gait}: no such file")
+    doc = experiment(cfg, args.out, seed=args.seed, user_gait=args.user_gait, progress=not args.no_progress)
+    if args.json:
+        json.dump(doc, sys.stdout, indent=2, default=str)
+        sys.stdout.write("\n")
+    else:
+        from services.analysis.analyze_cmd import format_table
+
+        print(format_table(doc))
+        print()
+        for r in doc["paper"]["comparison"]:
+            print(f"{r['quantity']:<45} paper {r['paper']!s:>8}   swingsafe {r['swingsafe']!s:>8}")
+    return 0
