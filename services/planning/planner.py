@@ -408,7 +408,9 @@ class SwingPlanner:
         qp_ms, n_qp, soft_used, best = 0.0, 0, False, None
         violation = float("inf")
         for _ in range(max(1, p.sqp_iters)):
-            margin = (p.clearance_buffer_m + self._margin(thigh, zh, sth, szh, knee_lin, ankle_lin)) * shape
+            # the fixed buffer follows eq. 29's sine (zero now and at landing); the uncertainty
+            # margin does not need it, as the forecast std is itself ≈ 0 now and grows with horizon
+            margin = p.clearance_buffer_m * shape + self._margin(thigh, zh, sth, szh, knee_lin, ankle_lin)
             mg = margin[ground]
             ineqs = list(vel)
             for var, lin, lim in ((kv, knee_lin, self.knee_lim), (av, ankle_lin, self.ankle_lim)):
