@@ -6,7 +6,8 @@ the joints following each plan, at 100 Hz, as the node would.  Reports, per mode
 * ``<mode>_cycle_ms_median`` / ``_p99``: wall time of one ``SwingPlanner.plan`` call
   (with ``plan/bounds`` data, as the node runs it);
 * ``<mode>_cycle_cpu_ms_median`` / ``_p99``: the same in process CPU time — on this
-  shared 2-core machine wall time includes other engineers' load;
+  shared 2-core machine wall time includes other engineers' load (``load_avg_1min``
+  is reported; ``_min`` is the best case, the closest to an idle machine);
 * ``<mode>_piqp_ms_median`` / ``_p99``: time inside piqp (setup + solve) per cycle, and
   ``<mode>_piqp_per_qp_ms_median`` per QP;
 * ``<mode>_qps_per_cycle``, status counts, and the counterfactual outcome on the
@@ -32,7 +33,8 @@ def _stats(prefix: str, xs) -> dict:
     a = np.asarray(xs, float)
     if a.size == 0:
         return {}
-    return {f"{prefix}_median": round(float(np.median(a)), 4), f"{prefix}_p99": round(float(np.percentile(a, 99)), 4)}
+    return {f"{prefix}_median": round(float(np.median(a)), 4), f"{prefix}_p99": round(float(np.percentile(a, 99)), 4),
+            f"{prefix}_min": round(float(a.min()), 4)}
 
 
 def _swings(quick: bool):
