@@ -248,7 +248,7 @@ class LegEKF:
         self.model = model or LegModel()
         self.fast = fk.FastLeg(self.model)
         self.params = params or EKFParams()
-        self.projector = Projector()
+        self.projector = Projector(unit_block=IQ)
         self.counters: dict[str, int] = {k: 0 for k in COUNTERS}
         self.x = np.zeros(N)
         self.Sigma = np.eye(N)
@@ -366,6 +366,18 @@ class LegEKF:
             return g, np.array(J), n_eq
 
         return cons
+
+    def project(self, x: np.ndarray, Sigma: np.ndarray, c_toe, c_heel, toe_xy: bool) -> np.ndarray:
+        """Eqs. 16–23 for this step's constraints.
+
+        The quaternion is first normalised: with Σ q = ε q (kept by :meth:`step`) the radial move is
+        exactly the Σ⁻¹-nearest point for eq. 16 alone, and it leaves the QP well conditioned (a radial
+        residual would cost ~1/ε in the metric).  Eq. 16 stays in the QP, linearised, so the other
+        corrections keep |q| = 1 to first order.
+        """
+        x = x.copy()
+        x[IQ] /= math.sqrt(float(x[IQ] @ x[IQ]))
+        return self.projector.project(x, Sigma, self.constraints(c_toe, c_heel, toe_xy))
 
     # -- one 1 kHz sample
     def step(self, t: float, gyro, accel, knee: float, ankle: float, lidar_range: float | None,
@@ -518,7 +530,7 @@ class LegEKF:
 
         # ---- constraint projection (eqs. 16–23)
         try:
-            x = self.projector.project(x, Sigma, self.constraints(c["toe"], c["heel"], toe_active))
+            x = self.project(x, Sigma, c["toe"], c["heel"], toe_active)
         except (np.linalg.LinAlgError, ValueError):
             self._diverge("singular covariance in the projection")
             x = x.copy()

@@ -4,34 +4,36 @@ The QP of eq. 21,
 
     x_proj = argmin (x − x̂)ᵀ Σ⁻¹ (x − x̂)   s.t.  A_eq x = b_eq (22),  A_ineq x ≤ b_ineq (23, erratum),
 
-is solved with the constraints linearised at the current iterate.  Design
-choice, for the 150 µs step budget:
+with the constraints linearised at x̂, is the paper's single solve (phase 1).
+Design choice, for the 150 µs step budget:
 
 * with only equalities (and inequalities that stay satisfied) the QP has the
   closed-form KKT solution ``x = x̂ − Σ Aᵀ (A Σ Aᵀ)⁻¹ (A x̂ − b)``, which needs
-  no Σ⁻¹ at all (one 2×2 to 6×6 Cholesky);
+  no Σ⁻¹ at all (one 2×2 to 4×4 Cholesky);
 * only when an inequality (toe / heel above the ground, eqs. 19–20) would be
   violated is piqp called, on the whitened problem ``x = x̂ + L y`` (Σ = L Lᵀ),
   whose Hessian is the identity: better conditioned than Σ⁻¹ and no inverse.
-  piqp's solution fixes the active set; the inequalities it makes tight are
-  then kept as equalities (and dropped again if their multiplier turns
-  negative).
+  piqp's solution fixes the active set.
 
-The paper linearises once.  We then take chord steps (the same factorised
-A Σ Aᵀ, the constraints re-evaluated) until the *nonlinear* constraints hold to
-``tol`` (5e-10), so the published estimate is feasible to 1e-9 — unit
+Phase 2 goes beyond the paper's "one solve was close enough": Newton steps,
+each the Σ⁻¹-smallest correction from the current point onto the linearised
+equalities and active inequalities, until the *nonlinear* constraints hold to
+``tol`` (5e-10).  So the published estimate is feasible to 1e-9 — unit
 quaternion, zero yaw, toe x, y = 0, toe and heel z ≥ 0 — not only to first
-order.  The first step's residual is second order in the correction (≈1e-8
-at 1 kHz); one or two chord steps bring it below ``tol``.
+order.  The residual after phase 1 is second order in the correction (≈1e-8
+at 1 kHz), so phase 2 usually takes one step and moves the estimate by that
+much.  With a unit-quaternion block every iterate is renormalised: the radial
+move is the exact Σ⁻¹-nearest fix of eq. 16 when Σ q ≈ 0, as the EKF keeps it.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 import piqp
-from scipy.linalg.lapack import dposv as _dposv, dpotrf as _dpotrf, dpotrs as _dpotrs
+from scipy.linalg.lapack import dposv as _dposv
 
 # cons(x) -> (g: list[float], J: ndarray (n_eq + n_in, n), n_eq): equalities g[:n_eq] = 0,
 # inequalities g[n_eq:] ≥ 0.
@@ -75,9 +77,12 @@ def _violation(g: list, n_eq: int, active: list) -> float:
 class Projector:
     """Projects an EKF estimate onto the constraints of eqs. 16–20 (eqs. 21–23)."""
 
-    def __init__(self, tol: float = 5e-10, max_iter: int = 8):
+    def __init__(self, tol: float = 5e-10, max_iter: int = 8, unit_block: slice | None = None):
         self.tol = tol
         self.max_iter = max_iter
+        # A block of x that must be a unit vector (the quaternion): each iterate is renormalised, the
+        # exact Σ⁻¹-nearest fix of eq. 16 when Σ has (almost) no variance along it.
+        self.unit_block = unit_block
         self.stats = ProjectionStats()
 
     def _piqp(self, x_hat, Sigma, A, b, G, h):
@@ -103,84 +108,65 @@ class Projector:
             return None
         return x_hat + L @ np.asarray(solver.result.x)
 
+    def _kkt(self, x_hat, Sigma, A, r):
+        """x̂ − Σ Aᵀ (A Σ Aᵀ)⁻¹ r: the Σ⁻¹-nearest point to x̂ with A (x − x̂) = −r."""
+        SAt = Sigma @ A.T
+        return x_hat - SAt @ spd_solve(A @ SAt, r)
+
     def project(self, x_hat: np.ndarray, Sigma: np.ndarray, cons: Constraints) -> np.ndarray:
         """Feasible point nearest to x̂ in the Σ⁻¹ metric (eq. 21)."""
         st = self.stats
         st.calls += 1
-        x = x_hat
-        g, J, n_eq = cons(x)
+        g, J, n_eq = cons(x_hat)
         n_in = len(g) - n_eq
         active = [False] * n_in
-        rows = None          # rows of the factorised A Σ Aᵀ (None: refactorise)
-        SAt = chol = None
-        lam = None
-        it = 0
         viol = _violation(g, n_eq, active)
-        best = (viol, x, g)
-        while it < self.max_iter:
-            if viol <= self.tol:
+        if viol <= self.tol:
+            st.max_violation = viol
+            return x_hat
+
+        # ---- phase 1: the QP of eqs. 21–23 with the constraints linearised at x̂ (the paper's single solve)
+        g_eq = np.array(g[:n_eq])
+        x = self._kkt(x_hat, Sigma, J[:n_eq], g_eq)
+        J_in = J[n_eq:]
+        g_in = np.array(g[n_eq:])
+        lin = (g_in + J_in @ (x - x_hat)).tolist()
+        if any(v < -self.tol for v in lin):
+            x_qp = self._piqp(x_hat, Sigma, J[:n_eq], J[:n_eq] @ x_hat - g_eq, -J_in, g_in - J_in @ x_hat)
+            if x_qp is not None:
+                x = x_qp
+                lin = (g_in + J_in @ (x - x_hat)).tolist()
+                active = [v < 1e-7 for v in lin]
+            else:
+                # piqp failed: hold every violated inequality as an equality (the safe side).
+                active = [v < 0 for v in lin]
+                rows = list(range(n_eq)) + [n_eq + i for i in range(n_in) if active[i]]
+                x = self._kkt(x_hat, Sigma, J[rows], np.array([g[i] for i in rows]))
+
+        # ---- phase 2: Newton steps onto the nonlinear constraints (active inequalities held at 0), each
+        # the Σ⁻¹-smallest correction from the current point; quadratic, and second order in size.
+        best = (math.inf, x)
+        it = 0
+        while True:
+            if self.unit_block is not None:
+                x = x.copy()
+                u = x[self.unit_block]
+                x[self.unit_block] = u / math.sqrt(float(u @ u))
+            g, J, n_eq = cons(x)
+            for i in range(n_in):
+                if not active[i] and g[n_eq + i] < -self.tol:
+                    active[i] = True
+            viol = _violation(g, n_eq, active)
+            if viol < best[0]:
+                best = (viol, x)
+            if viol <= self.tol or it >= self.max_iter:
                 break
             it += 1
-            want = list(range(n_eq)) + [n_eq + i for i in range(n_in) if active[i]]
-            gr = np.array([g[i] for i in want])
-            if rows != want:
-                A = J[:n_eq] if len(want) == n_eq else J[want]
-                SAt = Sigma @ A.T
-                chol, info = _dpotrf(A @ SAt, lower=1)
-                if info != 0:
-                    raise np.linalg.LinAlgError("A Σ Aᵀ not positive definite")
-                rows = want
-                # KKT from x̂ with the constraints linearised at x: A x' = A x − g
-                lam, _ = _dpotrs(chol, A @ (x_hat - x) + gr, lower=1)
-                x_new = x_hat - SAt @ lam
-            else:
-                # chord step: same factorisation, constraints re-evaluated at x
-                dlam, _ = _dpotrs(chol, gr, lower=1)
-                lam = lam + dlam
-                x_new = x - SAt @ dlam
-            # An active inequality g ≥ 0 enters as the row for g = 0; its multiplier for −g ≤ 0 is −λ,
-            # which must be ≥ 0: a positive λ means the constraint wants to leave the active set.
-            if len(want) > n_eq:
-                lam_l = lam.tolist()
-                leaving = [j - n_eq for k, j in enumerate(want) if k >= n_eq and lam_l[k] > 1e-12]
-                if leaving:
-                    for i in leaving:
-                        active[i] = False
-                    rows = None
-                    viol = _violation(g, n_eq, active)
-                    continue
-            # would an inactive inequality be violated (to first order) at x_new?
-            lin = (J[n_eq:] @ (x_new - x)).tolist()
-            viol_in = [g[n_eq + i] + lin[i] for i in range(n_in)]
-            if any(v < -self.tol and not active[i] for i, v in enumerate(viol_in)):
-                Jin = J[n_eq:]
-                x_qp = self._piqp(x_hat, Sigma, J[:n_eq], J[:n_eq] @ x - np.array(g[:n_eq]),
-                                  -Jin, np.array(g[n_eq:]) - Jin @ x)
-                if x_qp is None:
-                    # piqp failed: hold every violated inequality as an equality (the safe side).
-                    for i, v in enumerate(viol_in):
-                        if v < 0:
-                            active[i] = True
-                    rows = None
-                    viol = _violation(g, n_eq, active)
-                    continue
-                lin = (Jin @ (x_qp - x)).tolist()
-                for i in range(n_in):
-                    if g[n_eq + i] + lin[i] < 1e-7:
-                        active[i] = True
-                rows = None
-                x_new = x_qp
-            x = x_new
-            g, J, n_eq = cons(x)
-            v = _violation(g, n_eq, active)
-            if v > 0.25 * viol:
-                rows = None          # the chord step is not contracting: re-linearise (full KKT)
-            if v < best[0]:
-                best = (v, x, g)
-            viol = v
+            rows = list(range(n_eq)) + [n_eq + i for i in range(n_in) if active[i]]
+            x = self._kkt(x, Sigma, J[rows] if len(rows) > n_eq else J[:n_eq], np.array([g[i] for i in rows]))
         st.iterations += it
-        v, x, g = best if best[0] < viol else (viol, x, g)
-        st.max_violation = v
-        if v > 1e-6:
+        viol, x = best
+        st.max_violation = viol
+        if viol > 1e-6:
             st.unconverged += 1
         return x

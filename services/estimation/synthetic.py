@@ -36,8 +36,9 @@ class Walk:
 
 def make_walk(strides: int = 6, seed: int = 0, *, noise: bool = True, v_walk: float = 0.6,
               t_stance: float = 0.55, t_swing: float = 0.40, hip_h: float = 0.92, clearance: float = 0.08,
-              foot_pitch_deg: float = 15.0, gyro_sigma: float = 0.01, accel_sigma: float = 0.05,
-              lidar_sigma: float = 0.005, enc_sigma_deg: float = 0.05, model: LegModel | None = None,
+              foot_pitch_deg: float = 15.0, gyro_sigma: float = 0.0087, accel_sigma: float = 0.08,
+              lidar_sigma: float = 0.002, enc_sigma_deg: float = 0.02, gyro_bias: float = 0.0035,
+              accel_bias: float = 0.02, model: LegModel | None = None,
               truth_model: LegModel | None = None, dt: float = 1e-3) -> Walk:
     """A walk of ``strides`` strides that starts and ends in stance (t = 0 is a stance onset).
 
@@ -105,11 +106,14 @@ def make_walk(strides: int = 6, seed: int = 0, *, noise: bool = True, v_walk: fl
     heel_toe_min = min(pts["toe"][:, 2].min(), pts["heel"][:, 2].min())
     assert heel_toe_min > -1e-9, f"synthetic walk penetrates the ground by {-heel_toe_min:.4f} m"
 
-    def nz(x, s):
-        return x + (rng.normal(0.0, s, x.shape) if noise else 0.0)
+    def nz(x, s, bias=0.0):
+        if not noise:
+            return x
+        return x + rng.normal(0.0, s, x.shape) + rng.normal(0.0, bias, x.shape[-1]) if bias else \
+            x + rng.normal(0.0, s, x.shape)
 
     st = stance[sl]
-    return Walk(t=t, gyro=nz(gyro[sl], gyro_sigma), accel=nz(accel[sl], accel_sigma),
+    return Walk(t=t, gyro=nz(gyro[sl], gyro_sigma, gyro_bias), accel=nz(accel[sl], accel_sigma, accel_bias),
                 lidar=nz(lid[sl], lidar_sigma), lidar_valid=np.ones(n, bool),
                 knee=nz(kn[sl], math.radians(enc_sigma_deg)), ankle=nz(an[sl], math.radians(enc_sigma_deg)),
                 fz=np.where(st, 700.0, 0.0) + (rng.normal(0, 3.0, n) if noise else 0.0),
