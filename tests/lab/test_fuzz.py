@@ -22,6 +22,7 @@ pytestmark = [pytest.mark.fault, pytest.mark.integration]
 
 TOTAL = 10_000
 BATCH = 10
+DECIMATING = {"dashboard"}     # keeps the newest 1 kHz pose only (web/dashboard.py), decodes at 30 Hz
 
 # kept shallow on purpose: hypothesis draws ~400 payloads/s here, and the structure that matters
 # is "the right field names with the wrong values", not deep nesting
@@ -115,6 +116,10 @@ def test_ten_thousand_fuzzed_payloads_crash_nothing_and_drops_match(lab):
     assert sum(sent.values()) >= 0.95 * TOTAL, sent
     for name, d in deltas.items():
         for svc, delta in d.items():
+            if svc in DECIMATING and name in topics.TOPICS and topics.TOPICS[name].rate_hz >= 1000:
+                # decodes only the newest sample of a 1 kHz topic at its display rate
+                assert 0 <= delta <= sent[name], f"{svc} counted {delta} drops for {sent[name]} on {name}"
+                continue
             assert delta in (0, sent[name], 2 * sent[name]), (
                 f"{svc} counted {delta} drops for {sent[name]} bad payloads on {name}")
     # the subscribers we know must have counted them
