@@ -1,0 +1,76 @@
+"""``swingsafe experiment`` end to end on a short configuration (real rig, planner, GP, analysis)."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from services.analysis import metrics
+from services.analysis.analyze_cmd import clean, load_sessions
+from services.cli import main
+from services.common.config import Config
+
+SHORT = ["--set", "analysis.experiment.training_min=0.2", "--set", "analysis.experiment.trials=1",
+         "--set", "analysis.experiment.trial_min=0.1", "--set", "gp.maxiter=15", "--set", "gp.n_inducing=8"]
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("exp")
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(["experiment", "--out", str(out), "--seed", "3", "--json", "--no-progress", *SHORT])
+    assert rc == 0
+    return out, json.loads(buf.getvalue())
+
+
+def test_outputs_and_keys(short_run):
+    out, doc = short_run
+    for f in ("summary.json", "report.html", "training.mcap", "trial_01.mcap", "gp_model.json"):
+        assert (out / f).exists(), f
+    assert json.loads((out / "summary.json").read_text()) == doc
+    for c in ("minjerk", "reactive"):
+        for k in ("swings", "trips", "trip_rate", "landing_knee_deg", "swing_grf_integral_ns",
+                  "toe_vs_hip_height_slope", "counterfactual_trip_rate"):
+            assert k in doc[c]
+    assert {"trip_reduction", "estimation", "planner", "paper", "experiment"} <= set(doc)
+    assert doc["minjerk"]["swings"] + doc["reactive"]["swings"] >= 3
+    p = doc["paper"]
+    assert (p["minjerk_trips"], p["reactive_trips"], p["trip_reduction"]) == (109, 35, 0.68)
+    assert p["counterfactual_trip_rate"] == {"minjerk": 0.22, "reactive": 0.05}
+    rows = {r["quantity"]: r for r in p["comparison"]}
+    assert rows["trips, proposed"]["swingsafe"] == doc["reactive"]["trips"]
+    html = (out / "report.html").read_text()
+    assert "Against the paper" in html and "data:image/png;base64," in html
+
+
+def test_summary_is_the_analysis_of_the_trials(short_run):
+    out, doc = short_run
+    again = clean(metrics.analyze(load_sessions([out / "trial_01.mcap"]), Config()))
+    for k in ("minjerk", "reactive", "trip_reduction", "planner"):
+        assert again[k] == doc[k]
+
+
+def test_deterministic_for_a_seed(short_run, tmp_path):
+    """The same trial (seed 3·1000 + 1, same GP) simulated again gives the same metrics."""
+    from services.acquisition.simulate_cmd import simulate
+
+    out, doc = short_run
+    cfg = Config.load(None, [s for s in SHORT if s != "--set"])
+    cfg.update({"rig.controller": "ab", "trip.enabled": True, "rig.seed": 3001, "gp.model_path": str(out / "gp_model.json")})
+    simulate(cfg, 0.1, tmp_path / "again.mcap", progress=False)
+    again = clean(metrics.analyze(load_sessions([tmp_path / "again.mcap"]), cfg))
+    for k in ("minjerk", "reactive", "trip_reduction"):
+        assert again[k] == doc[k]
+
+
+def test_bad_user_gait_is_refused(tmp_path, capsys):
+    bad = tmp_path / "gait.csv"
+    bad.write_text("time_s,thigh_angle_deg,hip_height_m\n0.0,10,0.9\n0.0,11,0.9\n")
+    assert main(["experiment", "--out", str(tmp_path / "x"), "--user-gait", str(bad), *SHORT]) == 2
+    err = capsys.readouterr().err
+    assert "gait.csv" in err and len(err.strip().splitlines()) == 1
+    assert main(["experiment", "--out", str(tmp_path / "x"), "--user-gait", str(tmp_path / "none.csv")]) == 2
