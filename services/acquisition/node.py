@@ -205,10 +205,9 @@ class AcquisitionNode(Node):
         q = [qw * a[0] - qy * a[2], qw * a[1] - qy * a[3], qw * a[2] + qy * a[0], qw * a[3] + qy * a[1]]
         P["truth/leg"].put(TruthLeg(
             t=t, phase=sim.phase, swing=sim.swing_index, controller=sim.controller,
-            hip=pts["hip"].tolist(), knee=pts["knee"].tolist(), ankle=pts["ankle"].tolist(),
-            heel=pts["heel"].tolist(), toe=pts["toe"].tolist(), thigh_angle_deg=sim.thigh * R2D,
-            hip_height_m=float(pts["hip"][2]), knee_deg=sim.knee * R2D, ankle_deg=sim.ankle * R2D,
-            grf_n=sim.grf.tolist(), q=q))
+            hip=pts["hip"], knee=pts["knee"], ankle=pts["ankle"], heel=pts["heel"], toe=pts["toe"],
+            thigh_angle_deg=sim.thigh * R2D, hip_height_m=pts["hip"][2], knee_deg=sim.knee * R2D,
+            ankle_deg=sim.ankle * R2D, grf_n=sim.grf, q=q))
         events, trips = sim.drain()
         for e in events:
             P["gait/events"].put(GaitEvent(t=e.t, kind=e.kind, swing=e.swing, controller=e.controller))

@@ -26,7 +26,7 @@ PARAMS = [
     Param("gait.variability", 1.0, "", "multiplies the calibrated stride-to-stride standard deviations", 0.0, 5.0, service=A),
     # trip elicitation
     Param("trip.enabled", False, "", "lower the hip on every swing (the paper's trip-elicitation protocol)", service=A),
-    Param("trip.depth_mean_m", 0.025, "m", "mean hip drop depth", 0.0, 0.15, tunable=True, service=A),
+    Param("trip.depth_mean_m", 0.030, "m", "mean hip drop depth", 0.0, 0.15, tunable=True, service=A),
     Param("trip.depth_sd_m", 0.010, "m", "standard deviation of the drop depth", 0.0, 0.1, tunable=True, service=A),
     Param("trip.depth_max_m", 0.08, "m", "largest drop", 0.0, 0.2, service=A),
     Param("trip.onset_frac", [0.10, 0.45], "", "drop onset, uniform range, fraction of the user's swing", 0.0, 1.0, service=A),

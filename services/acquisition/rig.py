@@ -203,15 +203,16 @@ class RigSimulator:
         self.hip_fit_offset_m = self._fit_offset(self.stride)
 
         # Truth, updated every step.
-        self.hip = np.zeros(3)
+        # Per-step truth is plain floats and lists: the 1 kHz loop is Python-bound.
+        self.hip = [0.0, 0.0, 0.0]
         self.thigh = 0.0
         self.thigh_vel = 0.0
         self.thigh_acc = 0.0
-        self.hip_vel = np.zeros(3)
-        self.hip_acc = np.zeros(3)
+        self.hip_vel = [0.0, 0.0, 0.0]
+        self.hip_acc = [0.0, 0.0, 0.0]
         self.knee = self.ankle = self.knee_vel = self.ankle_vel = 0.0
-        self.points: dict[str, np.ndarray] = {}
-        self.grf = np.zeros(3)
+        self.points: dict[str, list] = {}
+        self.grf = [0.0, 0.0, 0.0]
         self.command = (0.0, 0.0, 0.0, 0.0)
 
         k0, a0 = math.radians(2.0), math.radians(-5.0)
@@ -368,24 +369,22 @@ class RigSimulator:
             "hip_acc": ha, "grf": grf, "pts": pts, "n_anchor": min(n_load, n - 1),
         }
         self._st["thigh_acc"] = np.gradient(self._st["thigh_vel"], DT)
+        S = self._st
+        self._st["rows"] = list(zip(th.tolist(), S["thigh_vel"].tolist(), S["thigh_acc"].tolist(), knee.tolist(),
+                                    ankle.tolist(), S["knee_vel"].tolist(), S["ankle_vel"].tolist(), hip.tolist(),
+                                    hv.tolist(), ha.tolist(), grf.tolist(), pts["knee"].tolist(), pts["ankle"].tolist(),
+                                    pts["heel"].tolist(), pts["toe"].tolist()))
         self.phase = "stance"
         self._stance_start_t = self.t
 
     def _apply_stance_sample(self) -> None:
         st = self._st
         i = min(st["i"], st["n"] - 1)
-        self.thigh = float(st["thigh"][i])
-        self.thigh_vel = float(st["thigh_vel"][i])
-        self.thigh_acc = float(st["thigh_acc"][i])
-        self.knee, self.ankle = float(st["knee"][i]), float(st["ankle"][i])
-        self.knee_vel, self.ankle_vel = float(st["knee_vel"][i]), float(st["ankle_vel"][i])
-        self.hip = st["pts"]["hip"][i]
-        self.hip_vel = st["hip_vel"][i]
-        self.hip_acc = st["hip_acc"][i]
-        self.points = {k: v[i] for k, v in st["pts"].items()}
-        self.grf = st["grf"][i]
+        (self.thigh, self.thigh_vel, self.thigh_acc, self.knee, self.ankle, self.knee_vel, self.ankle_vel,
+         self.hip, self.hip_vel, self.hip_acc, self.grf, knee_p, ankle_p, heel_p, toe_p) = st["rows"][i]
+        self.points = {"hip": self.hip, "knee": knee_p, "ankle": ankle_p, "heel": heel_p, "toe": toe_p}
         c = self.cid
-        pb.resetBasePositionAndOrientation(self.body, self.hip.tolist(), _quat_y(-self.thigh), physicsClientId=c)
+        pb.resetBasePositionAndOrientation(self.body, self.hip, _quat_y(-self.thigh), physicsClientId=c)
         pb.resetJointState(self.body, self.KJ, self.knee, self.knee_vel, physicsClientId=c)
         pb.resetJointState(self.body, self.AJ, self.ankle, self.ankle_vel, physicsClientId=c)
 
@@ -428,6 +427,8 @@ class RigSimulator:
         self._sw = {"n": n, "n_user": n_user, "i": -1, "thigh": th, "thigh_vel": thv,
                     "thigh_acc": np.gradient(thv, DT), "x": x, "z": z, "vx": vx, "vz": vz,
                     "ax": ax, "az": np.gradient(vz, DT), "user_swing_s": user_swing_s}
+        for k in ("thigh", "thigh_vel", "thigh_acc", "x", "z", "vx", "vz", "ax", "az"):
+            self._sw[k] = np.asarray(self._sw[k], float).tolist()
         self.phase = "swing"
         self.controller = self.next_controller
         self.swing_index += 1
@@ -453,13 +454,11 @@ class RigSimulator:
                 best, pos = fn, cp[5]
         if f < self.p.contact_force_n:
             return None
-        # Which end of the sole: the contact's position along the foot from the ankle.
-        ank, toe = self.points["ankle"], self.points["toe"]
-        heel = self.points["heel"]
-        axis = toe - heel
-        s = float(np.dot(np.asarray(pos) - heel, axis) / np.dot(axis, axis))
-        point = "toe" if s * (self.leg.heel_back_m + self.leg.toe_forward_m) > self.leg.heel_back_m + self._sole_mid else "heel"
-        del ank
+        # Which end of the sole: the contact's position along the heel→toe line.
+        heel, toe = self.points["heel"], self.points["toe"]
+        ax_, az_ = toe[0] - heel[0], toe[2] - heel[2]
+        u = ((pos[0] - heel[0]) * ax_ + (pos[2] - heel[2]) * az_) / (ax_ * ax_ + az_ * az_)
+        point = "toe" if u > 0.5 else "heel"
         return f, point, list(pos)
 
     def _swing_step(self, command) -> None:
@@ -471,10 +470,10 @@ class RigSimulator:
         self.thigh = float(sw["thigh"][i])
         self.thigh_vel = float(sw["thigh_vel"][i])
         self.thigh_acc = float(sw["thigh_acc"][i])
-        self.hip = np.array([sw["x"][i], 0.0, sw["z"][i]])
-        self.hip_vel = np.array([sw["vx"][i], 0.0, sw["vz"][i]])
-        self.hip_acc = np.array([sw["ax"][i], 0.0, sw["az"][i]])
-        pb.resetBasePositionAndOrientation(self.body, self.hip.tolist(), _quat_y(-self.thigh), physicsClientId=c)
+        self.hip = [sw["x"][i], 0.0, sw["z"][i]]
+        self.hip_vel = [sw["vx"][i], 0.0, sw["vz"][i]]
+        self.hip_acc = [sw["ax"][i], 0.0, sw["az"][i]]
+        pb.resetBasePositionAndOrientation(self.body, self.hip, _quat_y(-self.thigh), physicsClientId=c)
         if callable(command):
             command = command(self.swing_time)
         if command is None:
@@ -492,12 +491,12 @@ class RigSimulator:
         (qk, vk, _, _), (qa, va, _, _) = pb.getJointStates(self.body, [self.KJ, self.AJ], physicsClientId=c)
         self.knee, self.knee_vel, self.ankle, self.ankle_vel = qk, vk, qa, va
         ls = pb.getLinkStates(self.body, self.link_ids, computeForwardKinematics=1, physicsClientId=c)
-        self.points = {"hip": self.hip, "knee": np.array(ls[0][4]), "ankle": np.array(ls[1][4]),
-                       "heel": np.array(ls[2][4]), "toe": np.array(ls[3][4])}
+        self.points = {"hip": self.hip, "knee": list(ls[0][4]), "ankle": list(ls[1][4]),
+                       "heel": list(ls[2][4]), "toe": list(ls[3][4])}
         contact = self._contact()
-        self.grf = np.zeros(3)
+        self.grf = [0.0, 0.0, 0.0]
         if contact is not None:
-            self.grf = self._contact_force()
+            self.grf = self._contact_force().tolist()
         if not self._cleared:
             low = min(self.points["heel"][2], self.points["toe"][2])
             self._cleared = (low > 0.002 and contact is None) or self.swing_time >= 0.06
@@ -566,7 +565,7 @@ class RigSimulator:
             self.stride, self.next_stride = self.next_stride, self.source.next_stride()
             self.k = 0
         pos = np.array(self.points[point], float)
-        self._begin_stance(self.hip.copy(), self.thigh, self.knee, self.ankle, float(self.hip_vel[0]),
+        self._begin_stance(np.array(self.hip, float), self.thigh, self.knee, self.ankle, float(self.hip_vel[0]),
                            float(self.hip_vel[2]), pivot=point, pivot_pos=pos)
         # From this tick on the truth is the planted leg (the swing step left the sole a
         # fraction of a millimetre inside pybullet's soft contact).

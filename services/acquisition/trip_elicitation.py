@@ -29,7 +29,7 @@ from services.acquisition.gait_model import cfg_get, smoothstep
 
 @dataclass(frozen=True)
 class ElicitationParams:
-    depth_mean_m: float = 0.025
+    depth_mean_m: float = 0.030
     depth_sd_m: float = 0.010
     depth_max_m: float = 0.08
     onset_frac: tuple[float, float] = (0.10, 0.45)
