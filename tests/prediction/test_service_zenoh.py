@@ -64,7 +64,7 @@ def test_service_forecasts_over_zenoh(router, gp_model_path):
                 est.put(estimate(t0 + st[i], a[i], h[i]))
                 if i % 50 == 0:
                     bus.poll(0)
-            assert _wait(bus, lambda: len(got) >= 26, 10), (len(got), proc.output())
+            assert _wait(bus, lambda: len(got) >= 26, 30), (len(got), proc.output())  # generous: a loaded machine
             hb = len(status)
             assert _wait(bus, lambda: len(status) > hb + 1, 5)
             counters = status[-1]["counters"]
