@@ -13,9 +13,11 @@ stays C² and the IMU sees no impulse.  A drop that has not recovered by the
 end of the swing simply continues into the landing: the user is still low
 when the foot comes down, which is what produces toe strikes.
 
-The default distributions were calibrated (``bench/bench_acquisition.py``
-and the report) so that the minimum-jerk baseline trips on 30–50% of elicited
-swings, as in the paper (≈ 44%).
+The default distributions were calibrated with
+:mod:`services.acquisition.calibrate_trips` (5 seeds × 1 simulated minute) so
+that the minimum-jerk baseline trips on 30–50% of elicited swings, as in the
+paper (≈ 44%); the onset and hold ranges are wide enough that some drops last
+into the landing, which gives toe strikes with a flexed knee as well as scuffs.
 """
 from __future__ import annotations
 

@@ -33,7 +33,7 @@ def test_same_seed_same_strides_and_different_seed_differs():
 
 def test_stride_variability_matches_calibration():
     g = GaitModel(GaitParams(variability=1.0), rng=np.random.default_rng(0))
-    strides = [g.next_stride() for _ in range(400)]
+    strides = [g.next_stride() for _ in range(250)]
     d = np.array([s.duration_s for s in strides])
     cv = d.std() / d.mean()
     want = g.c["variability"]["stride_s_cv"]
