@@ -268,7 +268,10 @@ class SwingPlanner:
         else:
             res = self._joint(t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds)
         # the predicted clearance of what we return (forecast mean), over the ground samples
-        kv, av = res.knee.eval(ts[ground]), res.ankle.eval(ts[ground])
+        if "knee_vals" in res.detail:
+            kv, av = res.detail.pop("knee_vals")[ground], res.detail.pop("ankle_vals")[ground]
+        else:
+            kv, av = res.knee.eval(ts[ground]), res.ankle.eval(ts[ground])
         if kv.size:
             z = np.minimum(point_height(self.leg, thigh[ground], zh[ground], kv, av, "toe"),
                            point_height(self.leg, thigh[ground], zh[ground], kv, av, "heel"))
@@ -329,10 +332,12 @@ class SwingPlanner:
         if sol is None or not sol.ok:
             self.qp_failures += 1
             spline, status = last, "reused"
+            vals = last.eval(ts)
         else:
             spline = var.spline(sol.x)
+            vals = var.rows(ts, 0, 18) @ sol.x      # θ at the samples, from the cached rows
         info = JointPlanBounds(bset, path, lower, upper)
-        return spline, status, info, qp_ms, n_qp, path.reason
+        return spline, status, info, qp_ms, n_qp, path.reason, vals
 
     def _soft_targets(self, joint, bset, ts, thigh, zh, other, margin, ref_vals, lim, t0, tf):
         """Per-sample bounds for the soft solve when no region path exists.
@@ -371,10 +376,9 @@ class SwingPlanner:
         margin = self._margin(thigh, zh, sth, szh, knee_prev, ankle_prev)
         # one coefficient layout for both joints: the sample rows are built once per cycle
         var = JointVar("joint", knots)
-        ankle, st_a, info_a, qa, na, why_a = self._solve_joint(
+        ankle, st_a, info_a, qa, na, why_a, ankle_vals = self._solve_joint(
             "ankle", t0, tf, ts, ground, var, thigh, zh, knee_prev, margin, as_, aF, ref.ankle, self.ankle)
-        ankle_vals = ankle.eval(ts)
-        knee, st_k, info_k, qk, nk, why_k = self._solve_joint(
+        knee, st_k, info_k, qk, nk, why_k, knee_vals = self._solve_joint(
             "knee", t0, tf, ts, ground, var, thigh, zh, ankle_vals, margin, ks, kF, ref.knee, self.knee)
         statuses = (st_a, st_k)
         status = "reused" if "reused" in statuses else ("soft" if "soft" in statuses else "ok")
@@ -384,7 +388,8 @@ class SwingPlanner:
             self.knee = knee
         note = "; ".join(f"{j}: {w}" for j, w in (("ankle", why_a), ("knee", why_k)) if w)
         return PlanResult(self.knee, self.ankle, status, t0, tf, ts, info_k, info_a, qa + qk, na + nk,
-                          reference=ref, note=note, detail={"ankle": st_a, "knee": st_k})
+                          reference=ref, note=note,
+                          detail={"ankle": st_a, "knee": st_k, "knee_vals": knee_vals, "ankle_vals": ankle_vals})
 
     # ------------------------------------------------------------ both joints (joint)
     def _joint(self, t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds) -> PlanResult:

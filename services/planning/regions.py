@@ -37,6 +37,7 @@ class Region:
     k1: int          # last sample index (exclusive)
     lo: np.ndarray   # (k1 − k0,) rad
     hi: np.ndarray
+    col: int = 0     # its column in the per-sample interval arrays
 
     def contains(self, k: int, theta: float) -> bool:
         i = k - self.k0
@@ -91,7 +92,7 @@ def build_regions(lo: np.ndarray, hi: np.ndarray) -> list[Region]:
     for s in range(len(cuts) - 1):
         k0, k1 = cuts[s], cuts[s + 1]
         for j in range(counts[k0]):
-            regions.append(Region(s, k0, k1, lo[k0:k1, j].copy(), hi[k0:k1, j].copy()))
+            regions.append(Region(s, k0, k1, lo[k0:k1, j].copy(), hi[k0:k1, j].copy(), j))
     return regions
 
 
@@ -103,6 +104,25 @@ def region_cost(r: Region, dts: np.ndarray, ref: np.ndarray, volume_weight: floa
     # mean of (θ − ref)² for θ uniform in [lo, hi]
     msq = ((hi - rr) ** 3 - (lo - rr) ** 3) / (3 * w)
     return float(msq.mean()), volume_weight * float(w @ dts[r.k0:r.k1])
+
+
+def _region_costs(regions: list[Region], ts: np.ndarray, lo: np.ndarray, hi: np.ndarray, ref: np.ndarray,
+                  volume_weight: float) -> list[float]:
+    """:func:`region_cost` (average squared angle − volume) of every region, from one pass over the samples."""
+    dt = np.diff(ts)
+    dts = np.append(dt, dt[-1] if dt.size else 1.0)
+    w = np.maximum(hi - lo, 1e-12)
+    r = ref[:, None]
+    msq = np.nan_to_num(((hi - r) ** 3 - (lo - r) ** 3) / (3 * w))
+    vol = np.nan_to_num(w * dts[:, None])
+    z = np.zeros((1, lo.shape[1]))
+    cm = np.concatenate([z, np.cumsum(msq, axis=0)]).tolist()
+    cv = np.concatenate([z, np.cumsum(vol, axis=0)]).tolist()
+    out = []
+    for g in regions:
+        j, k0, k1 = g.col, g.k0, g.k1
+        out.append((cm[k1][j] - cm[k0][j]) / (k1 - k0) - volume_weight * (cv[k1][j] - cv[k0][j]))
+    return out
 
 
 def _overlap(a: Region, b: Region) -> bool:
@@ -156,12 +176,8 @@ def choose_path(ts: np.ndarray, lo: np.ndarray, hi: np.ndarray, theta0: float, t
             return RegionPath(regions, [], nan, nan, nan, nan, start_inside,
                               "no sequence of overlapping regions reaches the landing angle")
     else:
-        dt = np.diff(ts)
-        dts = np.append(dt, dt[-1] if dt.size else 1.0)
-        costs = np.empty(nr)
-        for i, r in enumerate(regions):
-            avg, vol = region_cost(r, dts, ref, volume_weight)
-            costs[i] = avg - vol
+        costs = np.asarray(_region_costs(regions, ts, np.asarray(lo, float), np.asarray(hi, float), ref,
+                                         volume_weight))
         # every path visits one region per stage, so a common shift keeps the best path
         wts = (costs + (1e-6 - min(0.0, float(costs.min())))).tolist()
         # CSR built directly: node nr is the virtual source; edges go stage s → s + 1

@@ -360,8 +360,9 @@ class SplineQP:
         G_all = np.vstack(rows) if rows else np.zeros((0, n))
         hl = np.concatenate(lo_all) if lo_all else np.zeros(0)
         hu = np.concatenate(hi_all) if hi_all else np.zeros(0)
-        finite = (np.isfinite(Pf).all() and np.isfinite(cf).all() and np.isfinite(Af).all()
-                  and np.isfinite(b).all() and np.isfinite(G_all).all()
+        # P, A and G are finite constants times finite powers of the span; what can carry a
+        # NaN in from outside is the state (b), the reference (c) and the bounds (h_l, h_u)
+        finite = (np.isfinite(cf).all() and np.isfinite(b).all()
                   and not np.isnan(hl).any() and not np.isnan(hu).any())
         if not finite:
             return QPSolution(None, "non-finite problem data", 0.0, soft)

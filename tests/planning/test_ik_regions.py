@@ -195,3 +195,16 @@ def test_landing_angle_outside_final_regions():
     ts, lo, hi = _disjoint_case()
     rp = choose_path(ts, lo, hi, 0.5, 3.0)
     assert not rp.ok and "landing" in rp.reason
+
+
+def test_vectorised_region_costs_match_per_region_costs():
+    from services.planning.regions import _region_costs, region_cost
+    ts, lo, hi = _disjoint_case()
+    ref = np.linspace(0.2, 1.1, ts.size)
+    regs = build_regions(lo, hi)
+    dt = np.diff(ts)
+    dts = np.append(dt, dt[-1])
+    fast = _region_costs(regs, ts, lo, hi, ref, 0.7)
+    for r, f in zip(regs, fast):
+        avg, vol = region_cost(r, dts, ref, 0.7)
+        assert f == pytest.approx(avg - vol, rel=1e-12, abs=1e-12)
