@@ -21,10 +21,11 @@ One :meth:`LegEKF.step` per 1 kHz sample:
 Deviations from the paper, and why:
 
 * The tilt noise of eq. 8 is σ_a/g (the accelerometer is normalised, so h1 and
-  z1 are unit vectors), inflated by ``accel_dyn_gain``·|‖a‖ − g| and
-  ``accel_gyro_gain``·‖ω‖, and scaled by √(τ/Δt) for the correlation time τ
-  of the thigh's own acceleration: otherwise that acceleration, which is not
-  white noise, would be read as tilt.
+  z1 are unit vectors).  In the thigh's sagittal axes (x, z) it is inflated by
+  (``accel_dyn_gain``·|‖a‖ − g| + ``accel_gyro_gain``·‖ω‖)/g, scaled by
+  √(τ/Δt) for the correlation time τ of the thigh's own acceleration: that
+  acceleration lies in the sagittal plane and is not white noise, so it would
+  otherwise be read as pitch.  The lateral axis keeps σ_a/g and observes roll.
 * Zero yaw (eq. 17) is imposed on the *thigh* frame, R_OI R_TIᵀ; with the
   default IMU mounting (R_TI = I) it is exactly eq. 17.
 * Eq. 18 (toe x, y = 0) uses the same window as eq. 12: before foot-flat the
@@ -58,7 +59,7 @@ class EKFParams:
     """Tuning of :class:`LegEKF`, SI units and radians (see ``services/estimation/params.py``)."""
 
     sigma_gyro: float = 0.02
-    sigma_accel: float = 0.3
+    sigma_accel: float = 0.1
     sigma_lidar: float = 0.01
     sigma_foot: float = 0.005
     accel_dyn_gain: float = 2.0
@@ -454,13 +455,23 @@ class LegEKF:
         Hs, ys, rs, blocks = [], [], [], []
 
         if imu_ok and not sat and an > 0.2 * pr.gravity:
-            # eq. 8: normalised accelerometer against the third row of R_OI
-            s_dir = (pr.sigma_accel + pr.accel_dyn_gain * abs(an - pr.gravity) + pr.accel_gyro_gain * gn) \
-                / pr.gravity * self._corr
+            # eq. 8: normalised accelerometer against the third row of R_OI, expressed in thigh axes
+            # (R_TI z vs R_TI h, a constant rotation) so that R can be diagonal there: the thigh's own
+            # acceleration (swing about the hip, stance about the ankle) lies in its sagittal x–z plane,
+            # so only those two axes get the dynamic inflation; the lateral axis keeps σ_a/g.
+            # The sensor noise is white (σ_a/g per sample); the dynamic part is correlated over
+            # accel_corr_time_s, hence its √(τ/Δt) scaling.
+            s_lat = pr.sigma_accel / pr.gravity
+            s_dyn = (pr.accel_dyn_gain * abs(an - pr.gravity) + pr.accel_gyro_gain * gn) / pr.gravity * self._corr
+            s_sag = math.sqrt(s_lat * s_lat + s_dyn * s_dyn)
             Jg = fk.gravity_jac(q)
-            H1 = [Jg[i] + _ZERO6 for i in range(3)]
-            y1 = [a3[0] / an - R[6], a3[1] / an - R[7], a3[2] / an - R[8]]
-            self._add("accel", H1, y1, s_dir * s_dir, pr.gate_accel, Hs, ys, rs, blocks)
+            e = (a3[0] / an - R[6], a3[1] / an - R[7], a3[2] / an - R[8])
+            T = self.fast.RTI
+            H1 = [[T[3 * i] * Jg[0][j] + T[3 * i + 1] * Jg[1][j] + T[3 * i + 2] * Jg[2][j] for j in range(4)]
+                  + _ZERO6 for i in range(3)]
+            y1 = list(fk.matvec(T, e))
+            self._add("accel", H1, y1, [s_sag * s_sag, s_lat * s_lat, s_sag * s_sag], pr.gate_accel,
+                      Hs, ys, rs, blocks)
         else:
             C["accel_skipped"] += 1
 
@@ -559,7 +570,7 @@ class LegEKF:
         blocks.append([name, len(ys), len(y), True, gate])
         Hs.extend(H)
         ys.extend(y)
-        rs.extend([r] * len(y))
+        rs.extend(r if isinstance(r, list) else [r] * len(y))
 
     def _gate_all(self, S: np.ndarray, ys: list, blocks: list) -> bool:
         """Mahalanobis gate of each block, d² = yᵀ (H Σ Hᵀ + R)⁻¹ y ≤ gate (the diagonal block of S).

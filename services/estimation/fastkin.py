@@ -61,6 +61,7 @@ class FastLeg:
         self.Lt, self.Ls = p.thigh_length_m, p.shank_length_m
         self.ah, self.hb, self.tf = p.ankle_height_m, p.heel_back_m, p.toe_forward_m
         self.RTIt = tuple(float(v) for v in model.R_TI.T.ravel())
+        self.RTI = tuple(float(v) for v in model.R_TI.ravel())
         self.rI = tuple(float(v) for v in model.r_I)
         self.lid = tuple(float(v) for v in model.lidar_in_imu)
         self.beam = tuple(float(v) for v in model.beam_in_imu)

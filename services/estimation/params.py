@@ -13,7 +13,7 @@ PARAMS = [
     # noises (eqs. 2, 14, 15)
     Param("ekf.sigma_gyro_rps", 0.02, "rad/s", "σ_ω: gyro noise std in the process noise Q (eq. 2)",
           1e-5, 5.0, tunable=True, service=_S),
-    Param("ekf.sigma_accel_mps2", 0.3, "m/s²", "σ_a: accelerometer noise std, in Q (eq. 2) and, divided by g, "
+    Param("ekf.sigma_accel_mps2", 0.1, "m/s²", "σ_a: accelerometer noise std, in Q (eq. 2) and, divided by g, "
           "the tilt-direction noise of eq. 8 (eqs. 14-15)", 1e-4, 20.0, tunable=True, service=_S),
     Param("ekf.sigma_lidar_m", 0.01, "m", "σ_ℓ: LIDAR range noise std (eqs. 14-15)", 1e-5, 1.0,
           tunable=True, service=_S),
