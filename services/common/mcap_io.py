@@ -27,6 +27,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+import struct
+import zlib
 from struct import error as struct_error
 from typing import Any, Iterable, Iterator
 
@@ -264,66 +266,178 @@ _DECODERS: dict[type, msgspec.json.Decoder] = {}
 _ANY = msgspec.json.Decoder()
 
 
+# ---------------------------------------------------------------- fast record scanner
+# The mcap package parses every record into an object (several Python calls per message); reading a
+# session that way costs ~100 µs/message.  This scanner walks the records with struct.unpack_from on
+# the decompressed chunk bytes.  It reads only what the analysis needs (schemas are not needed:
+# the type comes from the topic map) and stops, like the stream reader, where the file is cut short.
+_U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_REC = struct.Struct("<BQ")
+_MSG = struct.Struct("<HIQQ")
+_CHUNK = struct.Struct("<QQQI")
+_OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_FOOTER, _OP_METADATA = 0x04, 0x05, 0x06, 0x02, 0x0C
+
+
+class _Cut(Exception):
+    """The data ends inside a record."""
+
+
+def _str(buf, off: int) -> tuple[str, int]:
+    (n,) = _U32.unpack_from(buf, off)
+    off += 4
+    if off + n > len(buf):
+        raise _Cut
+    return bytes(buf[off:off + n]).decode("utf-8", "replace"), off + n
+
+
+def _channel(body) -> tuple[int, str, str]:
+    cid, _sid = struct.unpack_from("<HH", body, 0)
+    topic, off = _str(body, 4)
+    enc, off = _str(body, off)
+    return cid, topic, enc
+
+
+def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    if compression == "":
+        return data
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(data)
+    raise ValueError(f"unsupported chunk compression {compression!r}")
+
+
+def _metadata(body) -> tuple[str, dict[str, str]]:
+    name, off = _str(body, 0)
+    (n,) = _U32.unpack_from(body, off)
+    off += 4
+    stop = off + n
+    out = {}
+    while off < stop:
+        k, off = _str(body, off)
+        v, off = _str(body, off)
+        out[k] = v
+    return name, out
+
+
+def _scan(path: Path, stats: ReadStats, want_metadata: bool = False, want_chunks: bool = True) -> Iterator[tuple]:
+    """("channel", id, topic, encoding) | ("messages", [(channel, log_time, data), ...]) |
+    ("metadata", name, {str: str}) in file order."""
+    import mmap
+
+    with _open(path) as fh:
+        try:
+            mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        except ValueError:  # empty file after the magic check cannot happen; keep it safe
+            return
+        with mm:
+            buf = memoryview(mm)
+            end = len(buf)
+            off = 8
+            complete = False
+            try:
+                while off + 9 <= end:
+                    op, length = _REC.unpack_from(buf, off)
+                    body_at = off + 9
+                    if body_at + length > end:
+                        raise _Cut
+                    if op == _OP_CHANNEL:
+                        yield ("channel", *_channel(buf[body_at:body_at + length]))
+                    elif op == _OP_CHUNK and want_chunks:
+                        _s, _e, usize, crc = _CHUNK.unpack_from(buf, body_at)
+                        comp, o = _str(buf, body_at + 28)
+                        (rlen,) = _U64.unpack_from(buf, o)
+                        o += 8
+                        if o + rlen > body_at + length:
+                            raise _Cut
+                        try:
+                            data = _decompress(comp, bytes(buf[o:o + rlen]), usize)
+                            if crc and zlib.crc32(data) != crc:
+                                raise ValueError("chunk CRC mismatch")
+                        except Exception as e:  # noqa: BLE001 - a damaged chunk is skipped, the rest is read
+                            stats.errors.append(f"{path}: a damaged chunk was skipped ({type(e).__name__})")
+                        else:
+                            yield from _chunk_records(data, path, stats)
+                    elif op == _OP_MESSAGE:
+                        cid, _seq, lt, _pt = _MSG.unpack_from(buf, body_at)
+                        yield ("messages", [(cid, lt, bytes(buf[body_at + 22:body_at + length]))])
+                    elif op == _OP_METADATA and want_metadata:
+                        yield ("metadata", *_metadata(buf[body_at:body_at + length]))
+                    elif op == _OP_FOOTER:
+                        complete = True
+                        break
+                    off = body_at + length
+            except (_Cut, struct_error):
+                stats.errors.append(f"{path}: cut short after the last complete record")
+            finally:
+                del buf
+            if not complete:
+                stats.truncated.append(str(path))
+
+
+def _chunk_records(data: bytes, path, stats: ReadStats) -> Iterator[tuple]:
+    msgs = []
+    off, end = 0, len(data)
+    unpack_rec, unpack_msg = _REC.unpack_from, _MSG.unpack_from
+    try:
+        while off + 9 <= end:
+            op, length = unpack_rec(data, off)
+            b = off + 9
+            if op == _OP_MESSAGE:
+                cid, _seq, lt, _pt = unpack_msg(data, b)
+                msgs.append((cid, lt, data[b + 22:b + length]))
+            elif op == _OP_CHANNEL:
+                if msgs:
+                    yield ("messages", msgs)
+                    msgs = []
+                yield ("channel", *_channel(memoryview(data)[b:b + length]))
+            off = b + length
+    except (_Cut, struct_error):
+        stats.errors.append(f"{path}: a damaged chunk was cut short")
+    if msgs:
+        yield ("messages", msgs)
+
+
 def _file_messages(path, topics: set[str] | None, decode: bool, stats: ReadStats) -> Iterator[tuple]:
     """(log_time, seq, rig, topic, msg) of one file, sorted by log time within each chunk."""
-    channels: dict[int, tuple[str, str, str, type | None]] = {}
-    n = 0
-
+    channels: dict[int, tuple[str, str, str, Any, bool]] = {}   # id → key, rig, topic, decoder, wanted
     prefixes = tuple(t[:-1] for t in topics if t.endswith("*")) if topics else ()
-    wanted: dict[str, bool] = {}
-
-    def want(key: str, topic: str) -> bool:
-        if topics is None:
-            return True
-        w = wanted.get(key)
-        if w is None:
-            w = wanted[key] = (key in topics or topic in topics
-                               or any(key.startswith(p) or topic.startswith(p) for p in prefixes))
-        return w
-
-    def convert(msg: Message):
-        ch = channels.get(msg.channel_id)
-        if ch is None:
-            return None
-        key, rig, topic, tp = ch
-        if not want(key, topic):
-            return None
-        if not decode:
-            return rig, topic, bytes(msg.data)
-        try:
-            obj = _decoder(tp).decode(msg.data) if tp is not None else _ANY.decode(msg.data)
-        except (msgspec.DecodeError, msgspec.ValidationError, UnicodeDecodeError):
-            stats.undecodable[key] = stats.undecodable.get(key, 0) + 1
-            return None
-        return rig, topic, obj
-
-    for rec in iter_records(path, stats, emit_chunks=True):
-        if isinstance(rec, Channel):
-            rig, topic = _split(rec.topic)
-            channels[rec.id] = (rec.topic, rig, topic, topic_type(rec.topic) if rec.message_encoding == "json" else None)
-        elif isinstance(rec, Chunk):
-            try:
-                inner = breakup_chunk(rec, validate_crc=True)
-            except Exception as e:  # a damaged chunk: skip it, keep going
-                stats.errors.append(f"{path}: a damaged chunk was skipped ({type(e).__name__})")
+    n = 0
+    undec = stats.undecodable
+    errors = (msgspec.DecodeError, msgspec.ValidationError, UnicodeDecodeError)
+    for item in _scan(Path(path), stats):
+        if item[0] == "channel":
+            _, cid, key, enc = item
+            rig, topic = _split(key)
+            w = topics is None or key in topics or topic in topics or any(
+                key.startswith(p) or topic.startswith(p) for p in prefixes)
+            tp = topic_type(key) if enc == "json" else None
+            channels[cid] = (key, rig, topic, _decoder(tp) if tp is not None else _ANY, w)
+            continue
+        batch = []
+        for cid, lt, data in item[1]:
+            ch = channels.get(cid)
+            if ch is None or not ch[4]:
                 continue
-            batch = []
-            for r in inner:
-                if isinstance(r, Channel):
-                    rig, topic = _split(r.topic)
-                    channels[r.id] = (r.topic, rig, topic, topic_type(r.topic) if r.message_encoding == "json" else None)
-                elif isinstance(r, Message):
-                    c = convert(r)
-                    if c is not None:
-                        batch.append((r.log_time, n, *c))
-                        n += 1
+            if decode:
+                try:
+                    obj = ch[3].decode(data)
+                except errors:
+                    undec[ch[0]] = undec.get(ch[0], 0) + 1
+                    continue
+            else:
+                obj = bytes(data)
+            batch.append((lt, n, ch[1], ch[2], obj))
+            n += 1
+        if len(batch) > 1:
             batch.sort(key=lambda x: (x[0], x[1]))
-            yield from batch
-        elif isinstance(rec, Message):
-            c = convert(rec)
-            if c is not None:
-                yield (rec.log_time, n, *c)
-                n += 1
+        yield from batch
 
 
 def read_messages(paths: str | os.PathLike | Iterable[str | os.PathLike], topics: Iterable[str] | None = None,
@@ -352,11 +466,11 @@ def read_messages(paths: str | os.PathLike | Iterable[str | os.PathLike], topics
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:
-    """Every metadata record of a recording, by name (a later record of the same name wins)."""
+    """Every metadata record of a recording, by name (a later record of the same name wins); crash tolerant."""
     out: dict[str, dict[str, str]] = {}
-    for rec in iter_records(path, ReadStats()):
-        if isinstance(rec, Metadata):
-            out[rec.name] = dict(rec.metadata)
+    for item in _scan(Path(path), ReadStats(), want_metadata=True, want_chunks=False):
+        if item[0] == "metadata":
+            out[item[1]] = item[2]
     return out
 
 
