@@ -190,9 +190,13 @@ class Session:
         st = mcap_io.ReadStats()
         msgs = mcap_io.read_messages(path, topics=[*ANALYSIS_TOPICS, "status/*"], stats=st)
 
-        def filt():
+        chosen = [rig]
+
+        def filt():  # one rig per session: the one asked for, else the first one in the file
             for rg, topic, msg, lt in msgs:
-                if rig is None or rg == rig:
+                if chosen[0] is None and rg:
+                    chosen[0] = rg
+                if rg == chosen[0]:
                     yield rg, topic, msg, lt
 
         s = cls.from_messages(filt(), name=Path(path).stem, metadata=mcap_io.read_metadata(path),

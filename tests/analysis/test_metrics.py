@@ -226,3 +226,17 @@ def test_counterfactual_toe_first_landing(cfg):
                                                              swing_duration_s=0.4), int(t0 * 1e9)))
     w = metrics.swing_records([Session.from_messages(msgs)], cfg)[0]
     assert w.cf_contact is True and w.cf_clearance_m > 0.005   # no contact before the landing phase, yet a trip
+
+
+def test_one_rig_per_session(tmp_path, cfg):
+    msgs = build(truth_specs())
+    p = tmp_path / "two.mcap"
+    with mcap_io.McapWriter(p) as w:
+        for rig, topic, msg, lt in msgs:
+            w.write(f"swingsafe/{rig}/{topic}", msg, lt)
+            w.write(f"swingsafe/sim1/{topic}", msg, lt)
+    a = Session.load(p)
+    b = Session.load(p, rig="sim1")
+    assert (a.rig, b.rig) == ("sim0", "sim1")
+    assert metrics.analyze([a], cfg, estimation=False)["minjerk"]["swings"] == 3
+    assert metrics.analyze([b], cfg, estimation=False)["minjerk"]["swings"] == 3
