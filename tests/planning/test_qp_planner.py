@@ -196,3 +196,22 @@ def test_uncertainty_margin_raises_clearance_in_joint_mode():
                          res.knee.eval(ts), res.ankle.eval(ts))
         clear[unc] = float(np.min(np.minimum(P["toe"][:, 2], P["heel"][:, 2])))
     assert clear["on"] > clear["off"] + 0.005
+
+
+@pytest.mark.parametrize("mode", ["alternating", "joint"])
+def test_planner_output_meets_start_and_landing_states(mode):
+    sw = synthetic_swing(0.05)
+    sp = SwingPlanner(params=PlannerParams(mode=mode))
+    i = 70
+    res = _plan_once(sp, sw, i=i)
+    assert res.status == "ok"
+    t0, tf = res.swing_time_s, res.swing_duration_s
+    ref = res.reference
+    for s, r in ((res.knee, ref.knee), (res.ankle, ref.ankle)):
+        # start: the state handed in (θ, ω measured; α from the plan in force, here the baseline)
+        for d in range(3):
+            assert s.eval(t0, d) == pytest.approx(r.eval(t0, d), abs=1e-9 * max(1.0, abs(r.eval(t0, d))))
+        assert s.eval(tf) == pytest.approx(r.eval(tf), abs=1e-9)
+        assert abs(s.eval(tf - 1e-13, 1)) < 1e-8
+    # the predicted clearance over the constrained half holds (joint: within the SQP tolerance)
+    assert res.clearance_min_m >= -sp.p.sqp_tol_m
