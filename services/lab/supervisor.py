@@ -209,6 +209,27 @@ class Supervisor:
                 c.log = None
         return codes
 
+    def restart(self, name: str, timeout_s: float = 2.0) -> None:
+        """A planned restart (new configuration): stop ``name`` and start it again at once.
+
+        Not a crash: the backoff and the restart counter are untouched; the events are
+        ``planned_restart`` and ``start``.
+        """
+        c = self.children[name]
+        if c.proc is not None:
+            pid = c.proc.pid
+            _killpg(pid, signal.SIGTERM)
+            try:
+                c.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                _killpg(pid, signal.SIGKILL)
+                c.proc.wait()
+            _killpg(pid, signal.SIGKILL)
+            self._emit(Event(self.clock(), name, "planned_restart", pid, c.proc.returncode, c.restarts))
+            c.proc = None
+        if not self.stopping:
+            self._spawn(c, self.clock())
+
     def pids(self) -> dict[str, int]:
         return {n: c.proc.pid for n, c in self.children.items() if c.proc is not None and c.proc.poll() is None}
 

@@ -133,6 +133,7 @@ class LabPlan:
             self.passcode, self.passcode_created = cfg["dashboard.passcode"], False
         else:
             self.passcode, self.passcode_created = _read_or_make(self.state / "passcode", _new_passcode)
+        self.gp_model, self.gp_train = self._gp_model()
         if self.security == "lab":
             from services.lab.provision import provision
 
@@ -143,6 +144,16 @@ class LabPlan:
         else:
             self.secrets_dir = None
             self.endpoint = f"tcp/127.0.0.1:{self.router_port}"
+
+    def _gp_model(self) -> tuple[Path | None, bool]:
+        """(model file for the prediction service, whether up must train it first)."""
+        cfg = self.cfg
+        if "prediction" not in self.services or "gp.model_path" not in cfg._reg:
+            return None, False
+        if cfg["gp.model_path"]:
+            return Path(cfg["gp.model_path"]).resolve(), False
+        path = Path(cfg["lab.gp_model"]).resolve() if cfg["lab.gp_model"] else self.state / "gp-default.json"
+        return path, not path.exists()
 
     @property
     def url(self) -> str:
@@ -161,6 +172,8 @@ class LabPlan:
         c = self.cfg.copy()
         c.update(self.bus_overrides(name))
         c.set("dashboard.port", self.port)
+        if name == "prediction" and self.gp_model is not None and self.gp_model.exists():
+            c.set("gp.model_path", str(self.gp_model))
         if name == "dashboard":
             c.set("dashboard.passcode", self.passcode)
         else:
@@ -186,6 +199,11 @@ class LabPlan:
         else:
             router += ["--listen", self.endpoint]
         out = [ChildSpec("router", router, env=env, stop_stage=1)]
+        if self.gp_train:
+            out.append(ChildSpec("gp-train", [sys.executable, "-m", "services.lab.train_default",
+                                              "--out", str(self.gp_model),
+                                              "--config", str(self.child_config("gp-train"))],
+                                 env=env, restart=False))
         for name in self.services:
             out.append(ChildSpec(name, [sys.executable, "-m", "services.cli", "service", name,
                                         "--config", str(self.child_config(name))], env=env))
@@ -216,6 +234,8 @@ class LabStatus:
             self.bus = None
 
     def event(self, ev) -> None:
+        if ev.kind == "exit" and ev.name == "gp-train" and ev.returncode == 0:
+            return                      # a one-shot that finished, not a crash
         if ev.kind == "exit":
             self.crashes += 1
             self.last_error = ev.describe()
@@ -230,6 +250,8 @@ class LabStatus:
 
         st = sup.status()
         counters: dict[str, float] = {"crashes": float(self.crashes)}
+        if "gp-train" in st:
+            counters["gp_training"] = 1.0 if st.pop("gp-train")["alive"] else 0.0
         for n, s in st.items():
             counters[f"restarts.{n}"] = float(s["restarts"])
             counters[f"alive.{n}"] = 1.0 if s["alive"] else 0.0
@@ -286,11 +308,29 @@ def run(args, cfg) -> int:
         print(f"  clinician passcode: {plan.passcode}"
               + ("  (new; kept in " + str(plan.state / "passcode") + ")" if plan.passcode_created else ""),
               flush=True)
+        if plan.gp_train:
+            print(f"  training the GP model of the default user (first start only, about 30 s) into "
+                  f"{plan.gp_model}; until then reactive swings fall back to minimum jerk", flush=True)
         print(f"  logs: {plan.log_dir}    Ctrl-C stops everything", flush=True)
         hb = 1.0 / cfg["lab.status_hz"]
         next_hb = [time.monotonic()]
 
+        gp_done = [not plan.gp_train]
+
         def tick():
+            if not gp_done[0]:
+                c = sup.children["gp-train"]
+                if c.proc is None and c.last_returncode is not None:
+                    gp_done[0] = True
+                    if c.last_returncode == 0 and plan.gp_model.exists():
+                        plan.child_config("prediction")
+                        if "prediction" in sup.children:
+                            sup.restart("prediction")
+                        print(f"swingsafe up: GP model ready ({plan.gp_model}); prediction restarted with it",
+                              flush=True)
+                    else:
+                        print(f"swingsafe up: GP training failed (exit {c.last_returncode}); see "
+                              f"{plan.log_dir / 'gp-train.log'}", file=sys.stderr, flush=True)
             now = time.monotonic()
             if now >= next_hb[0]:
                 next_hb[0] = now + hb

@@ -57,10 +57,11 @@ def fuzz_topics() -> list[str]:
 
 
 @pytest.fixture
-def lab(tmp_path):
+def lab(tmp_path, default_gp):
     names = built_services()
     assert names, "no service is built yet"
-    lab = LiveLab(tmp_path, names, sets=["runtime.heartbeat_hz=10", "lab.status_hz=5"])
+    lab = LiveLab(tmp_path, names, sets=["runtime.heartbeat_hz=10", "lab.status_hz=5",
+                                        f"lab.gp_model={default_gp['model']}"])
     try:
         lab.connect()
         assert lab.wait_heartbeats(names + ["lab"], 90), "".join(lab.lines) + lab.log(names[0])

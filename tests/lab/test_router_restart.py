@@ -32,11 +32,12 @@ def _listening(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
-def test_router_killed_and_restarted_every_service_rejoins_within_5s(tmp_path):
+def test_router_killed_and_restarted_every_service_rejoins_within_5s(tmp_path, default_gp):
     names = [n for n in built_services() if n != "dashboard"] + (["dashboard"] if "dashboard" in built_services() else [])
     assert "recorder" in names
     rec = tmp_path / "rec" / "router-restart.mcap"
     lab = LiveLab(tmp_path, names, sets=["runtime.heartbeat_hz=10", "lab.status_hz=5", "lab.backoff_initial_s=0.3",
+                                        f"lab.gp_model={default_gp['model']}",
                                         "recorder.autostart=true", f"recorder.out={rec}"])
     try:
         lab.connect()

@@ -157,3 +157,19 @@ def test_events_describe_crashes_and_logs_are_written(tmp_path):
     assert "boom" in (tmp_path / "crash.log").read_text()
     st = sup.status()["crash"]
     assert st["restarts"] == 1 and not st["alive"]
+
+
+def test_planned_restart_is_not_a_crash():
+    sup = Supervisor([ChildSpec("s", SLEEPER)], backoff_initial_s=0.05)
+    try:
+        sup.start()
+        pid0 = sup.pids()["s"]
+        sup.restart("s")
+        pid1 = sup.pids()["s"]
+        time.sleep(0.2)
+        sup.poll()
+    finally:
+        sup.stop(2.0)
+    assert pid1 != pid0 and not _alive(pid0)
+    assert sup.children["s"].restarts == 0
+    assert [e.kind for e in sup.events][:3] == ["start", "planned_restart", "start"]

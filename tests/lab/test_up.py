@@ -177,3 +177,17 @@ def test_up_with_the_lab_configuration_serves_only_authenticated_tls_clients(tmp
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
+
+
+def test_first_start_trains_the_default_gp_and_reloads_prediction(default_gp):
+    out = default_gp["output"]
+    assert "training the GP model of the default user" in out, out
+    assert default_gp["ready_s"] is not None, out + default_gp["prediction_log"][-2000:]
+    assert default_gp["ready_s"] < 90.0, default_gp["ready_s"]     # ~30 s alone; this machine is shared
+    assert default_gp["model"].exists()
+    from services.prediction import model_file
+
+    model_file.load(default_gp["model"])                 # a model the prediction service can load
+    log = default_gp["prediction_log"]
+    assert log.count("--- ") == 2, "prediction started once without and once with the model"
+    assert default_gp["rc"] == 0

@@ -1,0 +1,50 @@
+"""Fixtures of the lab tests."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from tests.conftest import free_port
+
+
+@pytest.fixture(scope="session")
+def default_gp(tmp_path_factory):
+    """First start of `swingsafe up` with the prediction service and no model: it trains the
+    default user's GP, then restarts prediction with it. Returns facts about that run."""
+    state = tmp_path_factory.mktemp("gp") / "lab"
+    env = dict(os.environ)
+    env.pop("SWINGSAFE_LAB_SECRET", None)
+    t0 = time.monotonic()
+    p = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--services", "prediction",
+                          "--set", f"lab.router_port={free_port()}", "--set", f"lab.state_dir={state}",
+                          "--max-s", "150"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         env=env, start_new_session=True)
+    lines, ready_s = [], None
+    try:
+        deadline = t0 + 150
+        while time.monotonic() < deadline:
+            ln = p.stdout.readline()
+            if not ln:
+                break
+            lines.append(ln)
+            if "GP model ready" in ln:
+                ready_s = time.monotonic() - t0
+                break
+            if "GP training failed" in ln:
+                break
+        time.sleep(3.0)       # let the restarted prediction load the model
+        p.send_signal(signal.SIGINT)
+        p.wait(15)
+        lines.extend(p.stdout.readlines())
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    return {"model": state / "gp-default.json", "ready_s": ready_s, "output": "".join(lines),
+            "prediction_log": (state / "logs" / "prediction.log").read_text()
+            if (state / "logs" / "prediction.log").exists() else "", "rc": p.returncode}
