@@ -1,0 +1,151 @@
+"""A rig-side observer of a live lab, in-process or as a subprocess (inside a network namespace).
+
+It watches heartbeats (``status/*``), plans (``plan/trajectory``), poses (``estimate/leg``)
+and the measured joints (``sensors/joints``, checked for NaN and range at every sample).
+
+``python -m tests.lab.observer --zenoh-config F [--connect E] [--seconds S]`` prints one JSON
+object per line: ``{"k": "st"|"plan"|"est"|"j", ...}`` with the observer's wall time ``w``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import threading
+import time
+
+import msgspec
+
+KNEE = (-10.0, 130.0)      # wider than every configurable joint range: a value outside is a fault
+ANKLE = (-50.0, 40.0)
+
+
+class Observer:
+    def __init__(self, emit=None):
+        self.lock = threading.Lock()
+        self.status: dict[str, dict] = {}
+        self.status_n: dict[str, int] = {}
+        self.plans: list[dict] = []
+        self.est_t: list[tuple[float, float]] = []      # (rig t, wall)
+        self.joints_n = 0
+        self.joints_bad: list[dict] = []
+        self.emit = emit
+        self._subs = []
+
+    def attach(self, session, rig: str = "sim0") -> None:
+        p = f"swingsafe/{rig}/"
+        self._subs = [session.declare_subscriber(p + "status/*", self._on_status),
+                      session.declare_subscriber(p + "plan/trajectory", self._on_plan),
+                      session.declare_subscriber(p + "estimate/leg", self._on_est),
+                      session.declare_subscriber(p + "sensors/joints", self._on_joints)]
+
+    def detach(self) -> None:
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        self._subs = []
+
+    def _out(self, d: dict) -> None:
+        if self.emit is not None:
+            self.emit(d)
+
+    def _on_status(self, smp) -> None:
+        try:
+            d = msgspec.json.decode(smp.payload.to_bytes())
+        except msgspec.DecodeError:
+            return
+        if not isinstance(d, dict) or not isinstance(d.get("service"), str):
+            return
+        e = {"k": "st", "s": d["service"], "state": d.get("state"), "why": d.get("last_error", ""),
+             "c": d.get("counters", {}), "pid": d.get("pid"), "t": d.get("t"), "w": time.time()}
+        with self.lock:
+            self.status[d["service"]] = e
+            self.status_n[d["service"]] = self.status_n.get(d["service"], 0) + 1
+        self._out(e)
+
+    def _on_plan(self, smp) -> None:
+        w = time.time()
+        try:
+            d = msgspec.json.decode(smp.payload.to_bytes())
+        except msgspec.DecodeError:
+            return
+        finite = all(math.isfinite(c) for j in ("knee", "ankle") for row in d.get(j, {}).get("coeffs", [])
+                     for c in row if isinstance(c, (int, float)))
+        e = {"k": "plan", "t": d.get("t"), "swing": d.get("swing"), "ctl": d.get("controller"),
+             "status": d.get("status"), "sensor_t": d.get("sensor_t"), "finite": finite, "w": w}
+        with self.lock:
+            self.plans.append(e)
+        self._out(e)
+
+    def _on_est(self, smp) -> None:
+        w = time.time()
+        try:
+            t = msgspec.json.decode(smp.payload.to_bytes()).get("t")
+        except (msgspec.DecodeError, AttributeError):
+            return
+        with self.lock:
+            self.est_t.append((t, w))
+            if len(self.est_t) > 200_000:
+                del self.est_t[:100_000]
+        if self.emit is not None and len(self.est_t) % 10 == 0:
+            self._out({"k": "est", "t": t, "w": w})
+
+    def _on_joints(self, smp) -> None:
+        try:
+            d = msgspec.json.decode(smp.payload.to_bytes())
+        except msgspec.DecodeError:
+            return
+        k, a = d.get("knee_deg"), d.get("ankle_deg")
+        ok = (isinstance(k, (int, float)) and isinstance(a, (int, float)) and math.isfinite(k) and math.isfinite(a)
+              and KNEE[0] <= k <= KNEE[1] and ANKLE[0] <= a <= ANKLE[1])
+        with self.lock:
+            self.joints_n += 1
+            if not ok:
+                self.joints_bad.append({"t": d.get("t"), "knee": k, "ankle": a})
+        if not ok:
+            self._out({"k": "jbad", "t": d.get("t"), "knee": k, "ankle": a, "w": time.time()})
+        elif self.emit is not None and self.joints_n % 500 == 0:
+            self._out({"k": "j", "n": self.joints_n, "bad": len(self.joints_bad), "t": d.get("t"), "w": time.time()})
+
+
+def main(argv: list[str] | None = None) -> int:
+    import zenoh
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--zenoh-config", default="")
+    ap.add_argument("--connect", default="")
+    ap.add_argument("--seconds", type=float, default=120.0)
+    a = ap.parse_args(argv)
+    conf = zenoh.Config.from_file(a.zenoh_config) if a.zenoh_config else zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    if a.connect:
+        conf.insert_json5("connect/endpoints", json.dumps([a.connect]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    out_lock = threading.Lock()
+
+    def emit(d):
+        with out_lock:
+            sys.stdout.write(json.dumps(d) + "\n")
+            sys.stdout.flush()
+
+    s = zenoh.open(conf)
+    obs = Observer(emit)
+    try:
+        obs.attach(s)
+        emit({"k": "ready", "w": time.time()})
+        t_end = time.monotonic() + a.seconds
+        while time.monotonic() < t_end:
+            time.sleep(0.1)
+    except (KeyboardInterrupt, BrokenPipeError):
+        pass
+    finally:
+        obs.detach()
+        s.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
