@@ -47,7 +47,8 @@ def analyze_files(paths, cfg, *, plots_dir=None, report=None, rig=None, estimati
                   extra: dict | None = None, title: str = "SwingSafe session report") -> dict[str, Any]:
     """Metrics of recordings (and figures / report when asked): the ``analyze --json`` document."""
     sessions = load_sessions(paths, rig)
-    doc = metrics.analyze(sessions, cfg, estimation=estimation)
+    keep: dict = {}
+    doc = metrics.analyze(sessions, cfg, estimation=estimation, keep=keep)
     if extra:
         doc.update(extra)
     doc = clean(doc)
@@ -55,7 +56,8 @@ def analyze_files(paths, cfg, *, plots_dir=None, report=None, rig=None, estimati
         from services.analysis import plots
         from services.analysis import report as rep
 
-        ctx = plots.Context(sessions, metrics.swing_records(sessions, cfg), cfg)
+        ctx = plots.Context(sessions, metrics.swing_records(sessions, cfg), cfg, keep.get("no_lidar", {}),
+                            keep.get("with_lidar", {}))
         drawn = plots.draw_all(ctx, plots_dir)
         doc["figures"] = {d.name: ("ok" if d.png else "skipped") + (f": {d.note}" if d.note else "") for d in drawn}
         if report:

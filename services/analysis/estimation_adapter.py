@@ -28,11 +28,21 @@ def _messages(path: str) -> list:
     return list(mcap_io.read_messages(path, topics=INPUT_TOPICS))
 
 
-def run(offline, sessions, cfg: Mapping[str, Any]) -> dict[str, Any]:
+def _table(estimates) -> Any:
+    from services.analysis.session import EST_COLS, Table
+
+    rows = [(e.t, *e.hip, *e.knee, *e.ankle, *e.heel, *e.toe, e.thigh_angle_deg, e.hip_height_m, float(e.lidar_used))
+            for e in estimates]
+    return Table(EST_COLS, np.asarray(rows, float).reshape(-1, len(EST_COLS)))
+
+
+def run(offline, sessions, cfg: Mapping[str, Any], keep: dict | None = None) -> dict[str, Any]:
+    """``keep``, when given, receives ``keep["no_lidar"][session_index]`` = the no-LIDAR estimate as a Table
+    (for Fig. 2)."""
     with_l: list[tuple[float, int]] = []
     without: list[tuple[float, int]] = []
     notes = []
-    for s in sessions:
+    for si, s in enumerate(sessions):
         if not s.path or not s.has_truth:
             continue
         msgs = _messages(s.path)
@@ -43,6 +53,8 @@ def run(offline, sessions, cfg: Mapping[str, Any]) -> dict[str, Any]:
         if not est:
             est = offline.reestimate(sensors, cfg)
             notes.append(f"{s.name}: no recorded estimate/leg, re-estimated")
+            if keep is not None:
+                keep.setdefault("with_lidar", {})[si] = _table(est)
         n = len(truth)
         r = offline.heel_toe_rmse_mm(est, truth, events)
         if r is not None and math.isfinite(r):
@@ -54,6 +66,8 @@ def run(offline, sessions, cfg: Mapping[str, Any]) -> dict[str, Any]:
             else:
                 c2["ekf.use_lidar"] = False
             est2 = offline.reestimate(sensors, c2)
+            if keep is not None:
+                keep.setdefault("no_lidar", {})[si] = _table(est2)
             r2 = offline.heel_toe_rmse_mm(est2, truth, events)
             if r2 is not None and math.isfinite(r2):
                 without.append((float(r2), n))

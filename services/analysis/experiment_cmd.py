@@ -164,9 +164,11 @@ def experiment(cfg, out_dir: str | Path, *, seed: int = 0, user_gait: str | None
     t = time.perf_counter()
     say(f"[4/{stages}] analysis of {len(trials)} trial recordings")
     sessions = load_sessions(trials)
-    doc = metrics.analyze(sessions, base)
+    keep: dict = {}
+    doc = metrics.analyze(sessions, base, keep=keep)
     fig_sessions = sessions + load_sessions(extra_figs)
-    ctx = plots.Context(fig_sessions, metrics.swing_records(fig_sessions, base), base)
+    ctx = plots.Context(fig_sessions, metrics.swing_records(fig_sessions, base), base, keep.get("no_lidar", {}),
+                        keep.get("with_lidar", {}))
     drawn = plots.draw_all(ctx, out / "figures")
     doc["figures"] = {d.name: ("ok" if d.png else "skipped") + (f": {d.note}" if d.note else "") for d in drawn}
     doc["paper"] = paper_block(doc)

@@ -344,7 +344,7 @@ def planner_stats(sessions: list[Session]) -> dict[str, Any]:
     }
 
 
-def estimation_stats(sessions: list[Session], cfg: Mapping[str, Any]) -> dict[str, Any]:
+def estimation_stats(sessions: list[Session], cfg: Mapping[str, Any], keep: dict | None = None) -> dict[str, Any]:
     """Heel/toe RMSE in swing (with LIDAR: the recorded estimate; without: re-estimated offline).
 
     Delegates to ``services.estimation.offline`` (the EKF engineer's API); null with a reason when it
@@ -360,21 +360,23 @@ def estimation_stats(sessions: list[Session], cfg: Mapping[str, Any]) -> dict[st
         out["note"] = f"services.estimation.offline not available ({e.name})"
         return out
     try:
-        return offline_estimation(offline, sessions, cfg)
+        return offline_estimation(offline, sessions, cfg, keep)
     except Exception as e:  # noqa: BLE001 - another package's failure must not sink the whole analysis
         out["note"] = f"offline estimation failed: {type(e).__name__}: {e}"[:300]
         return out
 
 
-def offline_estimation(offline, sessions: list[Session], cfg: Mapping[str, Any]) -> dict[str, Any]:
+def offline_estimation(offline, sessions: list[Session], cfg: Mapping[str, Any], keep: dict | None = None) -> dict[str, Any]:
     """Adapter to ``services.estimation.offline`` (see estimation_stats)."""
     from services.analysis import estimation_adapter
 
-    return estimation_adapter.run(offline, sessions, cfg)
+    return estimation_adapter.run(offline, sessions, cfg, keep)
 
 
-def analyze(sessions: list[Session], cfg: Mapping[str, Any], *, estimation: bool = True) -> dict[str, Any]:
-    """The ``analyze --json`` document: per controller blocks, trip_reduction, estimation, planner."""
+def analyze(sessions: list[Session], cfg: Mapping[str, Any], *, estimation: bool = True,
+            keep: dict | None = None) -> dict[str, Any]:
+    """The ``analyze --json`` document: per controller blocks, trip_reduction, estimation, planner.
+    ``keep`` collects by-products for the figures (the no-LIDAR re-estimate)."""
     swings = swing_records(sessions, cfg)
     blocks = {c: controller_block(swings, c) for c in CONTROLLERS}
     truth = any(s.has_truth or s.trips for s in sessions)
@@ -382,7 +384,7 @@ def analyze(sessions: list[Session], cfg: Mapping[str, Any], *, estimation: bool
     doc["trip_reduction"] = trip_reduction(blocks["minjerk"]["trip_rate"], blocks["reactive"]["trip_rate"])
     doc["counterfactual_reduction"] = trip_reduction(blocks["minjerk"]["counterfactual_trip_rate"],
                                                      blocks["reactive"]["counterfactual_trip_rate"])
-    doc["estimation"] = estimation_stats(sessions, cfg) if estimation else {
+    doc["estimation"] = estimation_stats(sessions, cfg, keep) if estimation else {
         "heel_toe_rmse_mm": None, "heel_toe_rmse_mm_no_lidar": None, "note": "not computed"}
     doc["planner"] = planner_stats(sessions)
     doc["trip_source"] = "truth/trips" if truth else "load cell + landing knee (no truth)"

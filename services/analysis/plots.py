@@ -31,6 +31,11 @@ class Context:
     swings: list[Swing]
     cfg: Mapping[str, Any]
     no_lidar: dict[int, Table] = field(default_factory=dict)   # session index → re-estimate without LIDAR
+    with_lidar: dict[int, Table] = field(default_factory=dict)  # session index → re-estimate (none recorded)
+
+    def estimate(self, si: int) -> Table:
+        s = self.sessions[si]
+        return s.estimate if len(s.estimate) else self.with_lidar.get(si, s.estimate)
 
 
 def _pick_swing(ctx: Context, need: Callable[[Session, Swing], bool]) -> tuple[Session, Swing] | None:
@@ -44,7 +49,7 @@ def _pick_swing(ctx: Context, need: Callable[[Session, Swing], bool]) -> tuple[S
 
 # ---------------------------------------------------------------- Fig. 2
 def fig2(ctx: Context):
-    pick = _pick_swing(ctx, lambda s, w: s.has_truth and len(s.estimate.window(w.t0, w.t1)) > 10)
+    pick = _pick_swing(ctx, lambda s, w: s.has_truth and len(ctx.estimate(w.session).window(w.t0, w.t1)) > 10)
     if pick is None:
         return None, "Fig. 2 needs estimate/leg and truth/leg"
     s, w = pick
@@ -55,8 +60,8 @@ def fig2(ctx: Context):
     nl = ctx.no_lidar.get(w.session)
     for k, tq in enumerate(times):
         i = tr.at(tq)
-        disp = tr.xyz("hip")[i][0] - hip0
-        for tb, color, lab, ls in ((tr, "k", "truth", "-"), (s.estimate, "tab:blue", "EKF", "-"),
+        disp = tr.xyz("hip")[i][0] - hip0 + 0.35 * k   # spread the instants apart, as in the paper
+        for tb, color, lab, ls in ((tr, "k", "truth", "-"), (ctx.estimate(w.session), "tab:blue", "EKF", "-"),
                                    (nl, "tab:orange", "EKF without LIDAR", "--")):
             if tb is None or not len(tb):
                 continue
@@ -69,7 +74,7 @@ def fig2(ctx: Context):
             ax.plot(xs, zs, ls, color=color, lw=1.5, marker="o", ms=2.5, label=lab if k == 0 else None)
     ax.axhline(0, color="0.5", lw=0.8)
     ax.set_aspect("equal")
-    ax.set_xlabel("x relative to the hip at toe-off, m (each stick aligned at its hip)")
+    ax.set_xlabel("x, m (instants spread 0.35 m apart; estimate sticks aligned at the true hip)")
     ax.set_ylabel("z, m")
     ax.set_title(f"Fig. 2: leg pose in swing {w.index} ({w.controller}), EKF vs truth")
     ax.legend(loc="upper right", fontsize=8)
