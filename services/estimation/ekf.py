@@ -239,7 +239,7 @@ class Estimate:
 
 COUNTERS = ("steps", "imu_rejected", "imu_saturated", "joints_rejected", "lidar_invalid", "lidar_rejected",
             "lidar_gated", "lidar_used", "accel_gated", "accel_skipped", "toe_gated", "toe_used", "anchors",
-            "divergences", "reinits", "projection_qp_calls", "projection_qp_failures")
+            "divergences", "reinits", "projection_qp_calls", "projection_qp_failures", "projection_unconverged")
 
 
 class LegEKF:
@@ -546,6 +546,11 @@ class LegEKF:
             self._diverge("singular covariance in the projection")
             x = x.copy()
             x[IQ] /= np.linalg.norm(x[IQ])
+
+        ps = self.projector.stats
+        C["projection_qp_calls"] = ps.qp_calls
+        C["projection_qp_failures"] = ps.qp_failures
+        C["projection_unconverged"] = ps.unconverged
 
         # ---- divergence checks
         if not (math.isfinite(float(x.sum())) and math.isfinite(float(Sigma.sum()))):

@@ -1,0 +1,156 @@
+"""EstimationNode in batch (LocalBus), the offline re-estimation and the step-frame RMSE."""
+from __future__ import annotations
+
+import math
+
+import msgspec
+import numpy as np
+import pytest
+
+from schemas.messages import EstimateLeg, GaitEvent, Imu, Joints, Lidar, Load, TruthLeg
+from services.common.bus import encode
+from services.common.config import Config
+from services.common.lockstep import LocalBus
+from services.estimation import offline
+from services.estimation.node import EstimationNode
+from services.estimation.synthetic import make_walk
+
+DEG = 180 / math.pi
+
+
+@pytest.fixture(scope="module")
+def walk():
+    return make_walk(3, seed=21)
+
+
+def sensor_messages(w, start=0, stop=None, drop_lidar=(), drop_load=()):
+    """The rig's message order per sample: imu, lidar, joints, load (same t)."""
+    out = []
+    stop = w.t.size if stop is None else stop
+    for i in range(start, stop):
+        t = float(w.t[i])
+        out.append(Imu(t=t, gyro=w.gyro[i].tolist(), accel=w.accel[i].tolist()))
+        if i not in drop_lidar:
+            out.append(Lidar(t=t, range_m=float(w.lidar[i]), valid=True))
+        out.append(Joints(t=t, knee_deg=float(w.knee[i]) * DEG, knee_vel_dps=0.0, ankle_deg=float(w.ankle[i]) * DEG,
+                          ankle_vel_dps=0.0))
+        if i not in drop_load:
+            out.append(Load(t=t, force_n=[0.0, 0.0, float(w.fz[i])]))
+    return out
+
+
+def truth_messages(w, to_world=True):
+    out = []
+    for i in range(w.t.size):
+        shift = np.zeros(3)
+        pts = {k: (w.truth[k][i] + shift).tolist() for k in ("hip", "knee", "ankle", "heel", "toe")}
+        out.append(TruthLeg(t=float(w.t[i]), phase="stance" if w.stance[i] else "swing", swing=int(w.stance_index[i]),
+                            controller="minjerk", thigh_angle_deg=float(w.truth["thigh"][i]) * DEG,
+                            hip_height_m=pts["hip"][2], knee_deg=0.0, ankle_deg=0.0, grf_n=[0.0, 0.0, 0.0], **pts))
+    return out
+
+
+def _run_node(msgs, cfg=None):
+    out = []
+    bus = LocalBus(on_message=lambda k, m: out.append((k, m)))
+    node = EstimationNode(bus, cfg or Config(), strict=True)
+    node.setup()
+    pubs = {Imu: "sensors/imu", Lidar: "sensors/lidar", Joints: "sensors/joints", Load: "sensors/load",
+            GaitEvent: "gait/events"}
+    pub = {t: bus.publisher(n) for t, n in pubs.items()}
+    for m in msgs:
+        pub[type(m)].put(m)
+        bus.drain()
+    return node, [m for k, m in out if k.endswith("estimate/leg")]
+
+
+def test_node_publishes_one_estimate_per_sample_at_sensor_time(walk):
+    msgs = sensor_messages(walk, stop=600, drop_lidar={100, 101}, drop_load={200})
+    node, est = _run_node(msgs)
+    # every sample set is published; one missing its load is stepped when the next IMU sample arrives
+    assert len(est) == 600
+    ts = [e.t for e in est]
+    assert ts == sorted(ts) and ts[0] == pytest.approx(walk.t[0]) and all(e.sensor_t == e.t for e in est)
+    assert not est[100].lidar_used and not est[101].lidar_used and est[102].lidar_used
+    c = node.counters()
+    assert c["missing_lidar"] == 2 and c["incomplete_sets"] == 1 and c["published.estimate/leg"] == 600
+    assert c["step_us_p50"] > 0 and c["step_us_p99"] >= c["step_us_p50"]
+    assert est[-1].phase == ("stance" if walk.stance[599] else "swing") and len(est[-1].cov_diag) == 10
+    for e in est[::97]:                       # the wire takes them (no numpy scalars)
+        assert msgspec.json.decode(encode(e), type=EstimateLeg) == e
+    st = node.status(1000.0, 0.0)
+    assert st.state == "ok" and "ekf.lidar_gated" in st.counters
+
+
+def test_live_tuning_switches_the_lidar_off(walk):
+    bus = LocalBus()
+    node = EstimationNode(bus, Config(), strict=True)
+    node.setup()
+    assert node.runner.ekf.params.use_lidar
+    node.cfg.set("ekf.use_lidar", False)
+    node.on_params({"ekf.use_lidar": False})
+    assert not node.runner.ekf.params.use_lidar
+    pub = {n: bus.publisher(n) for n in ("sensors/imu", "sensors/lidar", "sensors/joints", "sensors/load")}
+    seen = []
+    bus.subscribe("estimate/leg", seen.append)
+    for m in sensor_messages(walk, stop=50):
+        pub[{Imu: "sensors/imu", Lidar: "sensors/lidar", Joints: "sensors/joints", Load: "sensors/load"}[type(m)]].put(m)
+        bus.drain()
+    assert seen and not any(e.lidar_used for e in seen)
+
+
+def test_refused_tuning_value_changes_nothing():
+    node = EstimationNode(LocalBus(), Config(), strict=True)
+    node.setup()
+    from services.common.config import ConfigError
+    with pytest.raises(ConfigError):
+        node.cfg.set("ekf.sigma_lidar_m", -1.0)
+    assert node.runner.ekf.params.sigma_lidar == Config()["ekf.sigma_lidar_m"]
+
+
+def test_reestimate_equals_the_node_and_rmse_in_the_true_step_frame(walk):
+    msgs = sensor_messages(walk)
+    _, est_node = _run_node(msgs)
+    est = offline.reestimate([("sim0", "x", m, 0) for m in msgs], Config())
+    assert len(est) == walk.t.size                              # flush() steps the last set
+    for a, b in zip(est_node[::50], est[::50]):
+        assert a == b
+    truth = truth_messages(walk)
+    r = offline.heel_toe_rmse_mm(est, truth, [])
+    # independent computation: per swing, subtract the true stance toe of the preceding stance
+    err = []
+    for i in range(walk.t.size):
+        if walk.stance[i]:
+            continue
+        anchor = walk.truth["anchor"][walk.stance_index[i]] * [1, 1, 0]
+        for name in ("heel", "toe"):
+            err.append(np.sum((np.asarray(getattr(est[i], name)) - (walk.truth[name][i] - anchor)) ** 2))
+    assert r == pytest.approx(math.sqrt(np.mean(err)) * 1000, rel=1e-9)
+    assert r < 30.0
+
+
+def test_rmse_is_frame_invariant_and_detects_an_offset(walk):
+    """Truth in any world frame (shifted in x, y) gives the same RMSE; an estimate off by 1 cm shows it."""
+    est = offline.reestimate(sensor_messages(walk), Config())
+    truth = truth_messages(walk)
+    shifted = [msgspec.structs.replace(t, **{k: (np.asarray(getattr(t, k)) + [3.0, -1.0, 0.0]).tolist()
+                                             for k in ("hip", "knee", "ankle", "heel", "toe")}) for t in truth]
+    r0 = offline.heel_toe_rmse_mm(est, truth)
+    assert offline.heel_toe_rmse_mm(est, shifted) == pytest.approx(r0, rel=1e-9)
+    off = [msgspec.structs.replace(e, heel=(np.asarray(e.heel) + [0, 0, 0.01]).tolist(),
+                                   toe=(np.asarray(e.toe) + [0, 0, 0.01]).tolist()) for e in est]
+    r1 = offline.heel_toe_rmse_mm(off, truth)
+    assert r1 > r0 and r1 <= math.hypot(r0, 10.0) + 2 * r0
+    assert offline.heel_toe_rmse_mm(est, [t for t in truth if t.phase == "stance"]) is None
+
+
+def test_stance_from_gait_events(walk):
+    cfg = Config({"ekf.stance_source": "events"})
+    msgs = sensor_messages(walk, stop=400)
+    for m in msgs:           # no load: the load cell reads nothing, stance comes from the events
+        if isinstance(m, Load):
+            m.force_n = [0.0, 0.0, 0.0]
+    msgs.insert(0, GaitEvent(t=0.0, kind="heel_strike", swing=0, controller="minjerk"))
+    _, est = _run_node(msgs, cfg)
+    assert all(e.phase == "stance" for e in est)
+    assert est[-1].toe[2] == pytest.approx(0.0, abs=1e-6)        # the stance toe pseudo-measurement ran
