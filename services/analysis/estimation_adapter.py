@@ -42,9 +42,15 @@ def run(offline, sessions, cfg: Mapping[str, Any], keep: dict | None = None) -> 
     with_l: list[tuple[float, int]] = []
     without: list[tuple[float, int]] = []
     notes = []
+    limit = int(cfg.get("analysis.reestimate_max_recordings", 0) or 0)
+    used = 0
     for si, s in enumerate(sessions):
         if not s.path or not s.has_truth:
             continue
+        if limit and used >= limit:
+            notes.append(f"estimated on the first {limit} of the recordings (analysis.reestimate_max_recordings)")
+            break
+        used += 1
         msgs = _messages(s.path)
         truth = [mm for _, tp, mm, _ in msgs if tp == "truth/leg"]
         events = [mm for _, tp, mm, _ in msgs if tp == "gait/events"]

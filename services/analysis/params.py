@@ -32,6 +32,9 @@ PARAMS = [
     # figures
     Param("analysis.kde_bandwidth", 0.0, "", "KDE bandwidth factor for Figs 6-7 (0 = Scott's rule)", 0.0, 5.0,
           service=_S),
+    Param("analysis.reestimate_max_recordings", 2, "", "estimation RMSE (with and without LIDAR) over at most this many "
+          "recordings with truth, the first ones (0 = all): the offline EKF costs ~0.3 s of CPU per simulated s",
+          0, 1000, service=_S),
     Param("analysis.reestimate", True, "", "re-run the EKF without the LIDAR for "
           "estimation.heel_toe_rmse_mm_no_lidar (needs services.estimation.offline)", service=_S),
     # experiment protocol (paper II-D)

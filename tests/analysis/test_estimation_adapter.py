@@ -65,3 +65,17 @@ def test_failures_become_a_note(tmp_path):
     s.path = str(tmp_path / "missing.mcap")
     out = metrics.estimation_stats([s], Config())
     assert out["heel_toe_rmse_mm"] is None and out["note"]
+
+
+def test_recording_limit(tmp_path, monkeypatch):
+    p = tmp_path / "s.mcap"
+    with mcap_io.McapWriter(p) as w:
+        for rig, topic, msg, lt in build([SwingSpec("minjerk")]):
+            w.write(f"swingsafe/{rig}/{topic}", msg, lt)
+    monkeypatch.setattr(estimation_adapter, "_table", lambda est: None)
+    cfg = Config()
+    cfg.set("analysis.reestimate_max_recordings", 1)
+    calls = []
+    out = estimation_adapter.run(_fake_offline(calls), [Session.load(p)] * 3, cfg)
+    assert len([c for c in calls if c[0] == "reestimate"]) == 2     # one recording, with and without LIDAR
+    assert "first 1" in out["note"]
