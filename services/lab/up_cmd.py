@@ -114,6 +114,9 @@ class LabPlan:
 
         self.cfg = cfg
         self.state = _private_dir(Path(cfg["lab.state_dir"]).resolve())
+        ignore = self.state / ".gitignore"
+        if not ignore.exists():          # secrets, logs and models live here: never commit them
+            ignore.write_text("# written by `swingsafe up`: the lab's secrets, logs and models\n*\n")
         self.run_dir = _private_dir(self.state / "run")
         self.log_dir = _private_dir(self.state / "logs")
         self.security = security or cfg["lab.security"]

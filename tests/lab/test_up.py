@@ -88,6 +88,8 @@ def test_up_prints_url_and_passcode_publishes_status_restarts_and_stops_clean(up
     passcode = (state / "passcode").read_text().strip()
     assert f"clinician passcode: {passcode}" in text
     assert oct((state / "passcode").stat().st_mode & 0o777) == "0o600"
+    assert oct((state / "lab-secret").stat().st_mode & 0o777) == "0o600"
+    assert (state / ".gitignore").read_text().splitlines()[-1] == "*"
 
     st = _lab_status(rport, lambda s: s.counters.get("alive.router") == 1.0)
     assert st is not None and st.service == "lab" and st.counters["alive.router"] == 1.0
