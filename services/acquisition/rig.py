@@ -43,6 +43,9 @@ even though pybullet does not integrate it: the constraint "foot fixed" is
 imposed exactly, and the only free variable the user controls in stance (the
 thigh angle) is the one a real user controls.  The hip height mismatch
 between the user's model and the leg is blended out over 150 ms in swing.
+Known cost: near a straight shank the height hardly depends on the knee, so
+tracking it makes the hip's forward acceleration in loading response large
+(see README, "Known limits").
 The stance ground reaction force is m (g + hip acceleration), shared with the
 other leg in double support (ramped over ``rig.double_support_s``).
 
@@ -282,17 +285,16 @@ class RigSimulator:
 
     # ------------------------------------------------------------ user timeline
     def _user_window(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """Thigh (rad) and fitted hip height (m) for the next n user samples from k."""
-        th, hp = [self.stride.thigh[self.k:]], [self.stride.hip[self.k:]]
-        have = len(th[0])
-        s = self.next_stride
-        while have < n:
-            th.append(s.thigh)
-            hp.append(s.hip)
-            have += s.n
-            s = None if s is None else s  # only one stride of lookahead is ever needed
-            break
-        return np.concatenate(th)[:n], np.concatenate(hp)[:n] + self.hip_fit_offset_m
+        """Thigh (rad) and fitted hip height (m) for the next n user samples from k.
+
+        A stance or swing never spans more than the rest of this stride and the next
+        one's stance, so one stride of lookahead is enough.
+        """
+        th = np.concatenate([self.stride.thigh[self.k:], self.next_stride.thigh])
+        hp = np.concatenate([self.stride.hip[self.k:], self.next_stride.hip])
+        if len(th) < n:
+            raise RuntimeError(f"user window of {n} samples exceeds the lookahead ({len(th)})")
+        return th[:n], hp[:n] + self.hip_fit_offset_m
 
     def _advance_user(self) -> None:
         self.k += 1

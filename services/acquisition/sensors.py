@@ -183,18 +183,18 @@ class SensorSuite:
         w_true, f_true = self.true_imu(rig.thigh, rig.thigh_vel, rig.thigh_acc, rig.hip_acc)
         gb, ab = self.gyro_bias, self.accel_bias
         sg, sa = self._gyro_rw, self._accel_rw
-        for j in range(3):
-            gb[j] += n[6 + j] * sg
-            ab[j] += n[9 + j] * sa
+        gb[0] += n[6] * sg
+        gb[1] += n[7] * sg
+        gb[2] += n[8] * sg
+        ab[0] += n[9] * sa
+        ab[1] += n[10] * sa
+        ab[2] += n[11] * sa
         gn, an = self._gyro_n, p.accel_noise_m_s2
         g_lim, a_lim = self._g_lim, self._a_lim
-        gyro = [w_true[j] + gb[j] + n[j] * gn for j in range(3)]
-        accel = [f_true[j] + ab[j] + n[3 + j] * an for j in range(3)]
-        sat = False
-        for v in gyro:
-            sat = sat or abs(v) >= g_lim
-        for v in accel:
-            sat = sat or abs(v) >= a_lim
+        gyro = [w_true[0] + gb[0] + n[0] * gn, w_true[1] + gb[1] + n[1] * gn, w_true[2] + gb[2] + n[2] * gn]
+        accel = [f_true[0] + ab[0] + n[3] * an, f_true[1] + ab[1] + n[4] * an, f_true[2] + ab[2] + n[5] * an]
+        sat = (max(abs(gyro[0]), abs(gyro[1]), abs(gyro[2])) >= g_lim
+               or max(abs(accel[0]), abs(accel[1]), abs(accel[2])) >= a_lim)
         if sat:
             gyro = [min(max(v, -g_lim), g_lim) for v in gyro]
             accel = [min(max(v, -a_lim), a_lim) for v in accel]
