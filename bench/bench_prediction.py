@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 
+from services.common.config import Config
 from services.prediction.evaluate import evaluate
 from services.prediction.hip_predictor import HipPredictor
 from services.prediction.scheduler import ForecastScheduler, SchedulerParams
@@ -69,11 +70,15 @@ def run(quick: bool) -> dict:
     # training: 200 swings at 1.1 kHz ≈ 100k samples (quick: 40 swings at 1 kHz)
     n_sw, rate = (40, 1000.0) if quick else (200, 1100.0)
     train = synthetic_swings(n_sw // 2, 1, rate_hz=rate) + synthetic_swings(n_sw - n_sw // 2, 2, rate_hz=rate, trip=True)
-    t0 = time.perf_counter()
-    pred = HipPredictor.fit(train, n_inducing=25)
+    cfg = Config()
+    t0, c0 = time.perf_counter(), time.process_time()
+    pred = HipPredictor.fit(train, n_inducing=cfg["gp.n_inducing"], max_opt_points=cfg["gp.max_opt_points"] or None,
+                            seed=cfg["gp.seed"], maxiter=cfg["gp.maxiter"])
     res["train_swings"] = n_sw
     res["train_samples"] = int(pred.info["samples"])
     res["train_s"] = round(time.perf_counter() - t0, 2)
+    res["train_cpu_s"] = round(time.process_time() - c0, 2)   # process CPU (BLAS threads included)
+    res["train_max_opt_points"] = cfg["gp.max_opt_points"]
     res["n_inducing"] = pred.n_inducing
     # forecast cost: 10 conditioning samples, 20 horizon samples, both outputs
     n = 500 if quick else 5000

@@ -9,7 +9,9 @@ PARAMS = [
     Param("gp.optimize_inducing", False, "", "also optimise the inducing inputs (else evenly spaced over swing time)",
           service=P),
     Param("gp.maxiter", 200, "", "L-BFGS-B iterations at most, per fit", 10, 5000, service=P),
-    Param("gp.max_opt_points", 0, "", "optimise hyperparameters on a seeded subset of this many samples (0: all)",
+    # 20k samples pin three hyperparameters as well as 100k do (on 100k synthetic samples the full-data optimum
+    # was 1 nat better out of 1.4e5) at a fifth of the cost; the posterior always uses every sample.
+    Param("gp.max_opt_points", 20000, "", "optimise hyperparameters on a seeded subset of this many samples (0: all)",
           0, 10_000_000, service=P),
     Param("gp.seed", 0, "", "seed of that subset", 0, 2 ** 31 - 1, service=P),
     Param("gp.min_swing_samples", 20, "", "a training swing with fewer pose samples is skipped", 2, 10_000, service=P),
