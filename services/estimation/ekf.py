@@ -512,26 +512,32 @@ class LegEKF:
                 H, PHt, S = H[keep], PHt[:, keep], S[np.ix_(keep, keep)]
                 ys = [ys[i] for i in keep]
                 rs = [rs[i] for i in keep]
+        # Σ is kept on the tangent space of the unit quaternion, P = I − q qᵀ (q block).  The homogeneous
+        # R(q) of the leg model makes every Jacobian partly radial (∂(R c)/∂q · q = 2 R c), so p and v pick
+        # up correlations with the radial direction, whose variance is ~0; the Σ⁻¹-metric projection of
+        # eq. 16 would then "fix" |q| = 1 by moving p, v and the tilt.  With Σ q = ε q it is the plain
+        # radial normalisation.  P is folded into the Joseph form: P(I − KH) Σ (·)ᵀ + PK R (PK)ᵀ.
+        K = None
         if Hs and ys:
             r = np.array(rs)
             try:
                 K = spd_solve(S, PHt.T).T                  # eq. 5
             except (np.linalg.LinAlgError, ValueError):
-                K = None
                 self._diverge("innovation covariance not positive definite")
-            if K is not None:
-                x = x + K @ np.array(ys)                   # eq. 6
-                IKH = _EYE10 - K @ H
-                Sigma = IKH @ Sigma @ IKH.T + (K * r) @ K.T    # eq. 7, Joseph form
-        # Keep Σ on the tangent space of the unit quaternion.  The homogeneous R(q) of the leg model makes
-        # every Jacobian partly radial (∂(R c)/∂q · q = 2 R c), so p and v pick up correlations with the
-        # radial direction, whose variance is ~0; the Σ⁻¹-metric projection of eq. 16 would then "fix"
-        # |q| = 1 by moving p, v and the tilt.  With Σ q = ε q it is the plain radial normalisation.
+        if K is not None:
+            x = x + K @ np.array(ys)                       # eq. 6
         qv = x[IQ] / math.sqrt(float(x[IQ] @ x[IQ]))
-        P = _EYE10.copy()
-        P[IQ, IQ] -= np.outer(qv, qv)
-        Sigma = P @ Sigma @ P
-        Sigma[IQ, IQ] += _EPS_RADIAL * np.outer(qv, qv)
+        qq = np.outer(qv, qv)
+        if K is not None:
+            K[0:4] -= np.outer(qv, qv @ K[0:4])
+            A = _EYE10 - K @ H
+            A[IQ, IQ] -= qq
+            Sigma = A @ Sigma @ A.T + (K * r) @ K.T        # eq. 7, Joseph form (with P)
+        else:
+            A = _EYE10.copy()
+            A[IQ, IQ] -= qq
+            Sigma = A @ Sigma @ A
+        Sigma[IQ, IQ] += _EPS_RADIAL * qq
         Sigma = 0.5 * (Sigma + Sigma.T)
         lidar_used = lidar_ok and all(b[3] for b in blocks if b[0] == "lidar")
         if lidar_used:

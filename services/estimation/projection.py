@@ -83,6 +83,7 @@ class Projector:
         # A block of x that must be a unit vector (the quaternion): each iterate is renormalised, the
         # exact Σ⁻¹-nearest fix of eq. 16 when Σ has (almost) no variance along it.
         self.unit_block = unit_block
+        self._solvers: dict[tuple[int, int, int], piqp.DenseSolver] = {}
         self.stats = ProjectionStats()
 
     def _piqp(self, x_hat, Sigma, A, b, G, h):
@@ -95,12 +96,20 @@ class Projector:
         # whitened rows differ in scale by 1e6 and piqp reports them infeasible unless scaled.
         sa = 1.0 / np.linalg.norm(Aw, axis=1)
         sg = 1.0 / np.linalg.norm(Gw, axis=1)
-        solver = piqp.DenseSolver()
-        solver.settings.eps_abs = 1e-11
-        solver.settings.eps_rel = 1e-11
+        Af, ba = np.asfortranarray(Aw * sa[:, None]), bw * sa
+        Gf, hg = np.asfortranarray(Gw * sg[:, None]), hw * sg
+        dims = (n, A.shape[0], G.shape[0])
+        solver = self._solvers.get(dims)
         # h_u by keyword: the sixth positional argument is the lower bound (NOTES.md).
-        solver.setup(_EYE[n], np.zeros(n), np.asfortranarray(Aw * sa[:, None]), bw * sa,
-                     np.asfortranarray(Gw * sg[:, None]), h_u=hw * sg)
+        if solver is None:
+            solver = piqp.DenseSolver()
+            solver.settings.eps_abs = 1e-11
+            solver.settings.eps_rel = 1e-11
+            solver.setup(_EYE[n], np.zeros(n), Af, ba, Gf, h_u=hg)
+            self._solvers[dims] = solver
+        else:
+            # same dimensions: update() skips the allocation of setup() (piqp has no warm start)
+            solver.update(A=Af, b=ba, G=Gf, h_u=hg)
         status = solver.solve()
         self.stats.qp_calls += 1
         if status != piqp.PIQP_SOLVED:
