@@ -52,7 +52,11 @@ PARAMS = [
           0.0, 30.0, service=A),
     Param("rig.terminal_swing_frac", 0.4, "", "fraction of swing over which the user lowers the pelvis to meet the ground",
           0.1, 0.9, service=A),
-    Param("rig.loading_s", 0.10, "s", "heel (or toe) rocker to foot flat after landing", 0.02, 0.3, service=A),
+    Param("rig.loading_s", 0.15, "s", "heel (or toe) rocker to foot flat after landing", 0.02, 0.3, service=A),
+    Param("rig.loading_knee_deg", 12.0, "deg", "stance knee set-point: loading-response flexion", 0.0, 40.0, service=A),
+    Param("rig.loading_knee_s", 0.20, "s", "time from landing to the loading-response knee set-point", 0.02, 0.5, service=A),
+    Param("rig.stance_knee_reg_m_per_rad", 0.3, "m/rad", "stance knee: weight of the set-point against matching the "
+          "user's hip height (larger = stiffer, smoother)", 0.01, 10.0, service=A),
     Param("rig.toeoff_ankle_deg", -10.0, "deg", "ankle push-off angle at toe-off", -30.0, 10.0, service=A),
     Param("rig.heel_rise_frac", 0.40, "", "fraction of stance from heel rise to toe-off", 0.1, 0.7, service=A),
     Param("rig.double_support_s", 0.10, "s", "load share ramps at each end of stance", 0.01, 0.3, service=A),

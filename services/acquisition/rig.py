@@ -27,9 +27,12 @@ exactly; the prosthesis' stance behaviour sets the joints:
 * loading: the foot rolls about the landing point (heel, or toe after a toe
   strike) to flat in ``rig.loading_s``, the knee blending from its landing
   angle;
-* mid-stance, foot flat: the knee takes the flexion that puts the hip at the
-  user's hip height (the compliant stance knee: the user's weight, not a
-  trajectory, sets it), limited to 0–60°;
+* the stance knee follows a stance-controller set-point (landing angle →
+  ``rig.loading_knee_deg`` of loading-response flexion → ``rig.midstance_knee_deg``
+  → the toe-off flexion over the heel rise) and, being compliant under the
+  user's weight, gives way towards the flexion that puts the hip at the
+  user's height — a regularised least-squares trade-off
+  (``rig.stance_knee_reg_m_per_rad``), limited to 0–60°;
 * pre-swing: the heel rises, rolling about the toe, towards the push-off
   ankle angle ``rig.toeoff_ankle_deg`` at toe-off; the knee keeps solving the
   hip height, so the hip follows the user's height through pre-swing too.
@@ -43,9 +46,9 @@ even though pybullet does not integrate it: the constraint "foot fixed" is
 imposed exactly, and the only free variable the user controls in stance (the
 thigh angle) is the one a real user controls.  The hip height mismatch
 between the user's model and the leg is blended out over 150 ms in swing.
-Known cost: near a straight shank the height hardly depends on the knee, so
-tracking it makes the hip's forward acceleration in loading response large
-(see README, "Known limits").
+(Tracking the user's height exactly would be ill-conditioned: near a straight
+shank the height hardly depends on the knee, and the hip would be whipped
+back and forth; the set-point keeps the knee, and so the hip, smooth.)
 The stance ground reaction force is m (g + hip acceleration), shared with the
 other leg in double support (ramped over ``rig.double_support_s``).
 
@@ -114,7 +117,10 @@ class RigParams:
     heel_preload_m: float = 0.008
     midstance_knee_deg: float = 5.0
     terminal_swing_frac: float = 0.4
-    loading_s: float = 0.10
+    loading_s: float = 0.15
+    loading_knee_deg: float = 12.0
+    loading_knee_s: float = 0.20
+    stance_knee_reg_m_per_rad: float = 0.3
     toeoff_ankle_deg: float = -10.0
     heel_rise_frac: float = 0.40
     double_support_s: float = 0.10
@@ -330,21 +336,36 @@ class RigSimulator:
         u_rise = smoothstep((idx - n_ho) / max(n - 1 - n_ho, 1))
         phi = phi0 * (1 - u_load) + phi_off * u_rise
         use_toe = (idx >= n_ho) | ((pivot == "toe") & (idx < n_load))
-        # The compliant stance knee: at each sample, the flexion that puts the hip at the user's
-        # height above the pivot for the prescribed foot roll.  On the branch knee ≥ max(0, θh)
-        # (shank at or behind vertical relative to the thigh) that height falls monotonically
-        # with flexion, so bisection finds the one continuous solution; out of reach it clips.
-        lo = np.maximum(th, 0.0)
-        hi = np.full(n, math.radians(60.0))
-        for _ in range(14):
-            mid = 0.5 * (lo + hi)
-            rel_mid = m.planar(th, 0.0, mid, phi - th + mid)
-            piv_z = np.where(use_toe, rel_mid["toe"][:, 2], rel_mid["heel"][:, 2])
-            too_high = -piv_z > zt       # hip above the target: flex more
-            lo = np.where(too_high, mid, lo)
-            hi = np.where(too_high, hi, mid)
-        k_sol = 0.5 * (lo + hi)
-        knee = knee0 + (k_sol - knee0) * u_load
+        # The compliant stance knee.  Its reference is the stance controller's set-point
+        # (landing angle → rig.loading_knee_deg of loading-response flexion → the mid-stance
+        # flexion → the toe-off flexion over the heel rise); under the user's weight it gives
+        # way towards the flexion that puts the hip at the user's height:
+        #     min_k (z_hip(k) − z_user)² + λ² (k − k_ref)²,   λ = rig.stance_knee_reg_m_per_rad.
+        # Near a straight shank the height hardly depends on the knee and the reference
+        # dominates, so the hip moves smoothly instead of being whipped back and forth.
+        k_lr, k_ms = math.radians(p.loading_knee_deg), math.radians(p.midstance_knee_deg)
+        n_lr = int(min(max(round(p.loading_knee_s * RIG_HZ), 2), max(n_ho - 1, 2)))
+        s1 = smoothstep(idx / n_lr)
+        s2 = smoothstep((idx - n_lr) / max(n_ho - n_lr, 1))
+        k_ref = knee0 + (k_lr - knee0) * s1
+        k_ref = k_ref + (k_ms - k_ref) * s2
+        k_ref = k_ref + (k_to - k_ref) * u_rise
+        sth, cth = np.sin(th), np.cos(th)
+
+        def hip_above_pivot(knee_):
+            loc = m.thigh_frame_points(knee_, phi - th + knee_)
+            piv = np.where(use_toe[:, None], loc["toe"], loc["heel"])
+            return -(piv[:, 0] * sth + piv[:, 2] * cth)      # z row of the thigh's R_y(−θh)
+
+        lam2 = p.stance_knee_reg_m_per_rad ** 2
+        k_hi = max(math.radians(60.0), knee0 + 0.05)
+        k_sol = k_ref.copy()
+        for _ in range(4):           # Gauss–Newton; the cost is a sum of squares
+            z0 = hip_above_pivot(k_sol)
+            dz = (hip_above_pivot(k_sol + 1e-4) - z0) / 1e-4
+            step = ((z0 - zt) * dz + lam2 * (k_sol - k_ref)) / (dz * dz + lam2)
+            k_sol = np.clip(k_sol - step, 0.0, k_hi)
+        knee = k_sol
         ankle = phi - th + knee
         rel = m.planar(th, 0.0, knee, ankle)
         # Pivot per sample: landing point during loading, then the toe once the heel rises.
