@@ -49,7 +49,7 @@ def test_outputs_and_keys(short_run):
 
 def test_summary_is_the_analysis_of_the_trials(short_run):
     out, doc = short_run
-    again = clean(metrics.analyze(load_sessions([out / "trial_01.mcap"]), Config()))
+    again = clean(metrics.analyze(load_sessions([out / "trial_01.mcap"]), Config(), estimation=False))
     for k in ("minjerk", "reactive", "trip_reduction", "planner"):
         assert again[k] == doc[k]
 
@@ -62,7 +62,7 @@ def test_deterministic_for_a_seed(short_run, tmp_path):
     cfg = Config.load(None, [s for s in SHORT if s != "--set"])
     cfg.update({"rig.controller": "ab", "trip.enabled": True, "rig.seed": 3001, "gp.model_path": str(out / "gp_model.json")})
     simulate(cfg, 0.1, tmp_path / "again.mcap", progress=False)
-    again = clean(metrics.analyze(load_sessions([tmp_path / "again.mcap"]), cfg))
+    again = clean(metrics.analyze(load_sessions([tmp_path / "again.mcap"]), cfg, estimation=False))
     for k in ("minjerk", "reactive", "trip_reduction"):
         assert again[k] == doc[k]
 
