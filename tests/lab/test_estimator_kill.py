@@ -20,6 +20,7 @@ pytestmark = [pytest.mark.fault, pytest.mark.integration]
 
 GOOD = ("ok", "soft", "reused")
 FALLBACK = ("stale_pose", "fallback_minjerk")
+MINJERK = FALLBACK + ("minjerk",)     # "minjerk": the baseline the planner publishes at each toe-off
 
 
 def test_kill_the_estimator_mid_swing(tmp_path, default_gp):
@@ -76,7 +77,8 @@ def test_kill_the_estimator_mid_swing(tmp_path, default_gp):
     assert first["t"] - last_pose_t <= 0.020 + 0.0105, "the first plan after the stale limit came late"
     good_while_down = [p for p in after if p["status"] in GOOD]
     assert not good_while_down, f"planned on stale poses: {good_while_down[:3]}"
-    assert all(p["status"] in FALLBACK for p in after), {p["status"] for p in after}
+    assert first["status"] in FALLBACK, first
+    assert all(p["status"] in MINJERK for p in after), {p["status"] for p in after}
     assert all(p["finite"] for p in plans), "a plan with non-finite coefficients"
     assert joints_n > 1000 and not joints_bad, joints_bad[:3]
     assert lab_st is not None and lab_st["counters"]["restarts.estimation"] >= 1
