@@ -36,6 +36,7 @@ from services.analysis.session import CONTROLLERS, Session
 from services.common.leg_model import LegModel, LegParams
 
 _END = ("heel_strike", "toe_strike")
+_SOLVED = ("ok", "soft", "reused")
 _CTRL_NAME = {0: "minjerk", 1: "reactive", -1: "none"}
 
 
@@ -315,11 +316,10 @@ def trip_reduction(minjerk_rate: float | None, reactive_rate: float | None) -> f
 
 
 def planner_stats(sessions: list[Session]) -> dict[str, Any]:
-    """Cycle time from ``plan/trajectory`` ``solve_ms`` (reactive plans), QP failures and fallbacks
+    """Cycle time from ``plan/trajectory`` ``solve_ms`` of the planner's own cycles (status ok, soft or
+    reused; fallbacks and the baseline solve nothing), QP failures and fallbacks
     (cumulative counters: the maximum per session, summed), and plan statuses."""
-    ms = [p.solve_ms for s in sessions for p in s.plans if p.controller == "reactive"]
-    if not ms:
-        ms = [p.solve_ms for s in sessions for p in s.plans]
+    ms = [p.solve_ms for s in sessions for p in s.plans if p.status in _SOLVED]
     ms = [x for x in ms if math.isfinite(x)]
     qp = fb = 0
     statuses: dict[str, int] = {}
@@ -336,6 +336,7 @@ def planner_stats(sessions: list[Session]) -> dict[str, Any]:
             statuses[p.status] = statuses.get(p.status, 0) + 1
     return {
         "plans": sum(len(s.plans) for s in sessions),
+        "planner_cycles": len(ms),
         "cycle_ms_p50": float(np.percentile(ms, 50)) if ms else None,
         "cycle_ms_p99": float(np.percentile(ms, 99)) if ms else None,
         "qp_failures": qp,

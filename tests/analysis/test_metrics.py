@@ -240,3 +240,17 @@ def test_one_rig_per_session(tmp_path, cfg):
     assert (a.rig, b.rig) == ("sim0", "sim1")
     assert metrics.analyze([a], cfg, estimation=False)["minjerk"]["swings"] == 3
     assert metrics.analyze([b], cfg, estimation=False)["minjerk"]["swings"] == 3
+
+
+def test_planner_cycle_excludes_fallbacks_and_baseline():
+    from schemas import messages as m
+    from services.planning.spline import PiecewiseQuintic
+
+    sp = PiecewiseQuintic.constant(0.0, 0.0, 0.4).to_msg()
+    plans = [m.PlanTrajectory(t=i * 0.01, swing=0, controller="reactive", status=st, knee=sp, ankle=sp, solve_ms=ms,
+                              fallbacks=fb)
+             for i, (st, ms, fb) in enumerate([("ok", 2.0, 0), ("fallback_minjerk", 0.0, 1), ("soft", 4.0, 1),
+                                                ("reused", 6.0, 1), ("stale_pose", 0.0, 2)])]
+    s = Session(plans=plans)
+    ps = metrics.planner_stats([s])
+    assert ps["planner_cycles"] == 3 and ps["cycle_ms_p50"] == 4.0 and ps["fallbacks"] == 2
