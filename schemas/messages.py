@@ -171,17 +171,20 @@ class PlanTrajectory(Msg):
     mode: Annotated[str, _f("planner mode")] = ""
 
 
+OptFloat = float | None  # JSON has no NaN: an absent bound is null on the wire
+
+
 class JointBounds(Msg):
-    """Bounds and regions of one joint at the planner's sample times, deg."""
-    toe_lower: list[float]
-    toe_upper: list[float]
-    heel_lower: list[float]
-    heel_upper: list[float]
-    region_lower: Annotated[list[list[float]], _f("per region, lower bound at each sample (NaN outside)")]
-    region_upper: Annotated[list[list[float]], _f("per region, upper bound at each sample (NaN outside)")]
+    """Bounds and regions of one joint at the planner's sample times, deg; null where a bound is absent."""
+    toe_lower: list[OptFloat]
+    toe_upper: list[OptFloat]
+    heel_lower: list[OptFloat]
+    heel_upper: list[OptFloat]
+    region_lower: Annotated[list[list[OptFloat]], _f("per region, lower bound at each sample (null outside)")]
+    region_upper: Annotated[list[list[OptFloat]], _f("per region, upper bound at each sample (null outside)")]
     path: Annotated[list[int], _f("indices of the regions on the Dijkstra path")]
-    lower: Annotated[list[float], _f("bound applied in the QP, lower, deg")]
-    upper: Annotated[list[float], _f("bound applied in the QP, upper, deg")]
+    lower: Annotated[list[OptFloat], _f("bound applied in the QP, lower, deg")]
+    upper: Annotated[list[OptFloat], _f("bound applied in the QP, upper, deg")]
 
 
 class PlanBounds(Msg):
