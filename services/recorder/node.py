@@ -293,4 +293,12 @@ class RecorderNode(Node):
         return out
 
     def close(self) -> None:
+        """Write what the bus has already received (bounded: 2 s), then finalise the file."""
+        if self.writer is not None:
+            deadline = time.monotonic() + 2.0
+            try:
+                while self.bus.backlog() > 0 and time.monotonic() < deadline:
+                    self.bus.poll(0.0)
+            except Exception:  # noqa: BLE001 - finalising the file matters more
+                pass
         self.stop()
