@@ -172,3 +172,14 @@ def test_quiet_bus_flushes_on_heartbeat(tmp_path, monkeypatch):
     assert node.writer.unflushed == 0
     assert len(list(mcap_io.read_messages(out, topics=["sensors/imu"]))) == 1   # on disk before close: a SIGKILL would keep it
     node.close()
+
+
+def test_close_writes_the_backlog_first(tmp_path):
+    out = tmp_path / "a.mcap"
+    bus, node = _node(_cfg(tmp_path, recorder__out=str(out)))
+    pub = bus.publisher("sensors/imu")
+    for i in range(300):
+        pub.put(_imu(i * 1e-3))      # queued, not yet delivered (as after a SIGTERM under load)
+    assert bus.backlog() == 300
+    node.close()
+    assert len(list(mcap_io.read_messages(out, topics=["sensors/imu"]))) == 300 and mcap_io.summary_ok(out)
