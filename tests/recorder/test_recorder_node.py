@@ -180,6 +180,6 @@ def test_close_writes_the_backlog_first(tmp_path):
     pub = bus.publisher("sensors/imu")
     for i in range(300):
         pub.put(_imu(i * 1e-3))      # queued, not yet delivered (as after a SIGTERM under load)
-    assert bus.backlog() == 300
+    assert bus.backlog() >= 300   # (plus the recorder's own state announcement)
     node.close()
     assert len(list(mcap_io.read_messages(out, topics=["sensors/imu"]))) == 300 and mcap_io.summary_ok(out)
