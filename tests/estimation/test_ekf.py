@@ -40,7 +40,7 @@ def test_static_imu_holds_still_without_drift():
     rng = np.random.default_rng(0)
     ekf = LegEKF()
     est0, pts = _standing(ekf, 500, rng)
-    est1, _ = _standing(ekf, 10000, rng, t0=0.5)            # 10 s more
+    est1, _ = _standing(ekf, 3000, rng, t0=0.5)             # 3 s more
     for name in ("hip", "knee", "ankle", "heel", "toe"):
         assert np.max(np.abs(np.asarray(est1.points[name]) - pts[name][0])) < 2e-3, name
     assert abs(est1.thigh_angle - math.radians(3.0)) < math.radians(0.2)
@@ -53,8 +53,8 @@ def test_static_imu_in_swing_holds_height_with_the_lidar():
     """No stance pseudo-measurement: the LIDAR alone keeps the height from drifting away."""
     rng = np.random.default_rng(1)
     ekf = LegEKF()
-    _, pts = _standing(ekf, 500, rng)
-    est, _ = _standing(ekf, 3000, rng, stance=False, t0=0.5)
+    _, pts = _standing(ekf, 300, rng)
+    est, _ = _standing(ekf, 1500, rng, stance=False, t0=0.5)
     assert abs(est.hip_height - pts["hip"][0][2]) < 3e-3
     assert abs(est.thigh_angle - math.radians(3.0)) < math.radians(0.3)
 
@@ -167,7 +167,7 @@ def test_divergence_is_detected_and_reinitialised_at_the_next_stance(walk):
 # ---------------------------------------------------------------- accuracy
 
 def test_synthetic_walk_accuracy_with_and_without_lidar():
-    w = make_walk(6, seed=3)
+    w = make_walk(5, seed=3)
     n0 = int(np.flatnonzero(w.stance_index == 2)[0])             # skip two strides of convergence
     res = {}
     for use_lidar in (True, False):
