@@ -352,9 +352,20 @@ class RigSimulator:
         k_ref = k_ref + (k_to - k_ref) * u_rise
         sth, cth = np.sin(th), np.cos(th)
 
+        # The ankle has its range of motion in stance too: at a stop the foot rolls instead
+        # (past full dorsiflexion the heel lifts, past full plantarflexion the toe does), so
+        # the foot pitch actually reached, and with it the pivot, depend on the knee.
+        a_lo, a_hi = self.limiter.ankle.lo, self.limiter.ankle.hi
+
+        def foot(knee_):
+            ankle_ = np.clip(phi - th + knee_, a_lo, a_hi)
+            pitch = th - knee_ + ankle_
+            return ankle_, (pitch < -1e-9) | ((np.abs(pitch) <= 1e-9) & use_toe)
+
         def hip_above_pivot(knee_):
-            loc = m.thigh_frame_points(knee_, phi - th + knee_)
-            piv = np.where(use_toe[:, None], loc["toe"], loc["heel"])
+            ankle_, on_toe = foot(knee_)
+            loc = m.thigh_frame_points(knee_, ankle_)
+            piv = np.where(on_toe[:, None], loc["toe"], loc["heel"])
             return -(piv[:, 0] * sth + piv[:, 2] * cth)      # z row of the thigh's R_y(−θh)
 
         lam2 = p.stance_knee_reg_m_per_rad ** 2
@@ -366,18 +377,15 @@ class RigSimulator:
             step = ((z0 - zt) * dz + lam2 * (k_sol - k_ref)) / (dz * dz + lam2)
             k_sol = np.clip(k_sol - step, 0.0, k_hi)
         knee = k_sol
-        ankle = phi - th + knee
+        ankle, on_toe = foot(knee)
         rel = m.planar(th, 0.0, knee, ankle)
-        # Pivot per sample: landing point during loading, then the toe once the heel rises.
-        flat_rel_heel = rel["heel"][min(n_load, n - 1)]
-        if pivot == "heel":
-            P_heel = np.asarray(pivot_pos, float)
-            P_toe = P_heel + (rel["toe"][min(n_load, n - 1)] - flat_rel_heel)
-        else:
-            P_toe = np.asarray(pivot_pos, float)
-            P_heel = P_toe - (rel["toe"][min(n_load, n - 1)] - flat_rel_heel)
-        P_toe[2] = P_heel[2] = 0.0
-        hip = np.where(use_toe[:, None], P_toe - rel["toe"], P_heel - rel["heel"])
+        # Pivots: the landing point, and the other end of the (straight) sole, which touches
+        # the ground exactly when the foot is flat — the only moment the pivot changes.
+        sole = np.array([self.leg.heel_back_m + self.leg.toe_forward_m, 0.0, 0.0])
+        P = np.array(pivot_pos, float)
+        P[2] = 0.0
+        P_heel, P_toe = (P, P + sole) if pivot == "heel" else (P - sole, P)
+        hip = np.where(on_toe[:, None], P_toe - rel["toe"], P_heel - rel["heel"])
         pts = {k: hip + v for k, v in rel.items() if k in ("knee", "ankle", "heel", "toe")}
         pts["hip"] = hip
         hv = np.gradient(hip, DT, axis=0)

@@ -72,6 +72,10 @@ def test_foot_stuck_in_swing_is_a_toe_strike_with_flexed_knee():
     assert landing[0].kind == "toe_strike"
     knee_at = {round(t, 3): k for t, _, _, _, k, _ in log}
     assert np.degrees(knee_at[round(landing[0].t, 3)]) > 15.0
+    # Even after a catch the stance that follows keeps the joints in their range of motion.
+    stance = [(k, a) for _, ph, _, _, k, a in log if ph == "stance"]
+    k, a = np.degrees(np.array(stance)).T
+    assert k.min() >= 0.0 and k.max() <= 121.0 and a.min() >= -30.0 - 1e-9 and a.max() <= 25.0 + 1e-9
 
 
 def test_stance_foot_does_not_slide_or_sink():
