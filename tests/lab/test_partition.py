@@ -106,9 +106,11 @@ class Lines:
         with self.lock:
             return [d for d in self.items if d.get("w", 0) >= w0 and (kind is None or d["k"] == kind)]
 
-    def wait(self, pred, timeout_s: float) -> dict | None:
+    def wait(self, pred, timeout_s: float, from_start: bool = False) -> dict | None:
+        """The first item from now on (or from the start) that satisfies ``pred``."""
         deadline = time.monotonic() + timeout_s
-        n = 0
+        with self.lock:
+            n = 0 if from_start else len(self.items)
         while time.monotonic() < deadline:
             with self.lock:
                 new = self.items[n:]
@@ -151,12 +153,14 @@ def test_partition_between_two_hosts_falls_back_and_recovers(hosts, tmp_path, de
         obs = Lines(obs_p)
         names = ("acquisition", "estimation", "prediction", "planning", "dashboard")
         seen: set[str] = set()
-        assert obs.wait(lambda e: e["k"] == "st" and seen.add(e["s"]) is None and seen >= set(names), 90), (
+        assert obs.wait(lambda e: e["k"] == "st" and seen.add(e["s"]) is None and seen >= set(names), 90,
+                        from_start=True), (
             f"heartbeats seen only from {seen}")
         # the loop is closed: reactive plans reach the rig, the rig is not in fallback
         ok = obs.wait(lambda e: e["k"] == "plan" and e["ctl"] == "reactive" and e["status"] in ("ok", "soft", "reused"), 60)
         assert ok is not None, "no reactive plan before the cut"
-        time.sleep(2.0)
+        calm = obs.wait(lambda e: e["k"] == "st" and e["s"] == "acquisition" and e["state"] == "ok", 20)
+        assert calm is not None, "the rig never left its fallback before the cut"
 
         w_cut = time.time()
         _ip("-n", hosts["A"], "link", "set", hosts["va"], "down")
