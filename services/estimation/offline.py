@@ -101,3 +101,117 @@ def heel_toe_rmse_mm(estimates: Iterable[EstimateLeg], truth: Iterable[TruthLeg]
     sq = np.concatenate((np.sum(err["heel"] ** 2, axis=1), np.sum(err["toe"] ** 2, axis=1)))
     v = float(np.sqrt(np.mean(sq)) * 1000.0)
     return v if math.isfinite(v) else None
+
+
+# ---------------------------------------------------------------- array form, for tune-ekf
+
+INPUT_TOPICS = ["sensors/imu", "sensors/lidar", "sensors/joints", "sensors/load", "gait/events", "truth/leg"]
+
+
+def extract_samples(messages: Iterable[Any]) -> dict[str, Any]:
+    """One row per IMU sample: the sensor set of that t (NaN where a sample is missing), the phase from
+    gait/events, and truth in the true step frame (heel, toe; ``swing`` mask).  Re-running the EKF on
+    these arrays (:func:`run_samples`) is what :func:`reestimate` does, without the message handling."""
+    rows: dict[int, dict] = {}
+    order: list[int] = []
+    events: list[tuple[float, str]] = []
+    truth: list[TruthLeg] = []
+    for item in messages:
+        m = _msg(item)
+        if isinstance(m, GaitEvent):
+            events.append((m.t, m.kind))
+            continue
+        if isinstance(m, TruthLeg):
+            truth.append(m)
+            continue
+        if not isinstance(m, (Imu, Lidar, Joints, Load)):
+            continue
+        k = _key(m.t)
+        if isinstance(m, Imu):
+            if k not in rows:
+                order.append(k)
+            rows[k] = {"t": m.t, "imu": m}
+        elif k in rows:
+            rows[k][type(m).__name__] = m
+    n = len(order)
+    s: dict[str, Any] = {"t": np.empty(n), "gyro": np.empty((n, 3)), "accel": np.empty((n, 3)),
+                         "sat": np.zeros(n, bool), "lidar": np.full(n, np.nan), "lidar_present": np.zeros(n, bool),
+                         "lidar_valid": np.zeros(n, bool), "knee": np.full(n, np.nan), "ankle": np.full(n, np.nan),
+                         "fz": np.full(n, np.nan), "stance_events": np.zeros(n, bool)}
+    for i, k in enumerate(order):
+        r = rows[k]
+        imu = r["imu"]
+        s["t"][i] = r["t"]
+        s["gyro"][i] = imu.gyro if len(imu.gyro) == 3 else np.nan
+        s["accel"][i] = imu.accel if len(imu.accel) == 3 else np.nan
+        s["sat"][i] = imu.saturated
+        if "Lidar" in r:
+            s["lidar_present"][i] = True
+            s["lidar"][i] = r["Lidar"].range_m
+            s["lidar_valid"][i] = r["Lidar"].valid
+        if "Joints" in r:
+            s["knee"][i] = r["Joints"].knee_deg * math.pi / 180.0
+            s["ankle"][i] = r["Joints"].ankle_deg * math.pi / 180.0
+        if "Load" in r and len(r["Load"].force_n) == 3:
+            s["fz"][i] = r["Load"].force_n[2]
+    st, j = False, 0
+    events.sort()
+    for i in range(n):
+        while j < len(events) and events[j][0] <= s["t"][i] + 1e-9:
+            kind = events[j][1]
+            st = True if kind in ("heel_strike", "toe_strike") else (False if kind == "toe_off" else st)
+            j += 1
+        s["stance_events"][i] = st
+    # truth in the true step frame, aligned to the samples
+    s["has_truth"] = bool(truth)
+    s["swing"] = np.zeros(n, bool)
+    s["truth_heel"] = np.full((n, 3), np.nan)
+    s["truth_toe"] = np.full((n, 3), np.nan)
+    index = {k: i for i, k in enumerate(order)}
+    anchor, prev = None, None
+    for tr in truth:
+        if tr.phase == "stance":
+            prev = tr
+            continue
+        if prev is not None:
+            anchor = np.array([prev.toe[0], prev.toe[1], 0.0])
+            prev = None
+        i = index.get(_key(tr.t))
+        if anchor is None or i is None:
+            continue
+        s["swing"][i] = True
+        s["truth_heel"][i] = np.asarray(tr.heel) - anchor
+        s["truth_toe"][i] = np.asarray(tr.toe) - anchor
+    return s
+
+
+def run_samples(s: Mapping[str, Any], cfg: Mapping[str, object]) -> dict[str, np.ndarray]:
+    """The EKF over :func:`extract_samples` arrays with ``cfg``: heel and toe (N, 3) in its step frame."""
+    from services.common.leg_model import LegModel
+    from services.estimation.ekf import EKFParams, LegEKF, StanceDetector, ekf_leg_params
+
+    ekf = LegEKF(LegModel(ekf_leg_params(cfg)), EKFParams.from_config(cfg))
+    det = StanceDetector(float(cfg["ekf.load_on_n"]), float(cfg["ekf.load_off_n"]))
+    events = str(cfg["ekf.stance_source"]) == "events"
+    n = s["t"].size
+    heel, toe = np.empty((n, 3)), np.empty((n, 3))
+    t, gyro, accel, sat = s["t"].tolist(), s["gyro"].tolist(), s["accel"].tolist(), s["sat"].tolist()
+    lid, lp, lv = s["lidar"].tolist(), s["lidar_present"].tolist(), s["lidar_valid"].tolist()
+    kn, an, fz, se = s["knee"].tolist(), s["ankle"].tolist(), s["fz"].tolist(), s["stance_events"].tolist()
+    for i in range(n):
+        st_load = det.update(fz[i])
+        e = ekf.step(t[i], gyro[i], accel[i], kn[i], an[i], lid[i] if lp[i] else None, lv[i],
+                     se[i] if events else st_load, sat[i])
+        heel[i] = e.points["heel"]
+        toe[i] = e.points["toe"]
+    return {"heel": heel, "toe": toe}
+
+
+def rmse_samples(est: Mapping[str, np.ndarray], s: Mapping[str, Any]) -> tuple[float, int]:
+    """Heel/toe RMSE in swing, mm, of :func:`run_samples` output; and the number of swing samples."""
+    m = s["swing"]
+    if not m.any():
+        return math.nan, 0
+    sq = np.concatenate((np.sum((est["heel"][m] - s["truth_heel"][m]) ** 2, axis=1),
+                         np.sum((est["toe"][m] - s["truth_toe"][m]) ** 2, axis=1)))
+    return float(np.sqrt(np.mean(sq)) * 1000.0), int(m.sum())
