@@ -3,7 +3,9 @@
 Message-driven, in rig time:
 
 * ``gait/events``: ``toe_off`` starts a swing — its duration is 60% of the stance
-  that just ended, its controller comes with the event (the rig picks
+  that just ended (the thesis rule; always for minimum-jerk swings), or for reactive
+  swings with ``planner.swing_duration = recent_swings`` the median of the last
+  heel-strike swings (see :meth:`PlanningNode.reactive_duration`); its controller comes with the event (the rig picks
   minjerk / reactive per swing during stance); ``heel_strike`` / ``toe_strike``
   end it.  The minimum-jerk plan is published at once at toe-off.
 * ``sensors/joints`` (1 kHz) is the clock: every 1/``planner.rate_hz`` of rig time
@@ -54,6 +56,7 @@ class PlanningNode(Node):
         self.t_stance_start = math.nan
         self.duration = math.nan
         self.baseline: SwingPlan | None = None
+        self.swing_history: deque[float] = deque(maxlen=int(self.cfg["planner.duration_history"]))
         self.fallback_plan: SwingPlan | None = None
         self.last_cycle_t = -math.inf
         # latest inputs
@@ -112,6 +115,8 @@ class PlanningNode(Node):
             self.controller = ev.controller
             self.t_toe_off = ev.t
             self.duration = self.minjerk.swing_duration(prev_stance)
+            if self.controller == "reactive":
+                self.duration = self.reactive_duration(self.duration)
             self.forecast = None
             self.fallback_plan = None
             self.last_cycle_t = -math.inf
@@ -124,8 +129,26 @@ class PlanningNode(Node):
                 self.last_cycle_t = ev.t
             self.set_state("ok", "")
         elif ev.kind in ("heel_strike", "toe_strike"):
+            if self.in_swing and ev.kind == "heel_strike" and math.isfinite(self.t_toe_off):
+                # only normal landings: a toe strike ends the swing early by definition
+                self.swing_history.append(ev.t - self.t_toe_off)
             self.in_swing = False
             self.t_stance_start = ev.t
+
+    def reactive_duration(self, stance_rule_s: float) -> float:
+        """Swing duration for a reactive swing.
+
+        The thesis rule (60% of the previous stance) is kept for the baseline.  For the
+        reactive planner the median of the last heel-strike swing durations is the
+        better predictor: in closed-loop runs the stance rule was uncorrelated with the
+        actual landing time (r ≈ 0.0 over 100 swings), and a trip lengthens the next
+        stance, so the rule plans the following swing too long and the knee is still
+        flexed at landing (a toe strike).  Falls back to the rule until 3 swings are known.
+        """
+        if self.cfg["planner.swing_duration"] != "recent_swings" or len(self.swing_history) < 3:
+            return stance_rule_s
+        mp = self.minjerk.p
+        return float(np.clip(np.median(self.swing_history), mp.min_swing_s, mp.max_swing_s))
 
     def _joint_state(self) -> tuple[tuple[float, float], tuple[float, float]]:
         j = self.joints

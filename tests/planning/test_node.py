@@ -154,3 +154,28 @@ def test_live_mode_change_keeps_the_swing_and_counters():
     node.on_params({"planner.mode": "joint"})
     assert node.planner.p.mode == "joint"
     assert node.planner.qp_failures == 3 and node.planner.reference is ref
+
+
+@pytest.mark.parametrize("rule", ["stance_fraction", "recent_swings"])
+def test_reactive_swing_duration_rule(rule):
+    bus = LocalBus()
+    node = PlanningNode(bus, Config({"planner.swing_duration": rule}), strict=True)
+    node.setup()
+    ev = bus.publisher("gait/events")
+    t = 0.0
+    for k, (stance, swing, landing) in enumerate([(0.7, 0.42, "heel_strike"), (0.7, 0.40, "heel_strike"),
+                                                  (0.7, 0.20, "toe_strike"), (0.9, 0.41, "heel_strike")]):
+        ev.put(GaitEvent(t=t, kind="toe_off", swing=k, controller="minjerk"))
+        t += swing
+        ev.put(GaitEvent(t=t, kind=landing, swing=k, controller="minjerk"))
+        t += stance
+    ev.put(GaitEvent(t=t, kind="toe_off", swing=9, controller="reactive"))
+    bus.drain()
+    if rule == "stance_fraction":
+        assert node.duration == pytest.approx(0.6 * 0.9)
+    else:
+        assert node.duration == pytest.approx(0.41)      # median of 0.42, 0.40, 0.41; the toe strike is left out
+    ev.put(GaitEvent(t=t + 0.4, kind="heel_strike", swing=9, controller="reactive"))
+    ev.put(GaitEvent(t=t + 1.3, kind="toe_off", swing=10, controller="minjerk"))
+    bus.drain()
+    assert node.duration == pytest.approx(0.6 * 0.9)     # the baseline keeps the thesis rule
