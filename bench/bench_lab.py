@@ -84,13 +84,29 @@ class Observer:
             self.status[d["service"]] = d
 
 
-def measure(duration_s: float, warmup_s: float = 8.0, extra_sets: list[str] = ()) -> dict:
+def _gp_model(tmp: Path) -> Path:
+    """The lab's cached default-user model if there is one, else one trained now (~30 s)."""
+    cached = Path("recordings/.lab/gp-default.json")
+    if cached.exists():
+        return cached.resolve()
+    out = tmp / "gp-default.json"
+    r = subprocess.run([sys.executable, "-m", "services.lab.train_default", "--out", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    if r.returncode != 0:
+        raise RuntimeError(f"GP training failed: {r.stderr.strip()[-300:]}")
+    return out
+
+
+def measure(duration_s: float, warmup_s: float = 10.0, extra_sets: list[str] = (), controller: str = "reactive",
+            gp_model: str | None = None) -> dict:
     import zenoh
 
     rport = _free_port()
     tmp = Path(tempfile.mkdtemp(prefix="swingsafe-bench-lab-"))
+    model = Path(gp_model) if gp_model else _gp_model(tmp)
     args = [sys.executable, "-m", "services.cli", "up", "--services", SERVICES,
             "--set", f"lab.router_port={rport}", "--set", f"lab.state_dir={tmp / 'lab'}",
+            "--set", f"rig.controller={controller}", "--set", f"lab.gp_model={model}",
             "--max-s", str(duration_s + warmup_s + 60)]
     for s in extra_sets:
         args += ["--set", s]
@@ -139,7 +155,8 @@ def measure(duration_s: float, warmup_s: float = 8.0, extra_sets: list[str] = ()
             except subprocess.TimeoutExpired:
                 os.killpg(up.pid, signal.SIGKILL)
                 up.wait()
-    out: dict = {"duration_s": duration_s, "sensor_samples": len(sensor)}
+    out: dict = {"duration_s": duration_s, "controller": controller, "sensor_samples": len(sensor),
+                 "sensor_rate_hz": round(len(sensor) / duration_s, 1)}
     for stage, d in first.items():
         lat = [(w - sensor[s]) / 1e6 for s, w in d.items() if s in sensor]
         out[f"{stage}_latency_ms_p50"] = _pct(lat, 50)
@@ -148,9 +165,11 @@ def measure(duration_s: float, warmup_s: float = 8.0, extra_sets: list[str] = ()
     out["pipeline_latency_ms_p50"] = out["plan_latency_ms_p50"]
     out["pipeline_latency_ms_p99"] = out["plan_latency_ms_p99"]
     out["plans"] = len(plans)
-    out["planner_solve_ms_p50"] = _pct([p[3] for p in plans], 50)
-    out["planner_solve_ms_p99"] = _pct([p[3] for p in plans], 99)
-    out["planner_deadline_misses_solve"] = sum(1 for p in plans if p[3] > PERIOD_MS)
+    reactive = [p for p in plans if p[4] in ("ok", "soft", "reused")]
+    out["plans_reactive"] = len(reactive)
+    out["planner_solve_ms_p50"] = _pct([p[3] for p in reactive], 50)
+    out["planner_solve_ms_p99"] = _pct([p[3] for p in reactive], 99)
+    out["planner_deadline_misses_solve"] = sum(1 for p in reactive if p[3] > PERIOD_MS)
     gaps = [(b[0] - a[0]) / 1e6 for a, b in zip(plans, plans[1:]) if a[1] == b[1]]
     out["planner_deadline_misses_gap"] = sum(1 for g in gaps if g > 1.5 * PERIOD_MS)
     out["planner_deadline_misses"] = out["planner_deadline_misses_solve"] + out["planner_deadline_misses_gap"]
@@ -164,6 +183,7 @@ def measure(duration_s: float, warmup_s: float = 8.0, extra_sets: list[str] = ()
 
 def run(quick: bool) -> dict:
     return measure(20.0 if quick else 600.0)
+
 
 
 if __name__ == "__main__":
