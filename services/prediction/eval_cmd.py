@@ -7,6 +7,7 @@ Swings with a trip in ``truth/trips`` are also reported on their own.
 from __future__ import annotations
 
 import json
+import math
 
 from services.common.errors import UserError
 from services.prediction import model_file
@@ -36,7 +37,9 @@ def add_arguments(p) -> None:
 
 def run(args, cfg) -> int:
     horizons = _horizons(args.horizons_ms)
-    pred = model_file.load(args.model)
+    # the service's measurement-noise floor, so the figures are what the service would forecast
+    pred = model_file.load(args.model).with_white_floor(math.radians(cfg["gp.min_white_std_deg"]),
+                                                        cfg["gp.min_white_std_mm"] / 1e3)
     swings = load_swings(args.recordings, args.source or cfg["gp.pose_source"], cfg["gp.min_swing_samples"])
     if not swings:
         raise UserError(f"{', '.join(map(str, args.recordings))}: no complete swings with pose samples")

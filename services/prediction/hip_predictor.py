@@ -200,6 +200,20 @@ class HipPredictor:
     def unconditioned(self, future_t_s) -> Forecast:
         return self.forecast((), (), (), future_t_s)
 
+    def with_white_floor(self, thigh_std_rad: float, height_std_m: float) -> "HipPredictor":
+        """The same model with σ_w raised to at least these measurement-noise levels.
+
+        A model trained on noise-free poses (the sim's truth) fits σ_w near zero and
+        then treats every wiggle of a noisy estimate as signal; the floor tells it how
+        noisy the conditioning samples really are.  Never lowers a fitted σ_w.
+        """
+        def floor(om: OutputModel, std: float) -> OutputModel:
+            r = om.rq
+            w = max(r.white_variance, float(std) ** 2)
+            return OutputModel(om.gp, RQParams(r.variance, r.lengthscale, r.alpha, w))
+        return HipPredictor(floor(self.thigh, thigh_std_rad), floor(self.height, height_std_m),
+                            rate_hz=self.rate_hz, info=self.info)
+
 
 def validate_swings(swings) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Check training swings: three equal-length finite arrays, increasing swing time ≥ 0."""

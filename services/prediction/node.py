@@ -76,12 +76,20 @@ class PredictionNode(Node):
         except UserError as e:
             self.set_state("error", f"no GP model: {e}")
             return
-        self.sched = ForecastScheduler(pred, SchedulerParams.from_config(self.cfg), _swing_duration_rule(self.cfg))
+        self.model = pred
+        self.sched = ForecastScheduler(self._floored(), SchedulerParams.from_config(self.cfg),
+                                       _swing_duration_rule(self.cfg))
         self.set_state("ok", "")
+
+    def _floored(self):
+        return self.model.with_white_floor(self.cfg["gp.min_white_std_deg"] * RAD,
+                                           self.cfg["gp.min_white_std_mm"] / 1e3)
 
     def on_params(self, changed: dict) -> None:
         if self.sched is not None:
             self.sched.p = SchedulerParams.from_config(self.cfg)
+            if {"gp.min_white_std_deg", "gp.min_white_std_mm"} & set(changed):
+                self.sched.pred = self._floored()
 
     def counters(self) -> dict[str, float]:
         c = np.asarray(self.compute_us) if self.compute_us else np.zeros(1)

@@ -163,3 +163,21 @@ def test_predictor_state_independent_of_training_size(n_train):
                      "_w2": (2, 1, 1), "_diag0": (2, 1)}
     f = hp.forecast(0.1 + 0.01 * np.arange(10), np.zeros(10), np.full(10, 0.9), np.linspace(0.2, 0.4, 9))
     assert f.thigh_mean.shape == (9,) and f.finite()
+
+
+def test_white_floor_raises_only_and_weakens_conditioning(model):
+    w_thigh = model.thigh.rq.white_variance
+    same = model.with_white_floor(0.0, 0.0)
+    assert same.thigh.rq.white_variance == w_thigh and same.height.rq == model.height.rq
+    noisy = model.with_white_floor(0.02, 0.01)
+    assert noisy.thigh.rq.white_variance == pytest.approx(max(w_thigh, 4e-4))
+    assert noisy.height.rq.white_variance == pytest.approx(max(model.height.rq.white_variance, 1e-4))
+    tc = 0.05 + 0.01 * np.arange(10)
+    tf = np.array([0.16])
+    mean_c, _ = model.joint(tc)
+    u = model.unconditioned(tf)
+    f0 = model.forecast(tc, mean_c[0] + 0.05, mean_c[1] + 0.02, tf)
+    f1 = noisy.forecast(tc, mean_c[0] + 0.05, mean_c[1] + 0.02, tf)
+    # noisier samples pull less and leave more spread
+    assert 0 < f1.thigh_mean[0] - u.thigh_mean[0] < f0.thigh_mean[0] - u.thigh_mean[0]
+    assert f1.thigh_std[0] > f0.thigh_std[0]

@@ -145,6 +145,11 @@ def test_live_tuning_changes_the_horizon(model_path):
     node.cfg.set("gp.horizon_samples", 7)
     node.on_params({"gp.horizon_samples": 7})
     assert node.sched.p.horizon_samples == 7
+    # the measurement-noise floor from the configuration reaches the predictor, and live tuning moves it
+    assert node.sched.pred.height.rq.white_variance >= (Config()["gp.min_white_std_mm"] / 1e3) ** 2 - 1e-15
+    node.cfg.set("gp.min_white_std_mm", 9.0)
+    node.on_params({"gp.min_white_std_mm": 9.0})
+    assert node.sched.pred.height.rq.white_variance == pytest.approx(0.009 ** 2)
 
 
 def test_no_model_degrades_and_publishes_nothing(tmp_path):
