@@ -32,7 +32,7 @@ from services.acquisition.sensors import SensorParams, SensorSuite
 from services.acquisition.trip_elicitation import ElicitationParams, TripElicitation
 from services.acquisition.user_gait_csv import CsvGait
 from services.common.errors import UserError
-from services.common.leg_model import LegParams
+from services.common.leg_model import LegParams, rot_to_quat
 from services.common.runtime import Node
 from services.planning.minjerk import MinJerkPlanner
 from services.planning.safety import CommandLimiter
@@ -100,9 +100,7 @@ class AcquisitionNode(Node):
         self.n_plans = self.n_fallbacks = self.n_bad_plans = 0
         self.reading = None
         self._swing_start_t = 0.0
-        R_TI = self.sim.model.R_TI
-        from services.common.leg_model import rot_to_quat
-        self._q_TI = rot_to_quat(R_TI)
+        self._q_TI = rot_to_quat(self.sim.model.R_TI)
 
     def counters(self) -> dict[str, float]:
         c = {f"published.{t}": float(n) for t, n in self.published.items()}

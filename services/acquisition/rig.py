@@ -229,7 +229,7 @@ class RigSimulator:
         rel = self.model.planar(th0, 0.0, k0, a0)
         heel = np.array([0.0, 0.0, 0.0])
         hip0 = heel - rel["heel"]
-        self._begin_stance(hip0, th0, k0, a0, 0.0, 0.0, pivot="heel", pivot_pos=heel, first=True)
+        self._begin_stance(hip0, th0, k0, a0, 0.0, 0.0, pivot="heel", pivot_pos=heel)
         self._apply_stance_sample()
 
     # ------------------------------------------------------------ setup
@@ -257,7 +257,6 @@ class RigSimulator:
             pb.changeDynamics(self.body, link, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
                               lateralFriction=self.p.friction, physicsClientId=c)
         pb.changeDynamics(self.plane, -1, lateralFriction=self.p.friction, physicsClientId=c)
-        self._sole_mid = 0.5 * (self.leg.toe_forward_m - self.leg.heel_back_m)
 
     def close(self) -> None:
         if self.cid is not None:
@@ -309,7 +308,7 @@ class RigSimulator:
             self.k = 0
 
     # ------------------------------------------------------------ stance
-    def _begin_stance(self, hip0, th0, knee0, ankle0, hip_vx, hip_vz, pivot: str, pivot_pos, first=False):
+    def _begin_stance(self, hip0, th0, knee0, ankle0, hip_vx, hip_vz, pivot: str, pivot_pos):
         """Plan the whole stance (landing → user's toe-off) on the planted foot, vectorised."""
         p, m = self.p, self.model
         n = (self.stride.n_stance - self.k) if self.k < self.stride.n_stance else \
