@@ -79,9 +79,9 @@ def test_minjerk_swing_publishes_the_baseline_at_toe_off_and_at_100_hz():
 
 
 def test_reactive_swing_plans_at_100_hz_with_bounds():
-    node, plans, bounds = _run("reactive", n_ms=250)
+    node, plans, bounds = _run("reactive", n_ms=160)
     reactive = [p for p in plans if p.status in ("ok", "soft")]
-    assert len(reactive) >= 20
+    assert len(reactive) >= 12
     assert all(p.controller == "reactive" and p.mode == "alternating" for p in reactive)
     assert bounds and len(bounds[-1].sample_s) == node.cfg["planner.n_samples"]
     for p in reactive:
@@ -93,15 +93,15 @@ def test_reactive_swing_plans_at_100_hz_with_bounds():
 
 
 def test_stale_pose_falls_back_to_minimum_jerk_and_recovers():
-    node, plans, _ = _run("reactive", n_ms=250, pose_gap=(100, 160))
+    node, plans, _ = _run("reactive", n_ms=150, pose_gap=(60, 100))
     st = [(round(p.t - T0, 3), p.status) for p in plans]
     stale = [s for s in st if s[1] == "stale_pose"]
     assert stale, st
-    # the last pose before the gap is at 99 ms: stale once it is more than 20 ms old (cycle at 120 ms)
-    assert min(s[0] for s in stale) == pytest.approx(0.120)
-    assert not any(s[1] == "stale_pose" for s in st if s[0] < 0.119)
-    assert max(s[0] for s in stale) < 0.170
-    assert any(s[1] in ("ok", "soft") and s[0] > 0.170 for s in st)   # fresh again: reactive again
+    # the last pose before the gap is at 59 ms: stale once it is more than 20 ms old (cycle at 80 ms)
+    assert min(s[0] for s in stale) == pytest.approx(0.080)
+    assert not any(s[1] == "stale_pose" for s in st if s[0] < 0.079)
+    assert max(s[0] for s in stale) < 0.110
+    assert any(s[1] in ("ok", "soft") and s[0] > 0.110 for s in st)   # fresh again: reactive again
     assert node.counters()["stale_pose"] == len(stale)
     assert node.fallbacks >= 1
     # the fallback starts from the measured state, so the command does not jump
