@@ -10,6 +10,8 @@ PARAMS = [
     Param("lab.state_dir", "recordings/.lab", "", "where up keeps the passcode, the lab secret, logs and "
           "the child configurations (created 0700)"),
     Param("lab.services", ALL_SERVICES, "", "comma-separated services up starts, each as its own process"),
+    Param("lab.rigs", "", "", "comma-separated rigs (e.g. sim0,sim1): acquisition, estimation, prediction and "
+          "planning run once per rig, the recorder records every rig, the dashboard offers them; empty = bus.rig"),
     Param("lab.backoff_initial_s", 0.5, "s", "restart delay after a first crash (doubles per crash in a row)",
           0.05, 30.0),
     Param("lab.backoff_max_s", 10.0, "s", "longest restart delay", 0.1, 300.0),

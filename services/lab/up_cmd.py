@@ -38,6 +38,7 @@ if "services.lab" not in _config.PARAM_PACKAGES:
 HELP = "run the live lab: embedded router, every service as its own process, the dashboard"
 
 SECRET_ENV = "SWINGSAFE_LAB_SECRET"
+PER_RIG = ("acquisition", "estimation", "prediction", "planning")   # one per rig; recorder, dashboard: one
 
 
 def add_arguments(p) -> None:
@@ -127,6 +128,12 @@ class LabPlan:
         if bad:
             raise UserError(f"lab.services: unknown service {bad[0]!r}; one of {', '.join(topics.SERVICES)}")
         self.services = names
+        rigs = [r.strip() for r in (cfg["lab.rigs"] or cfg["bus.rig"]).split(",") if r.strip()]
+        for r in rigs:
+            topics.key(r, "x")            # refuses a bad rig name
+        if len(set(rigs)) != len(rigs):
+            raise UserError(f"lab.rigs: a rig is named twice in {cfg['lab.rigs']!r}")
+        self.rigs = rigs
         env_secret = os.environ.get(SECRET_ENV, "")
         if env_secret:
             self.lab_secret, self.secret_created = env_secret, False
@@ -170,14 +177,32 @@ class LabPlan:
                     "bus.config_file": str(self.secrets_dir / f"zenoh-lab-client-{name}.json5")}
         return {"bus.mode": "client", "bus.connect": self.endpoint, "bus.config_file": ""}
 
-    def child_config(self, name: str) -> Path:
+    def children(self) -> list[tuple[str, str, str]]:
+        """(child name, service, rig): the per-rig services once per rig (``planning@sim1``), the others once."""
+        out = []
+        for i, rig in enumerate(self.rigs):
+            for name in self.services:
+                if name in PER_RIG or i == 0:
+                    out.append((name if i == 0 else f"{name}@{rig}", name, rig))
+        return out
+
+    def child_config(self, name: str, rig: str | None = None) -> Path:
         """The whole configuration of one child as TOML (0600): the user's, plus the bus and the port."""
+        service = name.split("@", 1)[0]
         c = self.cfg.copy()
-        c.update(self.bus_overrides(name))
+        c.update(self.bus_overrides(service))
+        c.set("bus.rig", rig or self.rigs[0])
+        if rig and rig != self.rigs[0] and "rig.seed" in c._reg:
+            c.set("rig.seed", (c["rig.seed"] + self.rigs.index(rig)) % (2 ** 31 - 1))   # rigs walk differently
+        if len(self.rigs) > 1:
+            if "recorder.all_rigs" in c._reg:
+                c.set("recorder.all_rigs", True)
+            if "dashboard.rigs" in c._reg:
+                c.set("dashboard.rigs", ",".join(self.rigs))
         c.set("dashboard.port", self.port)
-        if name == "prediction" and self.gp_model is not None and self.gp_model.exists():
+        if service == "prediction" and self.gp_model is not None and self.gp_model.exists():
             c.set("gp.model_path", str(self.gp_model))
-        if name == "dashboard":
+        if service == "dashboard":
             c.set("dashboard.passcode", self.passcode)
         else:
             c.set("dashboard.passcode", "")
@@ -207,9 +232,9 @@ class LabPlan:
                                               "--out", str(self.gp_model),
                                               "--config", str(self.child_config("gp-train"))],
                                  env=env, restart=False))
-        for name in self.services:
-            out.append(ChildSpec(name, [sys.executable, "-m", "services.cli", "service", name,
-                                        "--config", str(self.child_config(name))], env=env))
+        for child, service, rig in self.children():
+            out.append(ChildSpec(child, [sys.executable, "-m", "services.cli", "service", service,
+                                         "--config", str(self.child_config(child, rig))], env=env))
         return out
 
 
@@ -304,7 +329,7 @@ def run(args, cfg) -> int:
         if not _wait_port(plan.router_port, 10.0):
             raise UserError(f"the embedded router did not start; see {plan.log_dir / 'router.log'}")
         status.open()
-        print(f"SwingSafe lab: {len(plan.services)} services on rig {cfg['bus.rig']}, router {plan.endpoint} "
+        print(f"SwingSafe lab: {len(plan.services)} services on rig {', '.join(plan.rigs)}, router {plan.endpoint} "
               f"(security: {plan.security})", flush=True)
         if "dashboard" in plan.services:
             print(f"  dashboard: {plan.url}", flush=True)
@@ -326,9 +351,10 @@ def run(args, cfg) -> int:
                 if c.proc is None and c.last_returncode is not None:
                     gp_done[0] = True
                     if c.last_returncode == 0 and plan.gp_model.exists():
-                        plan.child_config("prediction")
-                        if "prediction" in sup.children:
-                            sup.restart("prediction")
+                        for child, service, _rig in plan.children():
+                            if service == "prediction":
+                                plan.child_config(child, _rig)
+                                sup.restart(child)
                         print(f"swingsafe up: GP model ready ({plan.gp_model}); prediction restarted with it",
                               flush=True)
                     else:

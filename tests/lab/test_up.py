@@ -193,3 +193,21 @@ def test_first_start_trains_the_default_gp_and_reloads_prediction(default_gp):
     log = default_gp["prediction_log"]
     assert log.count("--- ") == 2, "prediction started once without and once with the model"
     assert default_gp["rc"] == 0
+
+
+def test_two_rigs_run_the_control_services_once_per_rig(tmp_path):
+    """`lab.rigs = "sim0,sim1"`: per-rig services twice, the recorder once for both rigs."""
+    from services.common.config import Config, read_toml
+    from services.lab.up_cmd import LabPlan
+
+    cfg = Config.load(None, ["lab.rigs=sim0,sim1", f"lab.state_dir={tmp_path}"])
+    plan = LabPlan(cfg, services="planning,recorder,dashboard")
+    specs = {s.name: s for s in plan.specs()}
+    assert set(specs) == {"router", "planning", "planning@sim1", "recorder", "dashboard"}
+    conf = lambda name: read_toml(specs[name].argv[specs[name].argv.index("--config") + 1])  # noqa: E731
+    assert conf("planning")["bus.rig"] == "sim0" and conf("planning@sim1")["bus.rig"] == "sim1"
+    assert conf("planning@sim1")["rig.seed"] != conf("planning")["rig.seed"]
+    assert conf("recorder")["recorder.all_rigs"] is True
+    assert conf("dashboard")["dashboard.rigs"] == "sim0,sim1"
+    assert conf("dashboard")["dashboard.passcode"] == plan.passcode and conf("planning")["dashboard.passcode"] == ""
+    assert all(c["bus.mode"] == "client" for c in map(conf, ("planning", "recorder")))
