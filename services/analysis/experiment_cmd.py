@@ -189,10 +189,33 @@ def experiment(cfg, out_dir: str | Path, *, seed: int = 0, user_gait: str | None
     return doc
 
 
+@contextlib.contextmanager
+def _service_log(path: Path):
+    """The batch nodes' log records (state changes, fallbacks) go to DIR/experiment.log, not the terminal."""
+    import logging
+
+    lg = logging.getLogger("swingsafe")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h = logging.FileHandler(path, mode="w")
+    h.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    old = (lg.level, lg.propagate)
+    lg.addHandler(h)
+    lg.setLevel(logging.INFO)
+    lg.propagate = False
+    try:
+        yield
+    finally:
+        lg.removeHandler(h)
+        h.close()
+        lg.setLevel(old[0])
+        lg.propagate = old[1]
+
+
 def run(args, cfg) -> int:
     if args.user_gait and not Path(args.user_gait).exists():
         raise UserError(f"--user-gait {args.user_gait}: no such file")
-    doc = experiment(cfg, args.out, seed=args.seed, user_gait=args.user_gait, progress=not args.no_progress)
+    with _service_log(Path(args.out) / "experiment.log"):
+        doc = experiment(cfg, args.out, seed=args.seed, user_gait=args.user_gait, progress=not args.no_progress)
     if args.json:
         json.dump(doc, sys.stdout, indent=2, default=str)
         sys.stdout.write("\n")

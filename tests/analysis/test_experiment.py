@@ -29,7 +29,7 @@ def short_run(tmp_path_factory):
 
 def test_outputs_and_keys(short_run):
     out, doc = short_run
-    for f in ("summary.json", "report.html", "training.mcap", "trial_01.mcap", "gp_model.json"):
+    for f in ("summary.json", "report.html", "training.mcap", "trial_01.mcap", "gp_model.json", "experiment.log"):
         assert (out / f).exists(), f
     assert json.loads((out / "summary.json").read_text()) == doc
     for c in ("minjerk", "reactive"):
