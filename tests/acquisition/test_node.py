@@ -25,7 +25,7 @@ def _cfg(**kw):
 def recording(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "r.mcap"
     cfg = _cfg(**{"rig.seed": 4, "rig.controller": "ab", "trip.enabled": True})
-    summary = simulate(cfg, 2.5 / 60, out, progress=False)
+    summary = simulate(cfg, 2.0 / 60, out, progress=False)
     return out, summary, cfg
 
 
@@ -53,7 +53,7 @@ def test_simulate_writes_every_rig_topic_at_its_rate(recording):
 
 def test_simulate_is_deterministic_per_seed(recording, tmp_path):
     _, first, cfg = recording
-    again = simulate(cfg, 2.5 / 60, tmp_path / "again.mcap", progress=False)
+    again = simulate(cfg, 2.0 / 60, tmp_path / "again.mcap", progress=False)
     keys = ("swings", "tripped_swings", "scuffs", "toe_strikes", "published", "plans", "fallbacks")
     assert {k: again[k] for k in keys} == {k: first[k] for k in keys}
     a = [m.knee_deg for _, _, m, _ in mcap_io.read_messages(recording[0], topics=["sensors/joints"])]

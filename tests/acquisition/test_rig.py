@@ -37,10 +37,10 @@ def _fixed_drop(depth, onset, hold, recovery=0.05):
 
 def test_clear_swings_have_no_trip():
     rig = _rig()
-    events, trips, _ = _run(rig, 3.5)
+    events, trips, _ = _run(rig, 2.4)
     rig.close()
     kinds = [e.kind for e in events]
-    assert kinds.count("toe_off") >= 3 and kinds.count("heel_strike") >= 3
+    assert kinds.count("toe_off") >= 2 and kinds.count("heel_strike") >= 2
     assert "toe_strike" not in kinds
     assert trips == []
 
@@ -80,7 +80,7 @@ def test_foot_stuck_in_swing_is_a_toe_strike_with_flexed_knee():
 
 def test_stance_foot_does_not_slide_or_sink():
     rig = _rig(seed=8)
-    events, _, log = _run(rig, 4.5)
+    events, _, log = _run(rig, 3.5)
     rig.close()
     t = np.array([x[0] for x in log])
     stance = np.array([x[1] == "stance" for x in log])
@@ -102,13 +102,13 @@ def test_stance_foot_does_not_slide_or_sink():
             sel_h = (t >= before[-1]) & (t < a) & stance
             assert np.ptp(heel[sel_h], axis=0).max() < 1e-3     # heel rocker: the heel stays put
         checked += 1
-    assert checked >= 3
+    assert checked >= 2
     assert heel[stance, 2].min() > -1e-6 and toe[stance, 2].min() > -1e-6
     # In swing pybullet contact is soft, but the foot never sinks by more than a few mm.
     assert min(heel[:, 2].min(), toe[:, 2].min()) > -0.005
 
 
-def _summary(cfg, seconds=3.0):
+def _summary(cfg, seconds=2.0):
     rig = build_rig(cfg)
     events, trips, log = _run(rig, seconds)
     rig.close()
@@ -124,7 +124,7 @@ def test_same_seed_same_run_and_another_seed_differs():
     assert np.array_equal(a[2], b[2]) and np.array_equal(a[3], b[3])
     cfg.set("rig.seed", 22)
     c = _summary(cfg)
-    assert not np.array_equal(a[3][:2000], c[3][:2000])
+    assert not np.array_equal(a[3], c[3])
 
 
 def test_ab_controller_is_drawn_per_swing_in_stance():

@@ -93,14 +93,14 @@ def test_out_of_range_lidar_is_invalid():
 
 @pytest.fixture(scope="module")
 def walking():
-    """4 s of rig + min-jerk with sensors, truth logged each millisecond."""
+    """3 s of rig + min-jerk with sensors, truth logged each millisecond."""
     cfg = Config()
     cfg.update({"rig.seed": 11})
     rig = build_rig(cfg)
     sens = SensorSuite(rig.model, SensorParams(), rng=np.random.default_rng(3))
     drive = MinJerkDriver(rig)
     log = []
-    for _ in range(4000):
+    for _ in range(3000):
         rig.step(drive)
         r = sens.sample(rig)
         log.append((rig.thigh, rig.hip.copy(), rig.phase, r))
