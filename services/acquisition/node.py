@@ -100,7 +100,8 @@ class AcquisitionNode(Node):
         self.n_plans = self.n_fallbacks = self.n_bad_plans = 0
         self.reading = None
         self._swing_start_t = 0.0
-        self._q_TI = rot_to_quat(self.sim.model.R_TI)
+        # Plain floats: the live bus's JSON encoder refuses numpy scalars.
+        self._q_TI = [float(x) for x in rot_to_quat(self.sim.model.R_TI)]
 
     def counters(self) -> dict[str, float]:
         c = {f"published.{t}": float(n) for t, n in self.published.items()}

@@ -90,6 +90,24 @@ def test_minjerk_with_planner_needs_no_fallback():
     assert nodes[0].sim.limiter.n_commands > 300
 
 
+def test_every_message_encodes_for_the_live_bus():
+    """The live bus encodes with plain msgspec (no numpy hook): every field must be a plain type."""
+    from services.common.bus import encode
+
+    # A deep late drop on every swing, so trips (scuffs and toe strikes) are published too.
+    cfg = _cfg(**{"rig.seed": 6, "trip.enabled": True, "rig.controller": "ab", "sensors.fault.nan_rate": 0.01,
+                  "trip.depth_mean_m": 0.07, "trip.depth_sd_m": 0.0, "trip.onset_frac": [0.3, 0.3],
+                  "trip.hold_frac": [1.0, 1.0]})
+    kinds = Counter()
+
+    def on(key, msg):
+        encode(msg)
+        kinds[key.split("/", 2)[2]] += 1
+
+    run_batch([AcquisitionNode], cfg, until=lambda ns: ns[0].sim.t >= 1.3, on_message=on)
+    assert {"truth/leg", "sensors/imu", "sensors/lidar", "gait/events", "truth/trips"} <= set(kinds)
+
+
 def test_replay_source_republishes_the_recording(recording):
     path, summary, _ = recording
     cfg = _cfg(**{"acquisition.source": "replay", "acquisition.replay_file": str(path)})
