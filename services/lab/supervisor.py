@@ -2,8 +2,8 @@
 
 Pure-ish: no bus, no configuration.  Each child runs in its own session and process
 group (so a terminal's Ctrl-C reaches only the supervisor, which then stops the
-children in order), with ``PR_SET_PDEATHSIG`` so a supervisor killed outright does
-not leave them behind.
+children in order), with ``PR_SET_PDEATHSIG`` (SIGKILL) so a supervisor killed outright
+does not leave them behind.
 
 * A child that exits while the supervisor runs is restarted after a backoff that
   doubles with each consecutive crash (``initial · factor^(n-1)``, capped at
@@ -32,7 +32,9 @@ PR_SET_PDEATHSIG = 1
 
 def _child_setup() -> None:  # runs in the child between fork and exec
     try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        # SIGKILL, not SIGTERM: a service blocked in zenoh.open (router gone) only sets a flag on
+        # SIGTERM and would outlive a killed supervisor; recordings survive a SIGKILL (mcap recover)
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
     except OSError:
         pass
 
