@@ -277,7 +277,7 @@ _U64 = struct.Struct("<Q")
 _REC = struct.Struct("<BQ")
 _MSG = struct.Struct("<HIQQ")
 _CHUNK = struct.Struct("<QQQI")
-_OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_FOOTER, _OP_METADATA = 0x04, 0x05, 0x06, 0x02, 0x0C
+_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_FOOTER, _OP_METADATA = 0x03, 0x04, 0x05, 0x06, 0x02, 0x0C
 
 
 class _Cut(Exception):
@@ -292,11 +292,17 @@ def _str(buf, off: int) -> tuple[str, int]:
     return bytes(buf[off:off + n]).decode("utf-8", "replace"), off + n
 
 
-def _channel(body) -> tuple[int, str, str]:
-    cid, _sid = struct.unpack_from("<HH", body, 0)
+def _channel(body) -> tuple[int, str, str, int]:
+    cid, sid = struct.unpack_from("<HH", body, 0)
     topic, off = _str(body, 4)
     enc, off = _str(body, off)
-    return cid, topic, enc
+    return cid, topic, enc, sid
+
+
+def _schema(body) -> tuple[int, str]:
+    (sid,) = _U16.unpack_from(body, 0)
+    name, _ = _str(body, 2)
+    return sid, name
 
 
 def _decompress(compression: str, data: bytes, size: int) -> bytes:
@@ -349,6 +355,8 @@ def _scan(path: Path, stats: ReadStats, want_metadata: bool = False, want_chunks
                         raise _Cut
                     if op == _OP_CHANNEL:
                         yield ("channel", *_channel(buf[body_at:body_at + length]))
+                    elif op == _OP_SCHEMA:
+                        yield ("schema", *_schema(buf[body_at:body_at + length]))
                     elif op == _OP_CHUNK and want_chunks:
                         _s, _e, usize, crc = _CHUNK.unpack_from(buf, body_at)
                         comp, o = _str(buf, body_at + 28)
@@ -392,11 +400,12 @@ def _chunk_records(data: bytes, path, stats: ReadStats) -> Iterator[tuple]:
             if op == _OP_MESSAGE:
                 cid, _seq, lt, _pt = unpack_msg(data, b)
                 msgs.append((cid, lt, data[b + 22:b + length]))
-            elif op == _OP_CHANNEL:
+            elif op == _OP_CHANNEL or op == _OP_SCHEMA:
                 if msgs:
                     yield ("messages", msgs)
                     msgs = []
-                yield ("channel", *_channel(memoryview(data)[b:b + length]))
+                body = memoryview(data)[b:b + length]
+                yield ("channel", *_channel(body)) if op == _OP_CHANNEL else ("schema", *_schema(body))
             off = b + length
     except (_Cut, struct_error):
         stats.errors.append(f"{path}: a damaged chunk was cut short")
@@ -412,8 +421,10 @@ def _file_messages(path, topics: set[str] | None, decode: bool, stats: ReadStats
     undec = stats.undecodable
     errors = (msgspec.DecodeError, msgspec.ValidationError, UnicodeDecodeError)
     for item in _scan(Path(path), stats):
+        if item[0] == "schema":
+            continue
         if item[0] == "channel":
-            _, cid, key, enc = item
+            _, cid, key, enc, _sid = item
             rig, topic = _split(key)
             w = topics is None or key in topics or topic in topics or any(
                 key.startswith(p) or topic.startswith(p) for p in prefixes)
@@ -495,19 +506,22 @@ def info(path: str | os.PathLike) -> FileInfo:
     counts: dict[str, int] = {}
     meta: dict[str, dict[str, str]] = {}
     lo = hi = None
-    for rec in iter_records(path, st, emit_chunks=False):
-        if isinstance(rec, Schema):
-            schemas[rec.id] = rec.name
-        elif isinstance(rec, Channel):
-            chans[rec.id] = (rec.topic, rec.schema_id)
-            counts.setdefault(rec.topic, 0)
-        elif isinstance(rec, Message):
-            k = chans.get(rec.channel_id, (f"#{rec.channel_id}", 0))[0]
-            counts[k] = counts.get(k, 0) + 1
-            lo = rec.log_time if lo is None else min(lo, rec.log_time)
-            hi = rec.log_time if hi is None else max(hi, rec.log_time)
-        elif isinstance(rec, Metadata):
-            meta[rec.name] = dict(rec.metadata)
+    for item in _scan(Path(path), st, want_metadata=True):
+        kind = item[0]
+        if kind == "messages":
+            for cid, lt, _data in item[1]:
+                k = chans.get(cid, (f"#{cid}", 0))[0]
+                counts[k] = counts.get(k, 0) + 1
+                lo = lt if lo is None or lt < lo else lo
+                hi = lt if hi is None or lt > hi else hi
+        elif kind == "schema":
+            schemas[item[1]] = item[2]
+        elif kind == "channel":
+            _, cid, topic, _enc, sid = item
+            chans[cid] = (topic, sid)
+            counts.setdefault(topic, 0)
+        elif kind == "metadata":
+            meta[item[1]] = item[2]
     return FileInfo(str(path), str(path) not in st.truncated, sum(counts.values()), counts,
                     {t: schemas.get(sid, "") for t, sid in chans.values()}, lo, hi, meta, st.errors)
 
