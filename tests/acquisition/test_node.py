@@ -120,3 +120,19 @@ def test_replay_source_republishes_the_recording(recording):
                       heartbeats=False)
     for topic in RIG_TOPICS:
         assert out[topic] == summary["published"][topic], topic
+
+
+def test_live_tuning_reaches_the_rig_and_the_elicitation():
+    from services.common.lockstep import LocalBus, build_nodes
+
+    node = build_nodes([AcquisitionNode], _cfg(**{"trip.enabled": True}), LocalBus())[0]
+    try:
+        node.cfg.set("rig.knee_kp", 450.0)
+        node.cfg.set("trip.depth_mean_m", 0.01)
+        node.cfg.set("acquisition.plan_stale_ms", 50.0)
+        node.on_params({"rig.knee_kp": 450.0, "trip.depth_mean_m": 0.01, "acquisition.plan_stale_ms": 50.0})
+        assert node.sim.p.knee_kp == 450.0
+        assert node.sim.elicitation.p.depth_mean_m == 0.01
+        assert node.stale_s == pytest.approx(0.05)
+    finally:
+        node.close()
