@@ -138,3 +138,22 @@ def test_ab_controller_is_drawn_per_swing_in_stance():
     assert set(seen) == {"minjerk", "reactive"}
     with pytest.raises(ValueError):
         RigSimulator(GaitModel(), RigParams(controller="bogus"))
+
+
+def test_actuator_torque_and_velocity_limits():
+    tq = RigSimulator._torque
+    assert tq(500.0, 0.0, 120.0, 12.0) == 120.0 and tq(-500.0, 0.0, 120.0, 12.0) == -120.0
+    # Past the velocity limit the drive can only brake.
+    assert tq(50.0, 13.0, 120.0, 12.0) == 0.0 and tq(-50.0, 13.0, 120.0, 12.0) == -50.0
+    assert tq(-50.0, -13.0, 120.0, 12.0) == 0.0 and tq(50.0, -13.0, 120.0, 12.0) == 50.0
+
+
+def test_commanded_hyperextension_stops_at_the_range_limit():
+    # A command far outside the range is clamped by the limiter; the hard stop holds the rest.
+    rig = _rig(seed=2)
+    _, _, log = _run(rig, 1.2, drive=lambda st: (-1.0, -20.0, 1.5, 20.0))
+    rig.close()
+    swing = [(k, a) for _, ph, _, _, k, a in log if ph == "swing"]
+    k, a = np.degrees(np.array(swing)).T
+    assert k.min() > -2.5 and a.max() < 27.5
+    assert rig.limiter.n_clamped == rig.limiter.n_commands > 50
