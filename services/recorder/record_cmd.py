@@ -41,5 +41,18 @@ def run(args, cfg) -> int:
     cfg.set("recorder.session", args.session)
     cfg.set("recorder.notes", args.notes)
     rc = run_live(RecorderNode, cfg)
-    print("recording finished", file=sys.stderr)
+    out = cfg["recorder.out"]
+    if out:
+        from pathlib import Path
+
+        from services.recorder.check import lossless_report
+
+        if Path(out).exists():
+            rep = lossless_report(out)
+            lost = sum(v["lost"] or 0 for v in rep.values())
+            print(f"recording finished: {out}; against the publishers' counters: "
+                  + ("nothing lost" if not lost else f"{lost} messages missing"), file=sys.stderr)
+            for name, v in rep.items():
+                if v["published"] is not None:
+                    print(f"  {name}: published {v['published']}, recorded {v['recorded']}", file=sys.stderr)
     return rc

@@ -14,6 +14,7 @@ import time
 import pytest
 
 from services.common import mcap_io
+from services.recorder.check import lossless_report
 from tests.recorder.live_helpers import start_loadgen, start_recorder
 from tests.recorder.peers import TOPICS
 
@@ -41,3 +42,5 @@ def test_live_full_rate_zero_loss(router, tmp_path):
     for n in TOPICS:
         assert done[f"pub.{n}"] >= SECONDS * 1000 * 0.5, "publisher fell far behind its rate"
         assert counts[n] == done[f"pub.{n}"] == pubc[f"pub.{n}"], n
+    rep = lossless_report(out)
+    assert all(rep[n]["lost"] == 0 and rep[n]["recorded"] == rep[n]["published"] for n in TOPICS)

@@ -183,3 +183,20 @@ def test_close_writes_the_backlog_first(tmp_path):
     assert bus.backlog() >= 300   # (plus the recorder's own state announcement)
     node.close()
     assert len(list(mcap_io.read_messages(out, topics=["sensors/imu"]))) == 300 and mcap_io.summary_ok(out)
+
+
+def test_lossless_report(tmp_path):
+    from services.recorder.check import lossless_report
+
+    out = tmp_path / "a.mcap"
+    bus, node = _node(_cfg(tmp_path, recorder__out=str(out)))
+    _publish(bus, "sensors/imu", [_imu(i * 1e-3) for i in range(10)])
+    st = bus.publisher("status/acquisition")
+    st.put(m.Status(service="acquisition", t=0.01, wall_time=0.0, rate_hz=0, lateness_ms=0, drops=0,
+                    counters={"published.sensors/imu": 12.0, "pub.sensors/load": 0.0, "plans": 3.0}))
+    bus.drain()
+    node.close()
+    rep = lossless_report(out)
+    assert rep["sensors/imu"] == {"published": 12, "recorded": 10, "lost": 2}
+    assert rep["sensors/load"] == {"published": 0, "recorded": 0, "lost": 0}
+    assert rep["status/acquisition"]["published"] is None

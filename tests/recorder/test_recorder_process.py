@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from services.common import mcap_io
+from services.recorder.check import lossless_report
 from tests.recorder.live_helpers import start_loadgen, start_recorder
 from tests.recorder.peers import TOPICS
 
@@ -41,6 +42,9 @@ def test_sigterm_gives_a_complete_file_with_nothing_lost(router, tmp_path):
     for n in TOPICS:
         assert pubc[f"pub.{n}"] == counts[n]                    # and = the publisher's own status counters
     assert md["session"]["notes"] == "zero loss"
+    rep = lossless_report(out)
+    for n in TOPICS:
+        assert rep[n] == {"published": counts[n], "recorded": counts[n], "lost": 0}
 
 
 @pytest.mark.integration
