@@ -1,9 +1,9 @@
 """Forecast accuracy on recorded (or synthetic) swings: the numbers behind ``swingsafe eval-gp``.
 
-For every swing, at each 10 ms tick of swing time (the service's 100 Hz), the
-conditioning samples are the last ≤ 10 poses taken as the service takes them —
-the newest pose at or before each tick, actual times and values, no
-interpolation.  From the newest of them ("now") the forecast at now + h is
+For every swing, at each 10 ms tick of swing time from toe-off (the service's
+100 Hz), the conditioning samples are the last ≤ 10 poses taken as the service
+takes them (:class:`~services.prediction.scheduler.ForecastScheduler`): the
+first pose at or after each tick, actual times and values, no interpolation.  From the newest of them ("now") the forecast at now + h is
 compared with the measured pose at now + h (linear interpolation between the
 samples around it), for each horizon h that ends inside the swing.  Three
 forecasts are scored:
@@ -24,12 +24,21 @@ METHODS = ("conditioned", "unconditioned", "hold")
 DEG = 180.0 / math.pi
 
 
+def conditioning_sets(t: np.ndarray, rate_hz: float = 100.0, max_conditioning: int = 10):
+    """Indices into the swing's poses of each forecast's conditioning samples, as the service picks them."""
+    dt = 1.0 / rate_hz
+    ticks = np.arange(0, math.floor(t[-1] / dt + 1e-9) + 1) * dt
+    idx = np.searchsorted(t, ticks - 1e-9, side="left")          # first pose at or after each tick
+    idx = np.unique(idx[idx < t.size])                           # after a gap one pose serves one tick
+    for j in range(idx.size):
+        yield idx[max(0, j - max_conditioning + 1): j + 1]
+
+
 def evaluate(pred: HipPredictor, swings, horizons_s=(0.05, 0.1, 0.2), rate_hz: float = 100.0,
              max_conditioning: int = 10, trip_flags=None) -> dict:
     """RMSE per group (``all``, and ``trip`` / ``normal`` when ``trip_flags`` is given), output,
     horizon and method.  ``swings``: (t_s, thigh_rad, hip_height_m) tuples."""
     H = np.asarray(horizons_s, float)
-    dt = 1.0 / rate_hz
     groups = ["all"] + (["trip", "normal"] if trip_flags is not None else [])
     # squared-error sums: [group][output 0/1][horizon][method]
     se = {g: np.zeros((2, H.size, len(METHODS))) for g in groups}
@@ -40,13 +49,7 @@ def evaluate(pred: HipPredictor, swings, horizons_s=(0.05, 0.1, 0.2), rate_hz: f
         gs = ["all"]
         if trip_flags is not None:
             gs.append("trip" if trip_flags[i] else "normal")
-        ticks = np.arange(math.ceil(t[0] / dt - 1e-9), math.floor(t[-1] / dt + 1e-9) + 1) * dt
-        idx = np.searchsorted(t, ticks + 1e-9, side="right") - 1     # newest pose at or before each tick
-        for j in range(ticks.size):
-            sel = np.unique(idx[max(0, j - max_conditioning + 1): j + 1])
-            sel = sel[sel >= 0]
-            if sel.size == 0:
-                continue
+        for sel in conditioning_sets(t, rate_hz, max_conditioning):
             now = t[sel[-1]]
             ok = now + H <= t[-1] + 1e-12
             if not np.any(ok):

@@ -122,7 +122,7 @@ class ForecastScheduler:
                 elif phase == "stance":
                     self._event("heel_strike", t, self.swing)
             self.last_phase = phase
-        if not self.in_swing or t < self.next_tick:
+        if not self.in_swing or t < self.next_tick - 1e-9:
             return None
         dt = 1.0 / self.p.rate_hz
         k = math.floor((t - self.t_toe_off) / dt + 1e-9)

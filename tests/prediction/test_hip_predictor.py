@@ -10,12 +10,6 @@ from services.prediction.rq import RQParams
 from services.prediction.synth import synthetic_swings
 
 
-@pytest.fixture(scope="module")
-def model() -> HipPredictor:
-    swings = synthetic_swings(10, 1, rate_hz=250) + synthetic_swings(10, 2, trip=True, rate_hz=250)
-    return HipPredictor.fit(swings, n_inducing=15)
-
-
 def _dense_conditional(model, tc, yc, tf):
     """Eq. 26 written out with dense matrices from the joint of eq. 24 (erratum sign)."""
     nc = len(tc)
