@@ -1,5 +1,7 @@
 """FITC sparse Gaussian process regression in one input dimension (paper §II-B, ref. [23]).
 
+This gives the μ_fitc and Σ_fitc of eq. 24 (the paper takes them from eq. 11 of [23]).
+
 Snelson & Ghahramani's FITC ("fully independent training conditional") prior
 replaces the GP covariance by ``Q_ff + diag(K_ff − Q_ff)`` with
 ``Q_ff = K_fu K_uu⁻¹ K_uf`` over M inducing inputs ``z``.  The paper uses it
