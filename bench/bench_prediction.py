@@ -6,6 +6,7 @@ wall-clock on whatever else the machine is doing; the figures say median and p99
 """
 from __future__ import annotations
 
+import gc
 import time
 
 import numpy as np
@@ -27,6 +28,21 @@ def _stats(name: str, wall_cpu: tuple[np.ndarray, np.ndarray]) -> dict:
     return out
 
 
+def _no_gc(fn):
+    """Time without the cyclic garbage collector: its pauses are the process's, not the forecast's."""
+    def run(*a, **k):
+        was = gc.isenabled()
+        gc.collect()
+        gc.disable()
+        try:
+            return fn(*a, **k)
+        finally:
+            if was:
+                gc.enable()
+    return run
+
+
+@_no_gc
 def _time_forecasts(pred: HipPredictor, n: int, n_cond: int, n_future: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     wall = np.empty(n)
@@ -44,7 +60,8 @@ def _time_forecasts(pred: HipPredictor, n: int, n_cond: int, n_future: int, seed
     return wall / 1e3, cpu / 1e3
 
 
-def _time_scheduler(pred: HipPredictor, n_swings: int) -> np.ndarray:
+@_no_gc
+def _time_scheduler(pred: HipPredictor, n_swings: int):
     """The service's per-forecast work (buffering, horizon, forecast, notes) without the bus."""
     from services.prediction.node import PredictionNode
 
@@ -67,8 +84,8 @@ def _time_scheduler(pred: HipPredictor, n_swings: int) -> np.ndarray:
 
 def run(quick: bool) -> dict:
     res: dict = {}
-    # training: 200 swings at 1.1 kHz ≈ 100k samples (quick: 40 swings at 1 kHz)
-    n_sw, rate = (40, 1000.0) if quick else (200, 1100.0)
+    # training: 200 swings at 1.1 kHz ≈ 100k samples (quick: 20 swings at 500 Hz)
+    n_sw, rate = (20, 500.0) if quick else (200, 1100.0)
     train = synthetic_swings(n_sw // 2, 1, rate_hz=rate) + synthetic_swings(n_sw - n_sw // 2, 2, rate_hz=rate, trip=True)
     cfg = Config()
     t0, c0 = time.perf_counter(), time.process_time()
