@@ -471,11 +471,8 @@ class RigSimulator:
         self.limiter.reset(self.knee, self.ankle)
         self.events.append(Event(self.t, "toe_off", self.swing_index, self.controller))
 
-    def _contact(self):
+    def _contact(self, cps):
         """(normal force N, point 'toe'/'heel', world position) of the foot–ground contact, or None."""
-        cps = pb.getContactPoints(self.body, self.plane, physicsClientId=self.cid)
-        if not cps:
-            return None
         f, best, pos = 0.0, -1.0, None
         for cp in cps:
             fn = cp[9]
@@ -510,7 +507,8 @@ class RigSimulator:
             command = (self.knee, 0.0, self.ankle, 0.0)
         cmd = self.limiter.apply(*command)
         self.command = (cmd.knee, cmd.knee_vel, cmd.ankle, cmd.ankle_vel)
-        (qk, vk, _, _), (qa, va, _, _) = pb.getJointStates(self.body, [self.KJ, self.AJ], physicsClientId=c)
+        # The joint state read after the last step (or set at toe-off) is still current.
+        qk, vk, qa, va = self.knee, self.knee_vel, self.ankle, self.ankle_vel
         tk = self._torque(p.knee_kp * (cmd.knee - qk) + p.knee_kd * (cmd.knee_vel - vk), vk,
                           p.knee_torque_nm, p.knee_vel_rad_s)
         ta = self._torque(p.ankle_kp * (cmd.ankle - qa) + p.ankle_kd * (cmd.ankle_vel - va), va,
@@ -523,10 +521,9 @@ class RigSimulator:
         ls = pb.getLinkStates(self.body, self.link_ids, computeForwardKinematics=1, physicsClientId=c)
         self.points = {"hip": self.hip, "knee": list(ls[0][4]), "ankle": list(ls[1][4]),
                        "heel": list(ls[2][4]), "toe": list(ls[3][4])}
-        contact = self._contact()
-        self.grf = [0.0, 0.0, 0.0]
-        if contact is not None:
-            self.grf = self._contact_force().tolist()
+        cps = pb.getContactPoints(self.body, self.plane, physicsClientId=c)
+        contact = self._contact(cps) if cps else None
+        self.grf = self._contact_force(cps).tolist() if contact is not None else [0.0, 0.0, 0.0]
         if not self._cleared:
             low = min(self.points["heel"][2], self.points["toe"][2])
             self._cleared = (low > 0.002 and contact is None) or self.swing_time >= 0.06
@@ -552,9 +549,9 @@ class RigSimulator:
                 self._trip(Trip(ep.t0, self.swing_index, self.controller, "scuff", ep.point, ep.impulse, ep.position))
                 self._episode = None
 
-    def _contact_force(self) -> np.ndarray:
+    def _contact_force(self, cps) -> np.ndarray:
         f = np.zeros(3)
-        for cp in pb.getContactPoints(self.body, self.plane, physicsClientId=self.cid):
+        for cp in cps:
             # Contact normal on B (the plane) points towards A (the foot); friction along its two directions.
             f += cp[9] * np.asarray(cp[7]) + cp[10] * np.asarray(cp[11]) + cp[12] * np.asarray(cp[13])
         return f
