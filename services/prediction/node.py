@@ -77,6 +77,10 @@ class PredictionNode(Node):
             self.set_state("error", f"no GP model: {e}")
             return
         self.model = pred
+        if abs(pred.rate_hz - self.cfg["gp.condition_rate_hz"]) > 1e-9:
+            # the RQ term was fitted on the model's grid; another rate still works, just less well
+            self.log.warning("model fitted at %g Hz, conditioning at gp.condition_rate_hz = %g Hz",
+                             pred.rate_hz, self.cfg["gp.condition_rate_hz"])
         self.sched = ForecastScheduler(self._floored(), SchedulerParams.from_config(self.cfg),
                                        _swing_duration_rule(self.cfg))
         self.set_state("ok", "")
