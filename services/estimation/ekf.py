@@ -71,6 +71,7 @@ class EKFParams:
     gyro_range: float = math.radians(2000.0)
     accel_range: float = 156.9
     toe_delay_s: float = 0.2
+    min_swing_s: float = 0.1
     gate_accel: float = 21.1
     gate_lidar: float = 15.1
     gate_toe: float = 60.0
@@ -93,6 +94,7 @@ class EKFParams:
             use_lidar=bool(c["ekf.use_lidar"]), lidar_min_m=float(c["ekf.lidar_min_m"]),
             lidar_max_m=float(c["ekf.lidar_max_m"]), gyro_range=math.radians(float(c["ekf.gyro_range_dps"])),
             accel_range=float(c["ekf.accel_range_mps2"]), toe_delay_s=float(c["ekf.toe_delay_s"]),
+            min_swing_s=float(c["ekf.min_swing_s"]),
             gate_accel=float(c["ekf.gate_accel"]), gate_lidar=float(c["ekf.gate_lidar"]),
             gate_toe=float(c["ekf.gate_toe"]), max_pos_std_m=float(c["ekf.max_pos_std_m"]),
             max_consecutive_rejections=int(c["ekf.max_consecutive_rejections"]),
@@ -258,6 +260,7 @@ class LegEKF:
         self.why_diverged = ""
         self.stance = False
         self.stance_onset_t = -math.inf
+        self.stance_end_t = -math.inf
         self.anchored_this_stance = False
         self.t = -math.inf
         self.knee = 0.0
@@ -414,8 +417,13 @@ class LegEKF:
 
         # ---- stance timing and re-anchoring of the step frame
         if stance and not self.stance:
-            self.stance_onset_t = t
-            self.anchored_this_stance = False
+            # A "swing" shorter than min_swing_s is a load-cell dip within one stance (the foot rolling
+            # onto the toe): the stance, its onset and its anchor carry on.
+            if t - self.stance_end_t >= pr.min_swing_s:
+                self.stance_onset_t = t
+                self.anchored_this_stance = False
+        elif self.stance and not stance:
+            self.stance_end_t = t
         self.stance = bool(stance)
         toe_active = self.stance and (t - self.stance_onset_t) >= pr.toe_delay_s - 1e-9
         if toe_active and not self.anchored_this_stance:

@@ -46,6 +46,8 @@ PARAMS = [
           tunable=True, service=_S),
     Param("ekf.toe_delay_s", 0.2, "s", "the stance toe pseudo-measurement starts this long after stance "
           "onset (thesis: 200 ms)", 0.0, 1.0, tunable=True, service=_S),
+    Param("ekf.min_swing_s", 0.1, "s", "a swing shorter than this is a load dip within one stance: the stance "
+          "(and its toe pseudo-measurement) carries on", 0.0, 1.0, tunable=True, service=_S),
     # robustness
     Param("ekf.gate_accel", 21.1, "χ²", "Mahalanobis gate of the tilt innovation (3 dof; 21.1 = p 1e-4)",
           1.0, 1e6, tunable=True, service=_S),
