@@ -84,6 +84,7 @@ the prosthesis (thigh held, hip descending) until it lands.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from typing import Mapping
 
@@ -211,8 +212,7 @@ class RigSimulator:
         self.k = 0
         self.hip_fit_offset_m = self._fit_offset(self.stride)
 
-        # Truth, updated every step.
-        # Per-step truth is plain floats and lists: the 1 kHz loop is Python-bound.
+        # Truth, updated every step: plain floats and lists, as the 1 kHz loop is Python-bound.
         self.hip = [0.0, 0.0, 0.0]
         self.thigh = 0.0
         self.thigh_vel = 0.0
@@ -240,7 +240,6 @@ class RigSimulator:
         pb.setPhysicsEngineParameter(numSolverIterations=20, deterministicOverlappingPairs=1, physicsClientId=c)
         self.plane = pb.createMultiBody(0, pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c),
                                         physicsClientId=c)
-        import os
         path = write_leg_urdf(self.leg, knee_effort_nm=self.p.knee_torque_nm, ankle_effort_nm=self.p.ankle_torque_nm,
                               knee_vel_rad_s=self.p.knee_vel_rad_s, ankle_vel_rad_s=self.p.ankle_vel_rad_s)
         try:
