@@ -19,7 +19,7 @@ from typing import Mapping
 
 import numpy as np
 
-from services.planning.spline import PiecewiseQuintic, quintic_boundary
+from services.planning.spline import PiecewiseQuintic
 
 
 @dataclass(frozen=True)

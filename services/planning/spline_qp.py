@@ -31,7 +31,6 @@ from typing import Callable, Sequence
 import numpy as np
 import piqp
 
-from services.planning.spline import FALL as _FALL
 from services.planning.spline import PiecewiseQuintic, basis
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)

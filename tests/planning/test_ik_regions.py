@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from services.common.leg_model import LegModel, LegParams
+from services.common.leg_model import LegModel
 from services.planning.ik_bounds import ankle_roots, joint_bounds, knee_roots, point_height
 from services.planning.regions import apply_buffer, build_regions, choose_path
 

@@ -40,9 +40,8 @@ def test_qp_meets_equalities_to_1e9_and_inequalities_at_samples(seed):
         assert abs(s.eval(t0, d) - state[d]) <= 1e-9 * max(1.0, abs(state[d]))
     assert abs(s.eval(tf) - D(2)) <= 1e-9
     assert abs(s.eval(tf - 1e-15, 1)) <= 1e-9 and abs(s.eval(tf - 1e-15, 2)) <= 1e-7
-    for kt in var.knots[1:3]:
+    for kt in var.knots[1:3]:            # C² across the interior knots (eqs. 45–47)
         for d in range(3):
-            left = var.spline(sol.x).coeffs  # C² across knots via the equality rows
             a = s.eval(kt - 1e-12, d)
             b = s.eval(kt + 1e-12, d)
             assert abs(a - b) <= 1e-6 * max(1.0, abs(a))
@@ -50,7 +49,6 @@ def test_qp_meets_equalities_to_1e9_and_inequalities_at_samples(seed):
     assert np.all(th >= lo - 1e-6) and np.all(th <= hi + 1e-6)
     assert np.all(np.abs(s.eval(ts, 1)) <= D(600) + 1e-6)
     assert sol.eq_residual <= 1e-9
-    del left
 
 
 def test_qp_tracks_reference_without_active_bounds():
