@@ -69,6 +69,8 @@ class LiveLab:
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("connect/timeout_ms", str(int(timeout_s * 1000)))
         conf.insert_json5("connect/exit_on_failure", "true")
+        # the observer must rejoin a restarted router at once, or it would time the services by itself
+        conf.insert_json5("connect/retry", '{"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 1.5}')
         self.session = zenoh.open(conf)
 
         def on_status(smp) -> None:

@@ -72,6 +72,9 @@ class Observer:
             d = msgspec.json.decode(smp.payload.to_bytes())
         except msgspec.DecodeError:
             return
+        if not (isinstance(d, dict) and isinstance(d.get("t"), float) and isinstance(d.get("status"), str)
+                and isinstance(d.get("swing"), int)):
+            return                      # not a plan (a fuzz test may be feeding the topic)
         finite = all(math.isfinite(c) for j in ("knee", "ankle") for row in d.get(j, {}).get("coeffs", [])
                      for c in row if isinstance(c, (int, float)))
         e = {"k": "plan", "t": d.get("t"), "swing": d.get("swing"), "ctl": d.get("controller"),
@@ -86,6 +89,8 @@ class Observer:
             t = msgspec.json.decode(smp.payload.to_bytes()).get("t")
         except (msgspec.DecodeError, AttributeError):
             return
+        if not isinstance(t, float) or not math.isfinite(t):
+            return
         with self.lock:
             self.est_t.append((t, w))
             if len(self.est_t) > 200_000:
@@ -98,6 +103,8 @@ class Observer:
             d = msgspec.json.decode(smp.payload.to_bytes())
         except msgspec.DecodeError:
             return
+        if not (isinstance(d, dict) and isinstance(d.get("t"), float) and {"knee_deg", "ankle_deg"} <= set(d)):
+            return                      # not a joints sample (fuzzing)
         k, a = d.get("knee_deg"), d.get("ankle_deg")
         ok = (isinstance(k, (int, float)) and isinstance(a, (int, float)) and math.isfinite(k) and math.isfinite(a)
               and KNEE[0] <= k <= KNEE[1] and ANKLE[0] <= a <= ANKLE[1])

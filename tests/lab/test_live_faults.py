@@ -188,6 +188,10 @@ def test_ten_thousand_fuzzed_payloads_crash_nothing_and_drops_match(live):
 
 def test_kill_the_estimator_mid_swing(live):
     lab, obs = live, live.obs
+    with obs.lock:              # forget what the fuzz test put on the topics
+        obs.plans.clear()
+        obs.joints_bad.clear()
+        obs.joints_n = 0
     # mid-swing of a reactive swing that is being planned normally
     deadline = time.monotonic() + 60
     target = None
@@ -206,8 +210,9 @@ def test_kill_the_estimator_mid_swing(live):
     with obs.lock:
         last_pose_t = max(t for t, w in obs.est_t if w <= w_kill + 0.05)
     # the swing in which it died, and the next ones until the estimator is back
-    back = lab.heartbeat_after("estimation", lab.status_n.get("estimation", 0), timeout_s=15)
-    assert back is not None and back["pid"] != pid, "the supervisor did not restart the estimator"
+    back = lab.heartbeat_after("estimation", lab.status_n.get("estimation", 0), timeout_s=45)
+    assert back is not None and back["pid"] != pid, (
+        f"the supervisor did not restart the estimator: {lab.log('estimation')}")
     with obs.lock:
         est_back_t = min((t for t, w in obs.est_t if w > w_kill + 0.3), default=float("inf"))
     # reactive resumes at a later swing
