@@ -497,7 +497,7 @@ class DashboardNode(Node):
             if age > 3.0:
                 rec += " · <span style='color:#d00000'>recorder silent</span>"
             rows.append(f"<br><b>recording</b> <span id='ss-rec'>{rec}</span>")
-        rows.append("<table id='ss-health' style='border-collapse:collapse;margin-top:4px;width:100%'>"
+        rows.append(f"<table id='ss-health' data-at='{wall:.3f}' style='border-collapse:collapse;margin-top:4px;width:100%'>"
                     "<tr><th align=left>service</th><th>alive</th><th>hb age</th><th>rate</th>"
                     "<th>late p99</th><th align=left>state</th></tr>")
         health = v.health(wall, self.stale_after)

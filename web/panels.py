@@ -14,9 +14,9 @@ import viser.uplot as uplot
 
 from web.state import H_ANKLE, H_HIPH, H_KNEE, H_T, H_THIGH, LabView
 
-N_GRID = 81
-PATH_SLOTS = 4        # regions on the Dijkstra path (green)
-OTHER_SLOTS = 4       # regions off the path (red)
+N_GRID = 61
+PATH_SLOTS = 3        # regions on the Dijkstra path (green)
+OTHER_SLOTS = 3       # regions off the path (red)
 NAN = math.nan
 
 TOE = "#8e44ad"       # purple, as the paper

@@ -12,7 +12,7 @@ PARAMS = [
           service=_S),
     Param("dashboard.scene_hz", 30.0, "Hz", "3-D scene update rate (server-side decimation; viser coalesces "
           "within 1/60 s)", 5.0, 60.0, service=_S),
-    Param("dashboard.panel_hz", 20.0, "Hz", "highest update rate of the knee/ankle/hip panels (they update "
+    Param("dashboard.panel_hz", 10.0, "Hz", "highest update rate of the knee/ankle/hip panels (they update "
           "at each replan, no faster)", 1.0, 30.0, service=_S),
     Param("dashboard.status_hz", 4.0, "Hz", "update rate of the status and health text", 1.0, 10.0, service=_S),
     Param("dashboard.history_hz", 200.0, "Hz", "rate at which 1 kHz pose topics are kept for traces and "

@@ -1,7 +1,6 @@
 """Recording control (start/stop with session name and notes) and replay scrubbing.
 
-Control protocol (the dashboard's side; :mod:`web.minirecorder` is a minimal recorder that speaks
-it until ``services/recorder`` does):
+Control protocol (spoken by ``services/recorder/node.py``):
 
 * ``swingsafe/{rig}/recorder/control`` — a signed :class:`schemas.messages.ParamSet` with
   ``key = "recorder.control"`` and ``value = {"cmd": "start"|"stop", "session": str, "notes": str}``,

@@ -43,20 +43,25 @@ class LegScene:
         self.scene = scene
         self.model = model
         scene.set_up_direction("+z")
+        # no shadow passes: they add nothing a clinician needs and dominate software-rendered frames
+        scene.configure_default_lights(enabled=True, cast_shadow=False)
         self.ground = scene.add_grid("/ground", width=4.0, height=2.0, plane="xy", cell_size=0.1,
-                                     section_size=0.5, position=(0.3, 0.0, 0.0))
+                                     section_size=0.5, position=(0.3, 0.0, 0.0), shadow_opacity=0.0)
         z = np.zeros((len(SEG), 2, 3), np.float32)
-        self.leg = scene.add_line_segments("/estimate/leg", z, LEG, thickness=0.025)
+        self.leg = scene.add_line_segments("/estimate/leg", z, LEG, thickness=6.0, thickness_units="screen")
         self.marks = scene.add_point_cloud("/estimate/points", np.zeros((5, 3), np.float32), MARK_COLORS,
                                            point_size=0.05, point_shape="circle", precision="float32")
-        self.ghost = scene.add_line_segments("/truth/leg", z, GHOST, thickness=0.012, visible=False)
+        self.ghost = scene.add_line_segments("/truth/leg", z, GHOST, thickness=3.0, thickness_units="screen",
+                                             visible=False)
         self.beam = scene.add_line_segments("/estimate/lidar_beam", np.zeros((1, 2, 3), np.float32), BEAM_ON,
-                                            thickness=0.01)
+                                            thickness=2.5, thickness_units="screen")
         zz = np.zeros((1, 2, 3), np.float32)
-        self.trace = {(sw, pt): scene.add_line_segments(f"/traces/{sw}_{pt}", zz, c, thickness=th)
-                      for sw, th in (("current", 0.008), ("last", 0.004))
+        self.trace = {(sw, pt): scene.add_line_segments(f"/traces/{sw}_{pt}", zz, c, thickness=th,
+                                                        thickness_units="screen")
+                      for sw, th in (("current", 2.5), ("last", 1.2))
                       for pt, c in (("heel", (227, 168, 0)), ("toe", (142, 68, 173)))}
         self.trip_marks: list = []
+        self.trip_label = None
         self._drawn_trips = 0
         self._version = -1
         self._trace_len = {"current": -1, "last": -1}
@@ -106,13 +111,15 @@ class LegScene:
         self._drawn_trips = total
         for m, pos in new:
             k = len(self.trip_marks)
-            s = self.scene.add_icosphere(f"/trips/{total}_{k}", radius=0.025, color=(230, 20, 20),
+            s = self.scene.add_icosphere(f"/trips/{total}_{k}", radius=0.025, color=(230, 20, 20), subdivisions=2,
+                                         cast_shadow=False, receive_shadow=False,
                                          position=tuple(float(x) for x in pos))
-            lab = self.scene.add_label(f"/trips/{total}_{k}/label",
-                                       f"trip {m.kind} ({m.point}) t={m.t:.2f}s {m.controller}",
-                                       position=(0.0, 0.0, 0.05))
-            self.trip_marks.append((s, lab))
+            self.trip_marks.append(s)
+        if self.trip_label is None and new:
+            self.trip_label = self.scene.add_label("/trips/last", "", position=(0.0, 0.0, 0.0))
+        if new:
+            m, pos = new[-1]
+            self.trip_label.text = f"trip: {m.kind} ({m.point}) t={m.t:.2f} s, {m.controller}"
+            self.trip_label.position = tuple(float(x) for x in pos + np.array([0.0, 0.0, 0.06]))
         while len(self.trip_marks) > MAX_TRIP_MARKERS:
-            s, lab = self.trip_marks.pop(0)
-            lab.remove()
-            s.remove()
+            self.trip_marks.pop(0).remove()

@@ -23,6 +23,7 @@ from services.common import auth as lab_auth
 from services.common.config import Param, registry
 
 ACK_TIMEOUT_S = 3.0
+DEBOUNCE_S = 0.4      # a value must rest this long in the field before it is sent (typing "0.025" sends once)
 
 
 def tunable_groups(reg: dict[str, Param] | None = None) -> dict[str, list[Param]]:
@@ -83,6 +84,7 @@ class Tuning:
         self.pending: dict[str, _Pending] = {}
         self.clients: dict[int, _ClientWidgets] = {}
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.typed: dict[tuple[int, str], tuple[Any, float]] = {}
         self.sent = 0
         self.refused_locally = 0
 
@@ -135,8 +137,12 @@ class Tuning:
             if op == "forget":
                 self.clients.pop(cid, None)
             elif op == "set":
-                self.request(cid, key, value)
+                self.typed[(cid, key)] = (value, self.clock())
         now = self.clock()
+        for (cid, key), (value, when) in list(self.typed.items()):
+            if now - when >= DEBOUNCE_S:
+                del self.typed[(cid, key)]
+                self.request(cid, key, value)
         for rid, pnd in list(self.pending.items()):
             if now - pnd.sent > ACK_TIMEOUT_S:
                 del self.pending[rid]

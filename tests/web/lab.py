@@ -112,10 +112,12 @@ def browser():
             b.close()
 
 
-def open_page(b, url: str, width: int = 1500, height: int = 1000):
+def open_page(b, url: str, width: int = 1280, height: int = 900):
     page = b.new_page(viewport={"width": width, "height": height})
+    page.set_default_timeout(45000)
     page.goto(url)
-    page.wait_for_selector("#ss-est", timeout=20000)
+    # the header is re-rendered at the scene rate, so poll for it rather than wait on one element
+    page.wait_for_function("() => !!document.getElementById('ss-est')", timeout=60000, polling=200)
     return page
 
 
