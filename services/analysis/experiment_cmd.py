@@ -56,6 +56,23 @@ def _simulate(cfg, minutes: float, out: Path, progress: bool) -> dict:
     return simulate(cfg, minutes, out, progress=progress)
 
 
+def _overrides(cfg) -> dict:
+    """The values that differ from the defaults (what a worker needs to rebuild the configuration)."""
+    reg = cfg._reg
+    return {k: v for k, v in cfg.as_dict().items() if k in reg and v != reg[k].default}
+
+
+def _trial_worker(values: dict, minutes: float, out: str) -> dict:
+    """One trial in a worker process (spawned: a fresh interpreter, so pybullet state is never shared)."""
+    import logging
+
+    from services.common.config import Config, registry
+
+    logging.getLogger("swingsafe").setLevel(logging.ERROR)
+    reg = registry()   # the worker's registry may lack keys other commands add at import (lab.*)
+    return _simulate(Config({k: v for k, v in values.items() if k in reg}), minutes, Path(out), False)
+
+
 def _train_gp(cfg, recordings: list[Path], out: Path) -> dict:
     from services.prediction import train_cmd
 
@@ -129,7 +146,6 @@ def experiment(cfg, out_dir: str | Path, *, seed: int = 0, user_gait: str | None
 
     # 3. trip-elicitation trials, controller at random per swing
     t = time.perf_counter()
-    trials = []
     say(f"[3/{stages}] {n_trials} trials × {base['analysis.experiment.trial_min']:g} min, trip elicitation, "
         "controller at random per swing")
     bar = None
@@ -137,16 +153,34 @@ def experiment(cfg, out_dir: str | Path, *, seed: int = 0, user_gait: str | None
         from tqdm import tqdm
 
         bar = tqdm(total=n_trials, unit="trial", file=sys.stderr, desc="trials", dynamic_ncols=True)
-    runs["trials"] = []
+    jobs = []
     for i in range(1, n_trials + 1):
         c = base.copy()
         c.update({"rig.controller": "ab", "trip.enabled": True, "rig.seed": seed * 1000 + i,
                   "gp.model_path": str(model)})
-        p = out / f"trial_{i:02d}.mcap"
-        runs["trials"].append(simulate(c, float(base["analysis.experiment.trial_min"]), p, False))
-        trials.append(p)
-        if bar is not None:
-            bar.update(1)
+        jobs.append((c, out / f"trial_{i:02d}.mcap"))
+    trials = [p for _, p in jobs]
+    minutes = float(base["analysis.experiment.trial_min"])
+    workers = min(int(base["analysis.experiment.workers"]), n_trials)
+    if workers > 1 and simulate is _simulate:
+        # independent trials, each seeded: the same recordings whatever the number of workers
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+            futs = [ex.submit(_trial_worker, _overrides(c), minutes, str(p)) for c, p in jobs]
+            results = []
+            for f in futs:
+                results.append(f.result())
+                if bar is not None:
+                    bar.update(1)
+        runs["trials"] = results
+    else:
+        runs["trials"] = []
+        for c, p in jobs:
+            runs["trials"].append(simulate(c, minutes, p, False))
+            if bar is not None:
+                bar.update(1)
     if bar is not None:
         bar.close()
     extra_figs = []

@@ -44,6 +44,8 @@ PARAMS = [
           1, 50, service=_S),
     Param("analysis.experiment.trial_min", 1.0, "min", "experiment stage 3: duration of each trial",
           0.05, 10.0, service=_S),
+    Param("analysis.experiment.workers", 2, "", "trials simulated in parallel processes (each trial has its own "
+          "seed, so the recordings do not depend on this)", 1, 16, service=_S),
     Param("analysis.experiment.normal_min", 0.0, "min", "optional normal-walking (no elicitation) session "
           "with the random controller, for Fig. 5's normal column (0 = skip)", 0.0, 10.0, service=_S),
 ]

@@ -10,8 +10,8 @@ from services.analysis.analyze_cmd import clean, load_sessions
 from services.cli import main
 from services.common.config import Config
 
-SHORT = ["--set", "analysis.experiment.training_min=0.2", "--set", "analysis.experiment.trials=1",
-         "--set", "analysis.experiment.trial_min=0.1", "--set", "gp.maxiter=15", "--set", "gp.n_inducing=8"]
+SHORT = ["--set", "analysis.experiment.training_min=0.2", "--set", "analysis.experiment.trials=2",
+         "--set", "analysis.experiment.trial_min=0.06", "--set", "analysis.experiment.workers=2", "--set", "gp.maxiter=15", "--set", "gp.n_inducing=8"]
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +29,8 @@ def short_run(tmp_path_factory):
 
 def test_outputs_and_keys(short_run):
     out, doc = short_run
-    for f in ("summary.json", "report.html", "training.mcap", "trial_01.mcap", "gp_model.json", "experiment.log"):
+    for f in ("summary.json", "report.html", "training.mcap", "trial_01.mcap", "trial_02.mcap", "gp_model.json",
+              "experiment.log"):
         assert (out / f).exists(), f
     assert json.loads((out / "summary.json").read_text()) == doc
     for c in ("minjerk", "reactive"):
@@ -38,6 +39,7 @@ def test_outputs_and_keys(short_run):
             assert k in doc[c]
     assert {"trip_reduction", "estimation", "planner", "paper", "experiment"} <= set(doc)
     assert doc["minjerk"]["swings"] + doc["reactive"]["swings"] >= 3
+    assert doc["experiment"]["recordings"] == ["training.mcap", "trial_01.mcap", "trial_02.mcap"]
     p = doc["paper"]
     assert (p["minjerk_trips"], p["reactive_trips"], p["trip_reduction"]) == (109, 35, 0.68)
     assert p["counterfactual_trip_rate"] == {"minjerk": 0.22, "reactive": 0.05}
@@ -49,22 +51,26 @@ def test_outputs_and_keys(short_run):
 
 def test_summary_is_the_analysis_of_the_trials(short_run):
     out, doc = short_run
-    again = clean(metrics.analyze(load_sessions([out / "trial_01.mcap"]), Config(), estimation=False))
+    again = clean(metrics.analyze(load_sessions([out / "trial_01.mcap", out / "trial_02.mcap"]), Config(),
+                                  estimation=False))
     for k in ("minjerk", "reactive", "trip_reduction", "planner"):
         assert again[k] == doc[k]
 
 
 def test_deterministic_for_a_seed(short_run, tmp_path):
-    """The same trial (seed 3·1000 + 1, same GP) simulated again gives the same metrics."""
+    """Trial 1 (seed 3·1000 + 1, same GP), simulated again here in this process, gives the same metrics
+    as in the experiment, where it ran in a worker process beside trial 2."""
     from services.acquisition.simulate_cmd import simulate
 
     out, doc = short_run
     cfg = Config.load(None, [s for s in SHORT if s != "--set"])
     cfg.update({"rig.controller": "ab", "trip.enabled": True, "rig.seed": 3001, "gp.model_path": str(out / "gp_model.json")})
-    simulate(cfg, 0.1, tmp_path / "again.mcap", progress=False)
+    simulate(cfg, 0.06, tmp_path / "again.mcap", progress=False)
     again = clean(metrics.analyze(load_sessions([tmp_path / "again.mcap"]), cfg, estimation=False))
+    first = clean(metrics.analyze(load_sessions([out / "trial_01.mcap"]), cfg, estimation=False))
     for k in ("minjerk", "reactive", "trip_reduction"):
-        assert again[k] == doc[k]
+        assert again[k] == first[k]
+    assert again["minjerk"]["swings"] + again["reactive"]["swings"] >= 1
 
 
 def test_bad_user_gait_is_refused(tmp_path, capsys):
