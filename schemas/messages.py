@@ -39,7 +39,7 @@ class Imu(Msg):
 class Lidar(Msg):
     """sensors/lidar, 1 kHz: 1-D LIDAR on the thigh."""
     t: T
-    range_m: Annotated[float, _f("measured beam length, m (NaN when not valid)")]
+    range_m: Annotated[float, _f("measured beam length, m (0 when not valid)")]
     valid: Annotated[bool, _f("false on dropout or out of range")]
 
 

@@ -10,7 +10,11 @@ as :mod:`services.common.leg_model`:
 * ``ankle`` joint (revolute, axis −y): positive = dorsiflexion = ``R_y(−θa)``;
   the ``foot`` link frame is the ankle point;
 * fixed links ``imu`` and ``lidar`` (thigh) at their mountings, ``heel`` and
-  ``toe`` (foot) at the LegModel heel and toe points.  The LIDAR beam is the
+  ``toe`` (foot) at the LegModel heel and toe points, and ``knee_point`` /
+  ``ankle_point`` marking the joints.  Point links carry their (tiny) inertia
+  at their own origin: pybullet keeps a link's local inertial frame in single
+  precision but its world centre of mass in double, so these links' world
+  positions are exact to ~1e-15 m.  The LIDAR beam is the
   ``lidar`` link's −z axis.
 
 The base's inertial origin is the hip itself: pybullet places a base by its
@@ -38,7 +42,7 @@ from services.common.leg_model import LegParams
 
 # Child links besides the base "thigh"; pybullet numbers them in its own
 # (tree-traversal) order, so look indices up with :func:`link_indices`.
-LINKS = ("shank", "foot", "imu", "lidar", "heel", "toe")
+LINKS = ("shank", "foot", "imu", "lidar", "heel", "toe", "knee_point", "ankle_point")
 
 # Radius of the sole capsule: small, so the contact stays within a few mm of
 # the heel/toe points when the foot is pitched.
@@ -105,6 +109,8 @@ def leg_urdf(params: LegParams | None = None, masses: LegMasses | None = None,
   <link name="lidar">{tiny}</link>
   <link name="heel">{tiny}</link>
   <link name="toe">{tiny}</link>
+  <link name="knee_point">{tiny}</link>
+  <link name="ankle_point">{tiny}</link>
   <joint name="knee" type="revolute">
     <parent link="thigh"/><child link="shank"/>
     <origin xyz="0 0 {-lt!r}" rpy="0 0 0"/><axis xyz="0 1 0"/>
@@ -130,6 +136,14 @@ def leg_urdf(params: LegParams | None = None, masses: LegMasses | None = None,
   <joint name="toe_point" type="fixed">
     <parent link="foot"/><child link="toe"/>
     <origin xyz="{_fmt((tf, 0.0, -ah))}" rpy="0 0 0"/>
+  </joint>
+  <joint name="knee_mark" type="fixed">
+    <parent link="shank"/><child link="knee_point"/>
+    <origin xyz="0 0 0" rpy="0 0 0"/>
+  </joint>
+  <joint name="ankle_mark" type="fixed">
+    <parent link="foot"/><child link="ankle_point"/>
+    <origin xyz="0 0 0" rpy="0 0 0"/>
   </joint>
 </robot>
 """

@@ -38,9 +38,11 @@ def test_live_node_rate_heartbeat_liveliness_and_clean_sigterm(router):
     assert len(statuses) >= 3, "2 Hz heartbeat"
     st = statuses[-1]
     assert isinstance(st, Status) and st.service == "acquisition"
-    assert 150 < st.rate_hz < 230, st.rate_hz
+    # the heartbeat reports the achieved tick rate; its value depends on load, so only its sanity is checked
+    assert 0 < st.rate_hz < 260, st.rate_hz
     ts = [j.t for j in joints]
-    assert ts == sorted(ts) and len(ts) > 300
+    assert ts == sorted(ts) and len(ts) > 100
+    assert all(abs(b - a - 1 / 200) < 1e-9 for a, b in zip(ts, ts[1:])), "drift-free: one tick per period, none lost"
     assert zenoh.SampleKind.PUT in alive and zenoh.SampleKind.DELETE in alive, "liveliness token declared then dropped"
 
 

@@ -74,9 +74,13 @@ def test_urdf_text_matches_leg_model_to_1e9(params):
     assert worst < 1e-9, f"worst point error {worst:.3e} m"
 
 
-# pybullet is built in single precision: link states come back as float32
-# (e.g. 0.3 → 0.30000001192…), so in pybullet the agreement is ~1e-7 m, not 1e-9.
-PYBULLET_TOL_M = 2e-6
+# pybullet keeps a link's local inertial frame (and so getLinkState's link-frame
+# fields [4], [5]) in single precision, but the world centre of mass (field [0])
+# in double.  Every Fig. 1 point is a point link whose inertia sits at its own
+# origin, so its world position is the URDF frame exactly.
+POINT_LINK = {"knee": "knee_point", "ankle": "ankle_point", "heel": "heel", "toe": "toe", "imu": "imu",
+              "lidar": "lidar"}
+ORIENTATION_TOL = 2e-6  # link orientations only exist in single precision in pybullet
 
 
 @pytest.mark.parametrize("params", PARAM_SETS)
@@ -85,7 +89,7 @@ def test_link_frames_in_pybullet_match_leg_model(client, tmp_path, params):
     body = pb.loadURDF(path, useFixedBase=True, physicsClientId=client)
     idx = link_indices(body, client)
     model = LegModel(params)
-    names, link_of = NAMES, LINK_OF
+    names = NAMES
     worst = 0.0
     for hip, R, knee, ankle in _random_poses(np.random.default_rng(7), 200):
         w, x, y, z = rot_to_quat(R)
@@ -93,18 +97,17 @@ def test_link_frames_in_pybullet_match_leg_model(client, tmp_path, params):
         pb.resetJointState(body, idx['shank'], knee, physicsClientId=client)
         pb.resetJointState(body, idx['foot'], ankle, physicsClientId=client)
         ref = model.forward(hip[None], R[None], np.array([knee]), np.array([ankle]))
-        states = pb.getLinkStates(body, [idx[link_of[n]] for n in names],
+        states = pb.getLinkStates(body, [idx[POINT_LINK[n]] for n in names],
                                   computeForwardKinematics=1, physicsClientId=client)
         for n, st in zip(names, states):
-            err = np.linalg.norm(np.array(st[4]) - ref[n][0])
-            worst = max(worst, err)
+            worst = max(worst, np.linalg.norm(np.array(st[0]) - ref[n][0]))
         # The beam is the lidar link's −z axis.
         Rl = np.array(pb.getMatrixFromQuaternion(states[names.index("lidar")][5])).reshape(3, 3)
-        assert np.allclose(-Rl[:, 2], ref["beam"][0], atol=PYBULLET_TOL_M)
+        assert np.allclose(-Rl[:, 2], ref["beam"][0], atol=ORIENTATION_TOL)
         # The IMU link's orientation is R_OI = R_thigh R_TI, the EKF's state.
         Ri = np.array(pb.getMatrixFromQuaternion(states[names.index("imu")][5])).reshape(3, 3)
-        assert np.allclose(Ri, R @ model.R_TI, atol=PYBULLET_TOL_M)
-    assert worst < PYBULLET_TOL_M, f"worst point error {worst:.3e} m"
+        assert np.allclose(Ri, R @ model.R_TI, atol=ORIENTATION_TOL)
+    assert worst < 1e-9, f"worst point error {worst:.3e} m"
 
 
 def test_joint_signs_are_flexion_and_dorsiflexion(client, tmp_path):
