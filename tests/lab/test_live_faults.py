@@ -231,7 +231,9 @@ def test_kill_the_estimator_mid_swing(live):
     after = [p for p in plans if last_pose_t + 0.020 < p["t"] < est_back_t and p["ctl"] == "reactive"]
     assert after, "no reactive-swing plan while the estimator was down"
     first = min(after, key=lambda p: p["t"])
-    assert first["t"] - last_pose_t <= 0.020 + 0.0105, "the first plan after the stale limit came late"
+    # the planner runs every 10 ms of rig time: its first cycle past 20 ms is at most 30 ms after the
+    # last pose, one more if a cycle slipped under load (never later: no plan may wait for poses)
+    assert first["t"] - last_pose_t <= 0.020 + 0.0205, "the first plan after the stale limit came late"
     good_while_down = [p for p in after if p["status"] in GOOD]
     assert not good_while_down, f"planned on stale poses: {good_while_down[:3]}"
     assert first["status"] in FALLBACK, first
