@@ -6,8 +6,8 @@ stop a recording, switch the rig, open a replay.
 
 Lean by construction:
 
-* zenoh callbacks only queue bytes; 1 kHz pose topics keep their newest payload and queue one
-  sample in ``1000 / dashboard.history_hz`` for traces and angle histories;
+* zenoh callbacks only queue bytes; 1 kHz pose topics keep their newest payload and queue samples
+  at ``dashboard.history_hz`` (wall clock) for traces and angle histories;
 * :meth:`DashboardNode.tick` (``dashboard.scene_hz``, 30 Hz) decodes, updates the scene only when
   something changed, the panels at most at ``dashboard.panel_hz``, the status text at
   ``dashboard.status_hz``, and batches each round in ``server.atomic()``.
@@ -85,10 +85,10 @@ def decode(name: str, payload: bytes):
 
 class _Latest:
     """Newest payload of a 1 kHz topic, written by zenoh's thread, read by the node's."""
-    __slots__ = ("seq", "payload", "wall")
+    __slots__ = ("seq", "payload", "wall", "kept")
 
     def __init__(self) -> None:
-        self.seq, self.payload, self.wall = 0, b"", math.nan
+        self.seq, self.payload, self.wall, self.kept = 0, b"", math.nan, -math.inf
 
 
 class DashboardNode(Node):
@@ -123,7 +123,6 @@ class DashboardNode(Node):
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.latest = {n: _Latest() for n in POSE}
         self.fed_seq = {n: 0 for n in POSE}
-        self.keep_every = max(1, int(round(1000.0 / float(cfg["dashboard.history_hz"]))))
         self.rx = {n: 0 for n in POSE}
         self.rec_state: RecorderState | None = None
         self.rec_state_wall = -math.inf
@@ -162,16 +161,18 @@ class DashboardNode(Node):
     def _subscribe(self, rig: str) -> None:
         s = self.bus.session
         q = self.q
+        period = 1.0 / float(self.cfg["dashboard.history_hz"])
         for name in POSE:
             lat = self.latest[name]
-            every = self.keep_every
 
-            def on_pose(sample, _n=name, _l=lat, _e=every):
+            def on_pose(sample, _n=name, _l=lat, _p=period):
                 _l.seq += 1
                 _l.payload = sample.payload.to_bytes()
-                _l.wall = time.time()
-                if _l.seq % _e == 0:
-                    q.put((_n, _l.payload, _l.wall, _l.seq))
+                now = time.time()
+                _l.wall = now
+                if now - _l.kept >= _p:          # history at dashboard.history_hz, whatever the rig's rate
+                    _l.kept = now
+                    q.put((_n, _l.payload, now, _l.seq))
             self._subs.append(s.declare_subscriber(topics.key(rig, name), on_pose))
         for name in EVENTS:
             self._subs.append(s.declare_subscriber(

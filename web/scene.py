@@ -16,7 +16,7 @@ SEG = (("hip", "knee"), ("knee", "ankle"), ("ankle", "heel"), ("ankle", "toe"), 
 MARKS = ("hip", "knee", "ankle", "heel", "toe")
 MARK_COLORS = np.array([[31, 119, 180], [44, 160, 44], [255, 127, 14], [227, 168, 0], [142, 68, 173]], np.uint8)
 LEG = (30, 60, 200)
-GHOST = (235, 190, 60)
+GHOST = (240, 205, 70)       # truth: the paper's motion-capture yellow
 BEAM_ON = (0, 200, 80)
 BEAM_OFF = (200, 200, 200)
 TRACE_PTS = 150
@@ -59,7 +59,7 @@ class LegScene:
         self.trace = {(sw, pt): scene.add_line_segments(f"/traces/{sw}_{pt}", zz, c, thickness=th,
                                                         thickness_units="screen")
                       for sw, th in (("current", 2.5), ("last", 1.2))
-                      for pt, c in (("heel", (227, 168, 0)), ("toe", (142, 68, 173)))}
+                      for pt, c in (("heel", (230, 110, 20)), ("toe", (142, 68, 173)))}
         self.trip_marks: list = []
         self.trip_label = None
         self._drawn_trips = 0

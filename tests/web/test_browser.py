@@ -215,6 +215,7 @@ def test_param_change_needs_passcode_and_shows_value_in_force(synthlab, artifact
         wait_text(page, "is not allowed")
         assert query_state(router, "estimation").values[KEY] == 0.02
         wait_value(page, LABEL, "0.02")
+        _input(page, LABEL).scroll_into_view_if_needed()
         page.screenshot(path=str(artifacts / "dashboard_tuning_refused.png"), timeout=60000)
         page.close()
         # 5. another browser (a viewer) sees the value in force
