@@ -24,28 +24,19 @@ class EstimationNode(Node):
         self.runner = EstimationRunner(self.cfg)
         self.pub = self.publisher("estimate/leg")
         self.published = 0
-        self.subscribe("sensors/imu", self.on_imu)
-        self.subscribe("sensors/lidar", self.runner.on_lidar)
-        self.subscribe("sensors/joints", self.runner.on_joints)
-        self.subscribe("sensors/load", self.on_load)
+        for name in ("sensors/imu", "sensors/lidar", "sensors/joints", "sensors/load"):
+            self.subscribe(name, self.on_sensor)
         self.subscribe("gait/events", self.runner.on_event)
 
-    def _publish(self, msg) -> None:
-        if msg is None:
-            return
-        self.pub.put(msg)
-        self.published += 1
+    def on_sensor(self, m) -> None:
+        for e in self.runner.on_message(m):
+            self.pub.put(e)
+            self.published += 1
         ekf = self.runner.ekf
         if ekf.diverged:
             self.set_state("degraded", f"EKF diverged ({ekf.why_diverged}); re-initialising at the next stance")
         elif self.state != "ok":
             self.set_state("ok")
-
-    def on_imu(self, m) -> None:
-        self._publish(self.runner.on_imu(m))
-
-    def on_load(self, m) -> None:
-        self._publish(self.runner.on_load(m))
 
     def on_params(self, changed: dict[str, Any]) -> None:
         self.runner.set_config(self.cfg)

@@ -32,27 +32,8 @@ def reestimate(messages: Iterable[Any], cfg: Mapping[str, object]) -> list[Estim
     r = EstimationRunner(cfg)
     out: list[EstimateLeg] = []
     for item in messages:
-        m = _msg(item)
-        if isinstance(m, Imu):
-            e = r.on_imu(m)
-        elif isinstance(m, Load):
-            e = r.on_load(m)
-        elif isinstance(m, Lidar):
-            r.on_lidar(m)
-            continue
-        elif isinstance(m, Joints):
-            r.on_joints(m)
-            continue
-        elif isinstance(m, GaitEvent):
-            r.on_event(m)
-            continue
-        else:
-            continue
-        if e is not None:
-            out.append(e)
-    e = r.flush()
-    if e is not None:
-        out.append(e)
+        out.extend(r.on_message(_msg(item)))
+    out.extend(r.flush())
     return out
 
 

@@ -6,11 +6,11 @@ identically.  Pure: no bus, no clock (the step time it measures is reported,
 never used).
 
 The rig publishes ``sensors/imu``, ``sensors/lidar``, ``sensors/joints`` and
-``sensors/load`` with the same ``t``, in that order.  A set is stepped when its
-load sample arrives; a set whose load (or LIDAR, or joints) never came is
-stepped when the next IMU sample starts a new set, with what it has: a missing
-LIDAR skips that update, missing joints reuse the last encoder values, a
-missing load keeps the previous phase.
+``sensors/load`` with the same ``t``.  A set is stepped when all four are in; a
+set that stays incomplete is stepped, with what it has, once newer sets fill
+the assembly window: a missing LIDAR skips that update, missing joints reuse
+the last encoder values, a missing load keeps the previous phase, and a set
+without its IMU sample is dropped (counted).
 
 Stance (eqs. 12, 15, 18) comes from the load cell, |F_z| with hysteresis, as a
 prosthesis controller would (``ekf.stance_source = "load"``), or from
@@ -47,24 +47,39 @@ def to_message(e: Estimate, sensor_t: float) -> EstimateLeg:
 class _Set:
     __slots__ = ("t", "imu", "lidar", "joints", "load")
 
-    def __init__(self, t: float, imu: Imu):
-        self.t, self.imu, self.lidar, self.joints, self.load = t, imu, None, None, None
+    def __init__(self, t: float):
+        self.t, self.imu, self.lidar, self.joints, self.load = t, None, None, None, None
+
+    def complete(self) -> bool:
+        return self.imu is not None and self.lidar is not None and self.joints is not None and self.load is not None
+
+
+_SLOT = {Imu: "imu", Lidar: "lidar", Joints: "joints", Load: "load"}
 
 
 class EstimationRunner:
-    """Feeds sensor messages to a :class:`LegEKF`; each completed sample set yields an EstimateLeg."""
+    """Feeds sensor messages to a :class:`LegEKF`; each completed sample set yields an EstimateLeg.
 
-    def __init__(self, cfg: Mapping[str, object]):
+    Over Zenoh the four topics of one sample need not arrive in order, so sets are assembled by
+    ``t`` in a short window (``window`` sets, 10 ms of rig time): a set is stepped as soon as it is
+    complete, or when it is the oldest and the window is full (then with what it has).  Sets are stepped in time order;
+    a message for a sample already stepped is counted in ``stale_dropped``.
+    """
+
+    def __init__(self, cfg: Mapping[str, object], window: int = 10):
         self.model = LegModel(ekf_leg_params(cfg))
         self.ekf = LegEKF(self.model, EKFParams.from_config(cfg))
         self.detector = StanceDetector(float(cfg["ekf.load_on_n"]), float(cfg["ekf.load_off_n"]))
         self.stance_source = str(cfg["ekf.stance_source"])
         self.event_stance = False
-        self.pending: _Set | None = None
-        self.stale_dropped = 0          # samples older than the set being assembled
+        self.window = window
+        self.pending: dict[int, _Set] = {}
+        self.last_key = -(1 << 62)      # newest sample stepped (µs)
+        self.stale_dropped = 0          # messages for a sample already stepped
         self.incomplete = 0             # sets stepped without their load sample
         self.missing_lidar = 0
         self.missing_joints = 0
+        self.missing_imu = 0            # sets dropped: no IMU sample, nothing to predict with
         self.step_us: deque[float] = deque(maxlen=2000)
         self._last_joints: Joints | None = None
 
@@ -76,37 +91,25 @@ class EstimationRunner:
             self.detector.on_n, self.detector.off_n = on, off
 
     # -- inputs
-    def on_imu(self, m: Imu) -> EstimateLeg | None:
-        out = None
-        if self.pending is not None:
-            if m.t <= self.pending.t:
-                self.stale_dropped += 1
-                return None
-            out = self._step(self.pending)
-        self.pending = _Set(m.t, m)
-        return out
-
-    def _attach(self, m, slot: str) -> None:
-        p = self.pending
-        if p is not None and m.t == p.t:
-            setattr(p, slot, m)
-        else:
+    def on_message(self, m) -> list[EstimateLeg]:
+        """Any input message; returns the estimates of the sample sets it completed (often one)."""
+        if isinstance(m, GaitEvent):
+            self.on_event(m)
+            return []
+        slot = _SLOT.get(type(m))
+        if slot is None:
+            return []
+        k = int(round(m.t * 1e6))
+        if k <= self.last_key:
             self.stale_dropped += 1
+            return []
+        st = self.pending.get(k)
+        if st is None:
+            st = self.pending[k] = _Set(m.t)
+        setattr(st, slot, m)
+        return self._drain()
 
-    def on_lidar(self, m: Lidar) -> None:
-        self._attach(m, "lidar")
-
-    def on_joints(self, m: Joints) -> None:
-        self._attach(m, "joints")
-
-    def on_load(self, m: Load) -> EstimateLeg | None:
-        p = self.pending
-        if p is None or m.t != p.t:
-            self.stale_dropped += 1
-            return None
-        p.load = m
-        self.pending = None
-        return self._step(p)
+    on_imu = on_lidar = on_joints = on_load = on_message
 
     def on_event(self, m: GaitEvent) -> None:
         if m.kind in ("heel_strike", "toe_strike"):
@@ -114,10 +117,24 @@ class EstimationRunner:
         elif m.kind == "toe_off":
             self.event_stance = False
 
-    def flush(self) -> EstimateLeg | None:
-        """Step a set still being assembled (end of a recording)."""
-        p, self.pending = self.pending, None
-        return self._step(p) if p is not None else None
+    def _drain(self, flush: bool = False) -> list[EstimateLeg]:
+        out = []
+        while self.pending:
+            k = min(self.pending)
+            st = self.pending[k]
+            if not (st.complete() or flush or len(self.pending) > self.window):
+                break
+            del self.pending[k]
+            self.last_key = k
+            if st.imu is None:
+                self.missing_imu += 1
+                continue
+            out.append(self._step(st))
+        return out
+
+    def flush(self) -> list[EstimateLeg]:
+        """Step every set still being assembled (end of a recording)."""
+        return self._drain(flush=True)
 
     # -- one step
     def _step(self, s: _Set) -> EstimateLeg:
@@ -159,4 +176,6 @@ class EstimationRunner:
         c["incomplete_sets"] = float(self.incomplete)
         c["missing_lidar"] = float(self.missing_lidar)
         c["missing_joints"] = float(self.missing_joints)
+        c["missing_imu"] = float(self.missing_imu)
+        c["pending_sets"] = float(len(self.pending))
         return c
