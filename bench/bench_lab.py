@@ -162,8 +162,11 @@ def measure(duration_s: float, warmup_s: float = 10.0, extra_sets: list[str] = (
         out[f"{stage}_latency_ms_p50"] = _pct(lat, 50)
         out[f"{stage}_latency_ms_p99"] = _pct(lat, 99)
         out[f"{stage}_messages_matched"] = len(lat)
+    # plan/trajectory.sensor_t is the planner's clock sample (sensors/joints); the pose behind the plan
+    # is as old as estimate_latency says, so the slower of the two bounds the loop
     out["pipeline_latency_ms_p50"] = out["plan_latency_ms_p50"]
     out["pipeline_latency_ms_p99"] = out["plan_latency_ms_p99"]
+    out["pose_path_latency_ms_p99"] = max(out["estimate_latency_ms_p99"], out["plan_latency_ms_p99"])
     out["plans"] = len(plans)
     reactive = [p for p in plans if p[4] in ("ok", "soft", "reused")]
     out["plans_reactive"] = len(reactive)
