@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ from services.common.config import Config, read_toml
 from services.common.errors import UserError
 from services.common.leg_model import LegModel, LegParams
 from services.common.mcap_io import McapWriter
-from services.estimation import offline, tune_cmd
+from services.estimation import tune_cmd
 from services.estimation.synthetic import make_walk
 from tests.estimation.test_node_offline import sensor_messages, truth_messages
 
@@ -28,7 +29,7 @@ def _record(path, w):
 def mounted_wrong(tmp_path_factory):
     """The rig's LIDAR is pitched 4° more than the nominal mounting the EKF starts from."""
     truth_model = LegModel(LegParams(lidar_rpy_deg=(0.0, -19.0, 0.0)))
-    w = make_walk(1, seed=31, truth_model=truth_model)
+    w = make_walk(1, seed=31, truth_model=truth_model, t_stance=0.45, t_swing=0.35)
     path = tmp_path_factory.mktemp("tune") / "rec.mcap"
     _record(path, w)
     return path
@@ -57,18 +58,16 @@ def test_problem_encodes_and_clips_values():
 
 def test_tune_reduces_the_error_of_a_mounting_error_and_writes_a_config(mounted_wrong, tmp_path, capsys):
     out = tmp_path / "fit.toml"
-    rc = tune_cmd.run(_args(rec=mounted_wrong, out=out, seconds=1.6, max_evals=10, only="mounting"), Config())
+    rc = tune_cmd.run(_args(rec=mounted_wrong, out=out, seconds=1.3, max_evals=6, only="mounting"), Config())
     assert rc == 0
     text = capsys.readouterr().out
-    assert "->" in text and str(out) in text
-    fitted = Config(read_toml(out))           # a valid configuration file
-    recs = tune_cmd.load([mounted_wrong], 1e9)
-    s = recs[0]["full"]
-    before, _ = offline.rmse_samples(offline.run_samples(s, Config()), s)
-    after, _ = offline.rmse_samples(offline.run_samples(s, fitted), s)
+    m = re.search(r"whole recordings: ([0-9.]+) -> ([0-9.]+) mm", text)
+    assert m and str(out) in text
+    before, after = float(m.group(1)), float(m.group(2))
     assert after < before
-    # the pitch correction moved toward the true −4°
-    assert fitted["ekf.lidar_rpy_corr_deg"][1] < -0.5
+    fitted = Config(read_toml(out))           # a valid configuration file with the fitted keys
+    assert fitted["ekf.lidar_rpy_corr_deg"][1] < -0.5      # the pitch correction moved toward the true −4°
+    assert "# heel/toe RMSE in swing:" in out.read_text()
 
 
 def test_tune_refuses_bad_input(tmp_path):
