@@ -47,6 +47,7 @@ class ChildSpec:
     restart: bool = True
     stop_stage: int = 0                    # lower stages stop first
     cwd: str | None = None
+    deferred: bool = False                 # not started by start(); by start_child() later
 
 
 @dataclass
@@ -138,8 +139,14 @@ class Supervisor:
     def start(self) -> None:
         now = self.clock()
         for c in self.children.values():
-            if c.proc is None:
+            if c.proc is None and not c.spec.deferred:
                 self._spawn(c, now)
+
+    def start_child(self, name: str) -> None:
+        """Start a deferred child (once); supervised like the others from then on."""
+        c = self.children[name]
+        if c.proc is None and not c.history and not self.stopping:
+            self._spawn(c, self.clock())
 
     def poll(self) -> list[Event]:
         """Reap exited children, schedule and perform restarts. Returns the new events."""

@@ -5,7 +5,9 @@
 2. every service of ``lab.services`` as its own OS process, ``swingsafe service NAME``,
    a client of that router, with the same configuration (``--config`` + ``--set``);
 3. the dashboard on http://127.0.0.1:PORT, with the clinician passcode
-   (``dashboard.passcode``, or generated at first start and kept in ``lab.state_dir``).
+   (``dashboard.passcode``, or generated at first start and kept in ``lab.state_dir``);
+4. at the first start, the GP model of the default user (``services.lab.train_default``,
+   about 30 s, cached in ``lab.state_dir``) before the control services, which then use it.
 
 Every child is supervised (``services.lab.supervisor``): a crash is restarted with
 exponential backoff and published on ``status/lab`` (counters ``restarts.NAME`` and
@@ -233,8 +235,10 @@ class LabPlan:
                                               "--config", str(self.child_config("gp-train"))],
                                  env=env, restart=False))
         for child, service, rig in self.children():
+            # the first start trains the GP model before the control loop runs, with the CPU to itself
             out.append(ChildSpec(child, [sys.executable, "-m", "services.cli", "service", service,
-                                         "--config", str(self.child_config(child, rig))], env=env))
+                                         "--config", str(self.child_config(child, rig))], env=env,
+                                 deferred=self.gp_train and service in PER_RIG))
         return out
 
 
@@ -338,7 +342,7 @@ def run(args, cfg) -> int:
               flush=True)
         if plan.gp_train:
             print(f"  training the GP model of the default user (first start only, about 30 s) into "
-                  f"{plan.gp_model}; until then reactive swings fall back to minimum jerk", flush=True)
+                  f"{plan.gp_model}; the rig starts walking when it is ready", flush=True)
         print(f"  logs: {plan.log_dir}    Ctrl-C stops everything", flush=True)
         hb = 1.0 / cfg["lab.status_hz"]
         next_hb = [time.monotonic()]
@@ -351,15 +355,16 @@ def run(args, cfg) -> int:
                 if c.proc is None and c.last_returncode is not None:
                     gp_done[0] = True
                     if c.last_returncode == 0 and plan.gp_model.exists():
-                        for child, service, _rig in plan.children():
-                            if service == "prediction":
-                                plan.child_config(child, _rig)
-                                sup.restart(child)
-                        print(f"swingsafe up: GP model ready ({plan.gp_model}); prediction restarted with it",
+                        print(f"swingsafe up: GP model ready ({plan.gp_model}); starting the control services",
                               flush=True)
                     else:
                         print(f"swingsafe up: GP training failed (exit {c.last_returncode}); see "
-                              f"{plan.log_dir / 'gp-train.log'}", file=sys.stderr, flush=True)
+                              f"{plan.log_dir / 'gp-train.log'}; starting without a model", file=sys.stderr,
+                              flush=True)
+                    for child, service, rig in plan.children():
+                        if sup.children[child].spec.deferred:
+                            plan.child_config(child, rig)          # now with gp.model_path
+                            sup.start_child(child)
             now = time.monotonic()
             if now >= next_hb[0]:
                 next_hb[0] = now + hb

@@ -15,7 +15,7 @@ from tests.conftest import free_port
 @pytest.fixture(scope="session")
 def default_gp(tmp_path_factory):
     """First start of `swingsafe up` with the prediction service and no model: it trains the
-    default user's GP, then restarts prediction with it. Returns facts about that run."""
+    default user's GP, then starts prediction with it. Returns facts about that run."""
     state = tmp_path_factory.mktemp("gp") / "lab"
     env = dict(os.environ)
     env.pop("SWINGSAFE_LAB_SECRET", None)

@@ -173,3 +173,18 @@ def test_planned_restart_is_not_a_crash():
     assert pid1 != pid0 and not _alive(pid0)
     assert sup.children["s"].restarts == 0
     assert [e.kind for e in sup.events][:3] == ["start", "planned_restart", "start"]
+
+
+def test_deferred_children_start_only_when_asked():
+    sup = Supervisor([ChildSpec("now", SLEEPER), ChildSpec("later", SLEEPER, deferred=True)])
+    try:
+        sup.start()
+        sup.poll()
+        assert set(sup.pids()) == {"now"}
+        sup.start_child("later")
+        sup.start_child("later")           # once only
+        assert set(sup.pids()) == {"now", "later"}
+        assert len(sup.children["later"].history) == 1
+    finally:
+        codes = sup.stop(2.0)
+    assert codes == {"now": -signal.SIGTERM, "later": -signal.SIGTERM}

@@ -181,7 +181,7 @@ def test_up_with_the_lab_configuration_serves_only_authenticated_tls_clients(tmp
             p.wait()
 
 
-def test_first_start_trains_the_default_gp_and_reloads_prediction(default_gp):
+def test_first_start_trains_the_default_gp_before_the_control_services(default_gp):
     out = default_gp["output"]
     assert "training the GP model of the default user" in out, out
     assert default_gp["ready_s"] is not None, out + default_gp["prediction_log"][-2000:]
@@ -191,7 +191,11 @@ def test_first_start_trains_the_default_gp_and_reloads_prediction(default_gp):
 
     model_file.load(default_gp["model"])                 # a model the prediction service can load
     log = default_gp["prediction_log"]
-    assert log.count("--- ") == 2, "prediction started once without and once with the model"
+    assert log.count("--- ") == 1, "prediction starts once, after the model is ready"
+    assert "GP model ready" in out and out.index("GP model ready") < len(out)
+    from services.common.config import read_toml
+
+    assert read_toml(default_gp["model"].parent / "run" / "prediction.toml")["gp.model_path"] == str(default_gp["model"])
     assert default_gp["rc"] == 0
 
 
