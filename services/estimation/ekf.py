@@ -72,6 +72,7 @@ class EKFParams:
     accel_range: float = 156.9
     toe_delay_s: float = 0.2
     min_swing_s: float = 0.1
+    projection_solver: str = "kkt"
     gate_accel: float = 21.1
     gate_lidar: float = 15.1
     gate_toe: float = 60.0
@@ -94,7 +95,7 @@ class EKFParams:
             use_lidar=bool(c["ekf.use_lidar"]), lidar_min_m=float(c["ekf.lidar_min_m"]),
             lidar_max_m=float(c["ekf.lidar_max_m"]), gyro_range=math.radians(float(c["ekf.gyro_range_dps"])),
             accel_range=float(c["ekf.accel_range_mps2"]), toe_delay_s=float(c["ekf.toe_delay_s"]),
-            min_swing_s=float(c["ekf.min_swing_s"]),
+            min_swing_s=float(c["ekf.min_swing_s"]), projection_solver=str(c["ekf.projection_solver"]),
             gate_accel=float(c["ekf.gate_accel"]), gate_lidar=float(c["ekf.gate_lidar"]),
             gate_toe=float(c["ekf.gate_toe"]), max_pos_std_m=float(c["ekf.max_pos_std_m"]),
             max_consecutive_rejections=int(c["ekf.max_consecutive_rejections"]),
@@ -241,7 +242,7 @@ class Estimate:
 
 COUNTERS = ("steps", "imu_rejected", "imu_saturated", "joints_rejected", "lidar_invalid", "lidar_rejected",
             "lidar_gated", "lidar_used", "accel_gated", "accel_skipped", "toe_gated", "toe_used", "anchors",
-            "divergences", "reinits", "projection_qp_calls", "projection_qp_failures", "projection_unconverged")
+            "divergences", "reinits", "projection_qp_calls", "projection_qp_failures", "projection_unconverged", "projection_active_set")
 
 
 class LegEKF:
@@ -251,7 +252,7 @@ class LegEKF:
         self.model = model or LegModel()
         self.fast = fk.FastLeg(self.model)
         self.params = params or EKFParams()
-        self.projector = Projector(unit_block=IQ)
+        self.projector = Projector(unit_block=IQ, solver=self.params.projection_solver)
         self.counters: dict[str, int] = {k: 0 for k in COUNTERS}
         self.x = np.zeros(N)
         self.Sigma = np.eye(N)
@@ -284,6 +285,7 @@ class LegEKF:
     def set_params(self, params: EKFParams) -> None:
         """Live tuning: takes effect at the next step."""
         self.params = params
+        self.projector.solver = params.projection_solver
         self._corr = math.sqrt(max(params.accel_corr_time_s, params.dt) / params.dt)
         if params.dt != self._Qpv_dt:
             self._set_qpv(params.dt)
@@ -565,6 +567,7 @@ class LegEKF:
         C["projection_qp_calls"] = ps.qp_calls
         C["projection_qp_failures"] = ps.qp_failures
         C["projection_unconverged"] = ps.unconverged
+        C["projection_active_set"] = ps.active_set_solves
 
         # ---- divergence checks
         if not (math.isfinite(float(x.sum())) and math.isfinite(float(Sigma.sum()))):

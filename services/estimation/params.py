@@ -48,6 +48,9 @@ PARAMS = [
           "onset (thesis: 200 ms)", 0.0, 1.0, tunable=True, service=_S),
     Param("ekf.min_swing_s", 0.1, "s", "a swing shorter than this is a load dip within one stance: the stance "
           "(and its toe pseudo-measurement) carries on", 0.0, 1.0, tunable=True, service=_S),
+    Param("ekf.projection_solver", "kkt", "", "inequality case of the projection QP (eqs. 21-23): exact "
+          "closed-form active-set enumeration with piqp as fallback, or piqp always",
+          choices=("kkt", "piqp"), tunable=True, service=_S),
     # robustness
     Param("ekf.gate_accel", 21.1, "χ²", "Mahalanobis gate of the tilt innovation (3 dof; 21.1 = p 1e-4)",
           1.0, 1e6, tunable=True, service=_S),

@@ -10,10 +10,17 @@ Design choice, for the 150 µs step budget:
 * with only equalities (and inequalities that stay satisfied) the QP has the
   closed-form KKT solution ``x = x̂ − Σ Aᵀ (A Σ Aᵀ)⁻¹ (A x̂ − b)``, which needs
   no Σ⁻¹ at all (one 2×2 to 4×4 Cholesky);
-* only when an inequality (toe / heel above the ground, eqs. 19–20) would be
-  violated is piqp called, on the whitened problem ``x = x̂ + L y`` (Σ = L Lᵀ),
-  whose Hessian is the identity: better conditioned than Σ⁻¹ and no inverse.
-  piqp's solution fixes the active set.
+* when an inequality (toe / heel above the ground, eqs. 19–20) would be
+  violated, the QP is still solved exactly: with two inequalities the
+  active-set candidates can be enumerated (≤ 3 more closed-form KKT solves,
+  each checked for the multiplier signs of eq. 23 and the other inequality).
+  Measured on this machine a piqp call made those steps ~2.7× as expensive as
+  the others, and they are ~8 % (flat foot in stance), so they set the p99.
+  piqp (``solver="piqp"``, or whenever no candidate satisfies the KKT
+  conditions, e.g. dependent toe and heel rows) solves the whitened problem
+  ``x = x̂ + L y`` (Σ = L Lᵀ), whose Hessian is the identity: better
+  conditioned than Σ⁻¹ and no inverse.  Both fix the active set; the tests
+  check that they agree.
 
 Phase 2 goes beyond the paper's "one solve was close enough": Newton steps,
 each the Σ⁻¹-smallest correction from the current point onto the linearised
@@ -49,6 +56,7 @@ class ProjectionStats:
     iterations: int = 0
     qp_calls: int = 0
     qp_failures: int = 0
+    active_set_solves: int = 0  # inequality cases solved by closed-form active-set enumeration
     unconverged: int = 0        # projections left with a violation above 1e-6
     max_violation: float = 0.0  # of the last projection
 
@@ -77,7 +85,11 @@ def _violation(g: list, n_eq: int, active: list) -> float:
 class Projector:
     """Projects an EKF estimate onto the constraints of eqs. 16–20 (eqs. 21–23)."""
 
-    def __init__(self, tol: float = 5e-10, max_iter: int = 8, unit_block: slice | None = None):
+    def __init__(self, tol: float = 5e-10, max_iter: int = 8, unit_block: slice | None = None,
+                 solver: str = "kkt"):
+        if solver not in ("kkt", "piqp"):
+            raise ValueError(f"solver {solver!r}: expected 'kkt' or 'piqp'")
+        self.solver = solver
         self.tol = tol
         self.max_iter = max_iter
         # A block of x that must be a unit vector (the quaternion): each iterate is renormalised, the
@@ -117,6 +129,33 @@ class Projector:
             return None
         return x_hat + L @ np.asarray(solver.result.x)
 
+    def _active_set(self, x_hat, Sigma, g, J, n_eq, lin):
+        """Exact solution of the linearised QP by active-set enumeration (two inequalities: at most
+        three more KKT solves), or None when no candidate satisfies the KKT conditions (then piqp)."""
+        n_in = len(g) - n_eq
+        viol = [i for i in range(n_in) if lin[i] < -self.tol]
+        cands = [[i] for i in viol] + ([list(range(n_in))] if n_in > 1 else [])
+        cands += [[i] for i in range(n_in) if i not in viol]
+        J_in = J[n_eq:]
+        g_in = g[n_eq:]
+        for act in cands:
+            rows = list(range(n_eq)) + [n_eq + i for i in act]
+            A = J[rows]
+            SAt = Sigma @ A.T
+            try:
+                lam = spd_solve(A @ SAt, np.array([g[i] for i in rows]))
+            except np.linalg.LinAlgError:
+                continue                    # dependent rows (e.g. toe and heel at once on a flat foot)
+            # valid: active multipliers have the sign of g ≥ 0 (λ ≤ 0 here), inactive rows hold
+            if any(lam[n_eq + k] > 1e-12 for k in range(len(act))):
+                continue
+            x = x_hat - SAt @ lam
+            li = (np.array(g_in) + J_in @ (x - x_hat)).tolist()
+            if all(li[i] >= -self.tol for i in range(n_in) if i not in act):
+                self.stats.active_set_solves += 1
+                return x, [i in act for i in range(n_in)]
+        return None
+
     def _kkt(self, x_hat, Sigma, A, r):
         """x̂ − Σ Aᵀ (A Σ Aᵀ)⁻¹ r: the Σ⁻¹-nearest point to x̂ with A (x − x̂) = −r."""
         SAt = Sigma @ A.T
@@ -141,8 +180,13 @@ class Projector:
         g_in = np.array(g[n_eq:])
         lin = (g_in + J_in @ (x - x_hat)).tolist()
         if any(v < -self.tol for v in lin):
-            x_qp = self._piqp(x_hat, Sigma, J[:n_eq], J[:n_eq] @ x_hat - g_eq, -J_in, g_in - J_in @ x_hat)
-            if x_qp is not None:
+            found = self._active_set(x_hat, Sigma, g, J, n_eq, lin) if self.solver == "kkt" else None
+            x_qp = None
+            if found is None:
+                x_qp = self._piqp(x_hat, Sigma, J[:n_eq], J[:n_eq] @ x_hat - g_eq, -J_in, g_in - J_in @ x_hat)
+            if found is not None:
+                x, active = found
+            elif x_qp is not None:
                 x = x_qp
                 lin = (g_in + J_in @ (x - x_hat)).tolist()
                 active = [v < 1e-7 for v in lin]

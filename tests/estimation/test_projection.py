@@ -61,9 +61,14 @@ def test_inequality_case_solves_the_linearised_qp_of_eqs_21_23():
         c = ekf.fast.points(knee, ankle)
         cons = ekf.constraints(c["toe"], c["heel"], False)
         g, J, n_eq = cons(x)
-        p1 = Projector(max_iter=0)
+        p1 = Projector(max_iter=0, solver="piqp")
         x1 = p1.project(x, Sigma, cons)
         assert p1.stats.qp_calls == 1 and p1.stats.qp_failures == 0
+        # the closed-form active-set enumeration (the default) finds the same point
+        pk = Projector(max_iter=0, solver="kkt")
+        xk = pk.project(x, Sigma, cons)
+        assert pk.stats.active_set_solves == 1 and pk.stats.qp_calls == 0
+        np.testing.assert_allclose(xk, x1, atol=1e-8)
         lin = np.array(g) + J @ (x1 - x)
         np.testing.assert_allclose(lin[:n_eq], 0.0, atol=1e-9)          # eq. 22, linearised
         assert lin[n_eq:].min() >= -1e-9                                  # eq. 23 (erratum: ≤), linearised
@@ -99,3 +104,36 @@ def test_unit_norm_only_is_a_radial_normalisation_with_a_tangent_covariance():
     c = ekf.fast.points(0.3, 0.0)
     xp = Projector().project(x_hat, _sigma(rng, x[:4]), ekf.constraints(c["toe"], c["heel"], False))
     np.testing.assert_allclose(xp, x, atol=1e-8)
+
+
+def test_flat_foot_below_ground_both_inequalities_kkt_equals_piqp():
+    rng = np.random.default_rng(14)
+    ekf = LegEKF()
+    for k in range(6):
+        th, knee = np.radians(rng.uniform(-10, 10)), rng.uniform(0.1, 0.5)
+        ankle = knee - th                                      # foot pitch θh − θk + θa = 0: flat
+        x = _state(ekf, rng, np.degrees(th), knee, ankle, toe_z=0.0)
+        x[6] -= 0.004                                          # the whole foot 4 mm into the ground
+        Sigma = _sigma(rng, x[:4], 1e-5)
+        c = ekf.fast.points(knee, ankle)
+        cons = ekf.constraints(c["toe"], c["heel"], False)
+        assert min(cons(x)[0][2:]) < -0.003
+        pk, pq = Projector(solver="kkt", unit_block=slice(0, 4)), Projector(solver="piqp", unit_block=slice(0, 4))
+        xk, xq = pk.project(x, Sigma, cons), pq.project(x, Sigma, cons)
+        assert pq.stats.qp_calls == 1 and pq.stats.qp_failures == 0
+        assert _max_violation(cons, xk) <= 1e-9 and _max_violation(cons, xq) <= 1e-9
+        np.testing.assert_allclose(xk, xq, atol=1e-7)
+
+
+def test_ekf_with_either_solver_gives_the_same_estimates():
+    from services.estimation.ekf import EKFParams
+    from services.estimation.synthetic import make_walk, run_ekf
+
+    w = make_walk(1, seed=15)
+    a = LegEKF(params=EKFParams(projection_solver="kkt"))
+    b = LegEKF(params=EKFParams(projection_solver="piqp"))
+    ea, eb = run_ekf(a, w, stop=1100), run_ekf(b, w, stop=1100)
+    assert b.counters["projection_qp_calls"] > 20 and a.counters["projection_active_set"] > 20
+    assert a.counters["projection_qp_calls"] <= 2
+    np.testing.assert_allclose(ea["toe"], eb["toe"], atol=1e-6)
+    np.testing.assert_allclose(ea["heel"], eb["heel"], atol=1e-6)
