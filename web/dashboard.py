@@ -129,6 +129,7 @@ class DashboardNode(Node):
         self._subs: list = []
         self._clients: dict[int, dict] = {}
         self._replay_t = 0.0
+        self._levels: dict[str, tuple[str, float]] = {}   # service → (health level, wall time it began)
         self._pubs: dict[str, object] = {}
         self._next = {"panel": 0.0, "status": 0.0, "query": 0.0}
         self.est_rate = 0.0
@@ -516,7 +517,11 @@ class DashboardNode(Node):
                          f"{h['lateness_ms']:.1f} ms" if h["lateness_ms"] == h["lateness_ms"] else "–",
                          html.escape(h["why"] or h["state"]))
             col = LEVEL_COLOR[level]
-            rows.append(f"<tr data-service='{html.escape(name)}' data-level='{level}' style='color:{col}'>"
+            prev = self._levels.get(name)
+            if prev is None or prev[0] != level:
+                self._levels[name] = prev = (level, wall)
+            rows.append(f"<tr data-service='{html.escape(name)}' data-level='{level}' data-since='{prev[1]:.3f}' "
+                        f"style='color:{col}'>"
                         f"<td><b>{'●' if level != 'unseen' else '○'} {html.escape(name)}</b></td>"
                         + "".join(f"<td align=center>{x}</td>" for x in cells[:-1])
                         + f"<td>{cells[-1]}</td></tr>")

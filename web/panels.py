@@ -44,12 +44,12 @@ def interp_nan(xg: np.ndarray, xs, ys) -> np.ndarray:
     if ok.sum() == 0:
         return out
     if n == 1:
-        out[np.isclose(xg, xs[0])] = ys[0]
+        out[np.abs(xg - xs[0]) < 1e-9] = ys[0]
         return out
     yi = np.interp(xg, xs[ok], ys[ok], left=NAN, right=NAN)
     j = np.clip(np.searchsorted(xs, xg, side="right") - 1, 0, n - 1)
     j1 = np.minimum(j + 1, n - 1)
-    exact = np.isclose(xg, xs[j])
+    exact = np.abs(xg - xs[j]) < 1e-9
     bad = ~(ok[j] & (ok[j1] | exact))
     yi[bad] = NAN
     yi[(xg < xs[0]) | (xg > xs[-1])] = NAN
@@ -64,7 +64,7 @@ def place(xg: np.ndarray, xs, ys) -> np.ndarray:
     n = min(xs.size, ys.size)
     if n:
         idx = np.clip(np.searchsorted(xg, xs[:n]), 0, xg.size - 1)
-        hit = np.isclose(xg[idx], xs[:n])
+        hit = np.abs(xg[idx] - xs[:n]) < 1e-9
         out[idx[hit]] = ys[:n][hit]
     return out
 

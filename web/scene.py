@@ -65,7 +65,7 @@ class LegScene:
         self._drawn_trips = 0
         self._version = -1
         self._trace_len = {"current": -1, "last": -1}
-        self._last_id = None
+        self._beam_on = True
         self.updates = 0
 
     def update(self, view: LabView) -> bool:
@@ -82,7 +82,9 @@ class LegScene:
             lid0, d = np.asarray(w["lidar"]), np.asarray(w["beam"])
             ell = float(np.minimum(self.model.lidar_length_world(lid0, d), 3.0))
             self.beam.points = np.array([[lid0, lid0 + ell * d]], np.float32)
-            self.beam.colors = np.array([[BEAM_ON if e.lidar_used else BEAM_OFF] * 2], np.uint8)
+            if e.lidar_used != self._beam_on:
+                self._beam_on = e.lidar_used
+                self.beam.colors = np.array([[BEAM_ON if e.lidar_used else BEAM_OFF] * 2], np.uint8)
         t = view.truth
         if t is not None:
             pts = {k: view.truth_in_step_frame(getattr(t, k)) for k in MARKS}

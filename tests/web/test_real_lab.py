@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from tests.conftest import ROOT, Proc, free_port
+from tests.conftest import ROOT, Proc, free_port, wait_port
 from tests.web import lab as L
 from tests.web.test_browser import SMALL, _input, open_tuning, set_field, unlock, wait_js, wait_text, wait_value
 
@@ -23,6 +23,7 @@ def test_dashboard_on_swingsafe_up(tmp_path, artifacts):
     out = L.Reader(up)
     try:
         url = out.wait_for("dashboard: http", 60).split("dashboard:", 1)[1].strip()
+        wait_port(port, 90)    # up prints the address before the dashboard process listens
         with L.browser() as br:
             page = L.open_page(br, url + SMALL, 1000, 760)
             # live: the estimate advances and the services are healthy
