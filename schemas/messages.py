@@ -228,7 +228,7 @@ class ParamState(Msg):
 class Status(Msg):
     """status/{service}, 2 Hz heartbeat."""
     service: str
-    t: Annotated[float, _f("rig time of the newest input, s (NaN if none)")]
+    t: Annotated[float | None, _f("rig time of the newest input, s (null before any input)")]
     wall_time: Annotated[float, _f("wall clock, s since epoch")]
     rate_hz: Annotated[float, _f("achieved loop or message rate, Hz")]
     lateness_ms: Annotated[float, _f("loop lateness p99 over the last heartbeat period, ms")]

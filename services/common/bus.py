@@ -57,6 +57,8 @@ def zenoh_config(mode: str = "peer", connect: str | list[str] = "", listen: str 
         # keep retrying the router for ever so a restarted router is rejoined by itself
         conf.insert_json5("connect/timeout_ms", "-1")
         conf.insert_json5("connect/exit_on_failure", "false")
+        # retry at least once a second, so a restarted router is rejoined within a few seconds
+        conf.insert_json5("connect/retry", '{"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}')
     return conf
 
 

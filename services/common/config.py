@@ -24,6 +24,7 @@ PARAM_PACKAGES = (
     "services.planning",
     "services.recorder",
     "services.analysis",
+    "services.lab",
     "web",
 )
 

@@ -146,7 +146,7 @@ class Node:
         drops = getattr(self.bus, "drops", None)
         counters = {k: float(v) for k, v in self.counters().items()}
         counters["handler_errors"] = float(self.errors)
-        return Status(service=self.name, t=self.last_t, wall_time=time.time(), rate_hz=rate_hz,
+        return Status(service=self.name, t=None if math.isnan(self.last_t) else self.last_t, wall_time=time.time(), rate_hz=rate_hz,
                       lateness_ms=lateness_ms, drops=drops.total if drops is not None else 0,
                       last_error=self.last_error or (self.state_why if self.state != "ok" else ""),
                       state=self.state, counters=counters, pid=os.getpid())
@@ -177,10 +177,12 @@ def run_live(node_cls: type[Node], cfg: Config, stop: threading.Event | None = N
     from services.common.bus import Bus
 
     stop = stop or threading.Event()
+    # Until the session is open the default SIGTERM action applies: zenoh.open can block
+    # in native code (router down), where a Python handler would never run.
+    bus = (bus_factory or Bus.from_config)(cfg, node_cls.name)
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
-    bus = (bus_factory or Bus.from_config)(cfg, node_cls.name)
     node = None
     try:
         node = node_cls(bus, cfg)

@@ -27,15 +27,8 @@ import threading
 import time
 from pathlib import Path
 
-from services.common import config as _config
-from services.common.config import Config
+from services.common.config import Config, to_toml
 from services.common.errors import UserError
-
-# services.lab declares lab.* keys; make sure the registry sees them (see the lab's report).
-if "services.lab" not in _config.PARAM_PACKAGES:
-    _config.PARAM_PACKAGES = tuple(_config.PARAM_PACKAGES) + ("services.lab",)
-    if _config._REGISTRY is not None and "lab.router_port" not in _config._REGISTRY:
-        _config._REGISTRY = None
 
 HELP = "run the live lab: embedded router, every service as its own process, the dashboard"
 
@@ -210,7 +203,7 @@ class LabPlan:
             c.set("dashboard.passcode", "")
         values = {k: v for k, v in c.as_dict().items() if not k.startswith("lab.")}
         path = self.run_dir / f"{name}.toml"
-        _write_private(path, _config.to_toml(values))
+        _write_private(path, to_toml(values))
         return path
 
     def env(self) -> dict[str, str]:

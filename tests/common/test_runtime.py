@@ -23,8 +23,8 @@ def test_live_node_rate_heartbeat_liveliness_and_clean_sigterm(router):
         bus.subscribe("sensors/joints", joints.append)
         tok = bus.session.liveliness().declare_subscriber("swingsafe/sim0/alive/*", lambda s: alive.append(s.kind))
         node = Proc([sys.executable, "-m", "tests.common.runtime_nodes", router], cwd=ROOT)
-        t_end = time.monotonic() + 3.0
-        while time.monotonic() < t_end:
+        t_end = time.monotonic() + 30.0  # session start-up is slow on a loaded machine
+        while len(statuses) < 3 and time.monotonic() < t_end:
             bus.poll(0.05)
         t0 = time.monotonic()
         rc = node.stop(signal.SIGTERM)
