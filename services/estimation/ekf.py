@@ -73,6 +73,7 @@ class EKFParams:
     toe_delay_s: float = 0.2
     min_swing_s: float = 0.1
     projection_solver: str = "kkt"
+    impact_sigma_v: float = 0.5
     gate_accel: float = 21.1
     gate_lidar: float = 15.1
     gate_toe: float = 60.0
@@ -96,6 +97,7 @@ class EKFParams:
             lidar_max_m=float(c["ekf.lidar_max_m"]), gyro_range=math.radians(float(c["ekf.gyro_range_dps"])),
             accel_range=float(c["ekf.accel_range_mps2"]), toe_delay_s=float(c["ekf.toe_delay_s"]),
             min_swing_s=float(c["ekf.min_swing_s"]), projection_solver=str(c["ekf.projection_solver"]),
+            impact_sigma_v=float(c["ekf.impact_sigma_v_mps"]),
             gate_accel=float(c["ekf.gate_accel"]), gate_lidar=float(c["ekf.gate_lidar"]),
             gate_toe=float(c["ekf.gate_toe"]), max_pos_std_m=float(c["ekf.max_pos_std_m"]),
             max_consecutive_rejections=int(c["ekf.max_consecutive_rejections"]),
@@ -424,6 +426,11 @@ class LegEKF:
             if t - self.stance_end_t >= pr.min_swing_s:
                 self.stance_onset_t = t
                 self.anchored_this_stance = False
+                if pr.impact_sigma_v > 0:
+                    # Landing: the foot's impact changes the thigh's velocity faster than the IMU's
+                    # bandwidth and range follow; say so, so the filter does not read it as tilt.
+                    self.Sigma = self.Sigma.copy()
+                    self.Sigma[IV, IV] += pr.impact_sigma_v ** 2 * np.eye(3)
         elif self.stance and not stance:
             self.stance_end_t = t
         self.stance = bool(stance)

@@ -51,6 +51,8 @@ PARAMS = [
     Param("ekf.projection_solver", "kkt", "", "inequality case of the projection QP (eqs. 21-23): exact "
           "closed-form active-set enumeration with piqp as fallback, or piqp always",
           choices=("kkt", "piqp"), tunable=True, service=_S),
+    Param("ekf.impact_sigma_v_mps", 0.5, "m/s", "velocity std added at each stance onset (landing impact "
+          "beyond the IMU's bandwidth/range); 0 = the paper's filter", 0.0, 5.0, tunable=True, service=_S),
     # robustness
     Param("ekf.gate_accel", 21.1, "χ²", "Mahalanobis gate of the tilt innovation (3 dof; 21.1 = p 1e-4)",
           1.0, 1e6, tunable=True, service=_S),
