@@ -30,10 +30,21 @@ Deviations from the paper, and why:
   default IMU mounting (R_TI = I) it is exactly eq. 17.
 * Eq. 18 (toe x, y = 0) uses the same window as eq. 12: before foot-flat the
   toe is not yet at its stance position.
+* Σ is kept on the tangent space of the unit quaternion (Σ q = ε q): the
+  homogeneous R(q) of the leg model gives every Jacobian a radial part, and
+  without this the Σ⁻¹-metric projection of eq. 16 moves position and tilt
+  (the tilt then failed to converge at all in the tests).
+* At each stance onset (landing) ``impact_sigma_v`` is added to the velocity
+  std: an impact changes the thigh's velocity faster than the IMU follows.
+* A load dip shorter than ``min_swing_s`` does not end the stance.
 * Robustness (issue 4): invalid inputs are rejected before the update, gated
   innovations are counted, and a diverged filter (non-finite, position std
   above a bound, or one sensor gated for too long) is re-initialised at the
   next stance.
+
+The per-step kinematics use :mod:`services.estimation.fastkin`, a scalar
+evaluation of the leg model's own formulas (tested equal to it), because the
+vectorised leg-model calls alone would exceed the 150 µs budget.
 """
 from __future__ import annotations
 
