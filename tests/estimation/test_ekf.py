@@ -1,4 +1,5 @@
 """LegEKF behaviour: a static IMU holds still, robustness to bad inputs, accuracy on a synthetic walk."""
+import copy
 import math
 
 import numpy as np
@@ -183,9 +184,10 @@ def test_lidar_update_corrects_the_hip_height_after_a_height_error():
     w = make_walk(3, seed=3)
     i0 = int(np.flatnonzero((w.stance_index == 2) & ~w.stance)[0]) + 40
     res = {}
+    base = LegEKF()
+    run_ekf(base, w, stop=i0)
     for use_lidar in (True, False):
-        ekf = LegEKF()
-        run_ekf(ekf, w, stop=i0)
+        ekf = copy.deepcopy(base)
         ekf.x = ekf.x.copy()
         ekf.x[6] += 0.03            # higher: the ground constraints (eqs. 19-20) cannot help
         ekf.Sigma = ekf.Sigma.copy()
