@@ -419,6 +419,17 @@ class DashboardNode(Node):
 
     # ================================================================== tick
     def tick(self) -> None:
+        try:
+            self._tick()
+        except Exception as e:  # noqa: BLE001 - run_live does not guard tick(): a drawing bug must not stop the page
+            self.errors += 1
+            why = f"tick: {type(e).__name__}: {e}"[:300]
+            if why != self.last_error:        # log each distinct failure once, not at 30 Hz
+                self.log.exception("dashboard tick failed")
+            self.last_error = why
+            self.set_state("degraded", why)
+
+    def _tick(self) -> None:
         self._drain()
         self._handle_inbox()
         self.tuning.process()

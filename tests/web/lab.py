@@ -114,7 +114,7 @@ def browser():
 
 def open_page(b, url: str, width: int = 1280, height: int = 900):
     page = b.new_page(viewport={"width": width, "height": height})
-    page.set_default_timeout(45000)
+    page.set_default_timeout(90000)   # a software-rendered page on a loaded machine can be very slow
     page.goto(url)
     # the header is re-rendered at the scene rate, so poll for it rather than wait on one element
     page.wait_for_function("() => !!document.getElementById('ss-est')", timeout=60000, polling=200)

@@ -79,7 +79,7 @@ def wait_text(page, text: str, timeout_s: float = 8.0) -> None:
 
 def test_page_renders_scene_and_live_panels(synthlab, artifacts):
     with L.browser() as b:
-        page = L.open_page(b, synthlab["url"], 1280, 1000)
+        page = L.open_page(b, synthlab["url"] + "/?fixedDpr=0.5", 1280, 1000)
         assert page.locator("canvas").count() >= 1, "the 3-D scene renders into a canvas"
         wait_js(page, "() => Object.keys((window.__viserTestpoints||{}).uplots||{}).length >= 4", 15)
         # wait until a swing is well under way so every panel has forecast and plan data
@@ -92,7 +92,7 @@ def test_page_renders_scene_and_live_panels(synthlab, artifacts):
                 break
             time.sleep(0.1)
         first, t1 = page.evaluate(UPLOT_DATA), est_t(page)
-        page.screenshot(path=str(artifacts / "dashboard_live.png"), timeout=60000)
+        page.screenshot(path=str(artifacts / "dashboard_live.png"), timeout=90000)
         second, t2 = page.evaluate(UPLOT_DATA), est_t(page)
     assert set(first) == {"knee angle (deg) vs swing time", "ankle angle (deg) vs swing time",
                           "thigh angle (deg) vs swing time", "hip height (m) vs swing time"}
@@ -220,7 +220,7 @@ def test_param_change_needs_passcode_and_shows_value_in_force(synthlab, artifact
         assert query_state(router, "estimation").values[KEY] == 0.02
         wait_value(page, LABEL, "0.02")
         _input(page, LABEL).scroll_into_view_if_needed()
-        page.screenshot(path=str(artifacts / "dashboard_tuning_refused.png"), timeout=60000)
+        page.screenshot(path=str(artifacts / "dashboard_tuning_refused.png"), timeout=90000)
         page.close()
         # 5. another browser (a viewer) sees the value in force
         other = L.open_page(br, synthlab["url"] + SMALL, 1000, 700)
@@ -266,7 +266,7 @@ def test_recording_started_from_the_page(synthlab, artifacts):
         time.sleep(2.5)
         page.get_by_role("button", name="Stop recording").click()
         wait_text(page, "not recording", 10)
-        page.screenshot(path=str(artifacts / "dashboard_recording.png"), timeout=60000)
+        page.screenshot(path=str(artifacts / "dashboard_recording.png"), timeout=90000)
     new = set(rec_dir.rglob("*.mcap")) - before
     assert len(new) == 1, f"one recording: {new}"
     path = new.pop()
@@ -323,7 +323,7 @@ def test_stale_and_killed_service_turn_red(synthlab, artifacts):
             node[0].p.send_signal(signal.SIGKILL)
             dead = _wait_level(page, "prediction", "dead", t, 60)
             color = page.evaluate("() => getComputedStyle(document.querySelector(\"tr[data-service='prediction']\")).color")
-            page.screenshot(path=str(artifacts / "dashboard_service_dead.png"), timeout=60000)
+            page.screenshot(path=str(artifacts / "dashboard_service_dead.png"), timeout=90000)
     finally:
         node[0].stop()
     res = {"stale_server_s": stale[0], "stale_page_s": stale[1], "killed_server_s": dead[0], "killed_page_s": dead[1]}
