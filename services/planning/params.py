@@ -64,8 +64,9 @@ PARAMS = [
           service="planning"),
     Param("planner.pose_source", "estimate", "", "estimate/leg, or truth/leg as a stand-in (sim only)",
           choices=("estimate", "truth"), service="planning"),
-    Param("planner.swing_duration", "recent_swings", "",
-          "reactive swings: stance_fraction (the thesis rule, as the baseline) or the median of recent heel-strike swings",
+    Param("planner.swing_duration", "stance_fraction", "",
+          "reactive swings: stance_fraction (the thesis rule, as the baseline) or recent_swings (median of recent "
+          "heel-strike swings; best with planner.mode=joint in closed-loop runs, worse with alternating)",
           choices=("stance_fraction", "recent_swings"), service="planning"),
     Param("planner.duration_history", 5, "", "swings in the recent_swings median", 3, 50, service="planning"),
     Param("planner.publish_bounds", True, "", "publish plan/bounds for the dashboard", service="planning"),
