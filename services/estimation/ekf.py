@@ -69,10 +69,10 @@ E_Z = np.array([0.0, 0.0, 1.0])
 class EKFParams:
     """Tuning of :class:`LegEKF`, SI units and radians (see ``services/estimation/params.py``)."""
 
-    sigma_gyro: float = 0.02
-    sigma_accel: float = 0.1
-    sigma_lidar: float = 0.01
-    sigma_foot: float = 0.005
+    sigma_gyro: float = 0.054
+    sigma_accel: float = 0.15
+    sigma_lidar: float = 0.0054
+    sigma_foot: float = 0.001
     accel_dyn_gain: float = 2.0
     accel_gyro_gain: float = 1.0
     accel_corr_time_s: float = 0.05

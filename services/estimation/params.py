@@ -1,5 +1,8 @@
 """Configuration keys of the estimation service (the EKF of paper section II-A).
 
+The σ defaults were fitted by ``swingsafe tune-ekf`` on a simulated minimum-jerk
+recording (seed 12, first 8 s, 31 EKF runs) and checked on seeds 21 and 22.
+
 Noise keys are the paper's σ_ω, σ_a, σ_ℓ, σ_f (eqs. 2, 14, 15); ``tune-ekf``
 fits them together with the LIDAR mounting corrections.  The mounting keys are
 *corrections* on top of ``leg.lidar_*`` so that the EKF's calibration never
@@ -11,13 +14,13 @@ _S = "estimation"
 
 PARAMS = [
     # noises (eqs. 2, 14, 15)
-    Param("ekf.sigma_gyro_rps", 0.02, "rad/s", "σ_ω: gyro noise std in the process noise Q (eq. 2)",
+    Param("ekf.sigma_gyro_rps", 0.054, "rad/s", "σ_ω: gyro noise std in the process noise Q (eq. 2)",
           1e-5, 5.0, tunable=True, service=_S),
-    Param("ekf.sigma_accel_mps2", 0.1, "m/s²", "σ_a: accelerometer noise std, in Q (eq. 2) and, divided by g, "
+    Param("ekf.sigma_accel_mps2", 0.15, "m/s²", "σ_a: accelerometer noise std, in Q (eq. 2) and, divided by g, "
           "the tilt-direction noise of eq. 8 (eqs. 14-15)", 1e-4, 20.0, tunable=True, service=_S),
-    Param("ekf.sigma_lidar_m", 0.01, "m", "σ_ℓ: LIDAR range noise std (eqs. 14-15)", 1e-5, 1.0,
+    Param("ekf.sigma_lidar_m", 0.0054, "m", "σ_ℓ: LIDAR range noise std (eqs. 14-15)", 1e-5, 1.0,
           tunable=True, service=_S),
-    Param("ekf.sigma_foot_m", 0.005, "m", "σ_f: stance toe position noise std (eq. 15)", 1e-5, 0.5,
+    Param("ekf.sigma_foot_m", 0.001, "m", "σ_f: stance toe position noise std (eq. 15)", 1e-5, 0.5,
           tunable=True, service=_S),
     Param("ekf.accel_dyn_gain", 2.0, "", "tilt noise grows by this × |‖a‖ − g| (m/s²) so swing dynamics "
           "do not corrupt the tilt (eq. 8)", 0.0, 100.0, tunable=True, service=_S),

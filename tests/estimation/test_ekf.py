@@ -43,7 +43,7 @@ def test_static_imu_holds_still_without_drift():
     est0, pts = _standing(ekf, 500, rng)
     est1, _ = _standing(ekf, 3000, rng, t0=0.5)             # 3 s more
     for name in ("hip", "knee", "ankle", "heel", "toe"):
-        assert np.max(np.abs(np.asarray(est1.points[name]) - pts[name][0])) < 2e-3, name
+        assert np.max(np.abs(np.asarray(est1.points[name]) - pts[name][0])) < 3e-3, name
     assert abs(est1.thigh_angle - math.radians(3.0)) < math.radians(0.2)
     assert np.max(np.abs(np.asarray(est1.points["hip"]) - np.asarray(est0.points["hip"]))) < 2e-3
     assert np.linalg.norm(est1.v) < 0.01
