@@ -22,7 +22,7 @@ from schemas.messages import ParamState
 from services.common import auth as lab_auth
 from services.common.config import Param, registry
 
-ACK_TIMEOUT_S = 3.0
+ACK_TIMEOUT_S = 5.0
 DEBOUNCE_S = 0.4      # a value must rest this long in the field before it is sent (typing "0.025" sends once)
 
 
@@ -67,6 +67,7 @@ class _Pending:
     key: str
     value: Any
     sent: float
+    timed_out: bool = False
 
 
 class Tuning:
@@ -144,8 +145,11 @@ class Tuning:
                 del self.typed[(cid, key)]
                 self.request(cid, key, value)
         for rid, pnd in list(self.pending.items()):
-            if now - pnd.sent > ACK_TIMEOUT_S:
+            if now - pnd.sent > 60.0:
                 del self.pending[rid]
+                continue
+            if now - pnd.sent > ACK_TIMEOUT_S and not pnd.timed_out:
+                pnd.timed_out = True          # kept: a late answer is still shown to its browser
                 svc = self.params[pnd.key].owner
                 self._tell(pnd.client_id, f"**{pnd.key}**: no answer from {svc} (not running?); nothing changed")
                 self.note[pnd.key] = f"no answer from {svc}"

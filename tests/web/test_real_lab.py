@@ -40,13 +40,13 @@ def test_dashboard_on_swingsafe_up(tmp_path, artifacts):
             before = _input(page, "buffer_deg (deg)").input_value()
             new = "3.5" if before != "3.5" else "4.5"
             set_field(page, "buffer_deg (deg)", new)
-            wait_text(page, "refused — the clinician passcode is needed")
-            wait_value(page, "buffer_deg (deg)", before)
+            wait_text(page, "refused — the clinician passcode is needed", 60)
+            wait_value(page, "buffer_deg (deg)", before, 60)
             unlock(page, PASS)
-            wait_text(page, "role: clinician")
+            wait_text(page, "role: clinician", 60)
             set_field(page, "buffer_deg (deg)", new)
-            wait_text(page, f"applied by planning, in force {new}", 15)
-            wait_value(page, "buffer_deg (deg)", new)
+            wait_text(page, f"applied by planning, in force {new}", 60)
+            wait_value(page, "buffer_deg (deg)", new, 60)
             page.screenshot(path=str(artifacts / "dashboard_real_lab.png"), timeout=60000)
     finally:
         rc = up.stop()
