@@ -218,7 +218,8 @@ def hip_series_config(what: str) -> tuple[tuple, tuple]:
     return series, ({"series": (4, 5), "fill": BAND},)
 
 
-Y_RANGE = {"knee": (-10.0, 100.0), "ankle": (-35.0, 30.0)}
+# fixed y ranges: stable axes for the clinician, and uPlot's auto-range does not survive NaN gaps
+Y_RANGE = {"knee": (-10.0, 100.0), "ankle": (-35.0, 30.0), "thigh": (-40.0, 50.0), "height": (0.55, 1.15)}
 
 JOINT_KEY = ("<small><b>Fig. 4 live</b> — <span style='color:%s'>planned</span>, "
              "<span style='color:%s'>min-jerk</span>, <b>measured</b>, <span style='color:%s'>toe</span> / "
@@ -249,7 +250,8 @@ class Panels:
             series, bands = hip_series_config(what)
             self.handles[what] = gui.add_uplot(
                 data=hip_series(LabView(), what), series=series, bands=bands, title=title,
-                scales={"x": {"time": False}}, legend={"show": False}, cursor={"show": False},
+                scales={"x": {"time": False}, "y": {"range": Y_RANGE[what]}}, legend={"show": False},
+                cursor={"show": False},
                 aspect=1.8, order=order + 4 + k)
         self._version = -1
         self.updates = 0
