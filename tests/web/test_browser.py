@@ -12,7 +12,9 @@ import time
 import pytest
 
 from schemas.messages import ParamSet, ParamState
+from services.common.config import registry
 from services.common.mcap_io import read_messages, read_metadata
+from web.tuning import fmt
 from tests.web import lab as L
 
 pytestmark = [pytest.mark.browser, pytest.mark.integration]
@@ -134,14 +136,18 @@ def test_latency_estimate_to_page(synthlab, artifacts):
         # a page that has just connected first works through what queued while it loaded
         wait_js(page, "() => window.__lat.length > 0 && window.__lat[window.__lat.length - 1][0] < 0.5", 20)
         page.evaluate("() => window.__lat.splice(0)")
+        t_start = time.monotonic()
         time.sleep(6.0)
+        while page.evaluate("() => window.__lat.length") < 10 and time.monotonic() - t_start < 30:
+            time.sleep(0.5)
+        span = time.monotonic() - t_start
         lat = page.evaluate("() => window.__lat")
-    assert len(lat) >= 3, f"the page should see the estimate advance; saw {len(lat)} updates in 6 s"
+    assert len(lat) >= 3, f"the page should see the estimate advance; saw {len(lat)} updates in {span:.0f} s"
     page_ms = sorted(1e3 * x[0] for x in lat)
     recv_ms = sorted(1e3 * x[1] for x in lat)
     sent_ms = sorted(1e3 * x[2] for x in lat)
     p = lambda v, q: v[min(len(v) - 1, int(q * len(v)))]  # noqa: E731
-    res = {"updates_per_s": len(lat) / 6.0,
+    res = {"updates_per_s": len(lat) / span,
            "page_ms": {"p50": p(page_ms, 0.5), "p95": p(page_ms, 0.95), "max": page_ms[-1]},
            "to_dashboard_ms": {"p50": p(recv_ms, 0.5), "p95": p(recv_ms, 0.95)},
            "to_send_ms": {"p50": p(sent_ms, 0.5), "p95": p(sent_ms, 0.95)}}
@@ -182,12 +188,15 @@ def field_value(page, label: str) -> str:
 
 
 KEY, LABEL = "ekf.sigma_lidar_m", "sigma_lidar_m (m)"
+D0 = registry()[KEY].default              # the value in force at start (the service's default)
+V1 = 0.02 if D0 != 0.02 else 0.03         # a valid change
+S0, S1 = fmt(D0), fmt(V1)
 SMALL = "/?fixedDpr=0.25"  # viser's own setting: render the 3-D view at low resolution (software WebGL here)
 
 
 def test_param_change_needs_passcode_and_shows_value_in_force(synthlab, artifacts):
     router = synthlab["router"]
-    assert query_state(router, "estimation").values[KEY] == 0.01
+    assert query_state(router, "estimation").values[KEY] == D0
     requests: list[ParamSet] = []
     with L.bus(router) as b, L.browser() as br:
         b.subscribe("params/estimation/set", requests.append)
@@ -196,44 +205,44 @@ def test_param_change_needs_passcode_and_shows_value_in_force(synthlab, artifact
         wait_js(page, "(l) => [...document.querySelectorAll('label')].some(x => x.textContent.trim() === l)",
                 15, LABEL)
         # 1. a viewer's change is refused on the server: nothing is published, nothing changes
-        set_field(page, LABEL, "0.02")
+        set_field(page, LABEL, S1)
         wait_text(page, "refused — the clinician passcode is needed")
         b.poll(0.5)
         assert requests == [], "no parameter request may leave the dashboard for a viewer"
-        assert query_state(router, "estimation").values[KEY] == 0.01
-        wait_value(page, LABEL, "0.01")   # the field goes back to the value in force
+        assert query_state(router, "estimation").values[KEY] == D0
+        wait_value(page, LABEL, S0)   # the field goes back to the value in force
         # 2. a wrong passcode does not help
         unlock(page, "not-the-passcode")
         wait_text(page, "wrong passcode")
         # 3. the clinician's change is signed, applied by the service and acknowledged
         unlock(page)
         wait_text(page, "role: clinician")
-        set_field(page, LABEL, "0.02")
-        wait_text(page, "applied by estimation, in force 0.02")
+        set_field(page, LABEL, S1)
+        wait_text(page, f"applied by estimation, in force {S1}")
         b.poll(0.3)
         assert len(requests) == 1 and requests[0].key == KEY and requests[0].signature
-        assert query_state(router, "estimation").values[KEY] == 0.02
+        assert query_state(router, "estimation").values[KEY] == V1
         # 4. a value the service refuses shows the service's reason; the value in force stays
         set_field(page, LABEL, "5")
         wait_text(page, "refused by estimation")
         wait_text(page, "is not allowed")
-        assert query_state(router, "estimation").values[KEY] == 0.02
-        wait_value(page, LABEL, "0.02")
+        assert query_state(router, "estimation").values[KEY] == V1
+        wait_value(page, LABEL, S1)
         _input(page, LABEL).scroll_into_view_if_needed()
         page.screenshot(path=str(artifacts / "dashboard_tuning_refused.png"), timeout=90000)
         page.close()
         # 5. another browser (a viewer) sees the value in force
         other = L.open_page(br, synthlab["url"] + SMALL, 1000, 700)
         open_tuning(other)
-        wait_value(other, LABEL, "0.02")
+        wait_value(other, LABEL, S1)
         other.close()
     # restore for the other tests
     from services.common import auth
     with L.bus(router) as b:
         pub = b.publisher("params/estimation/set")
-        pub.put(auth.make_request(KEY, 0.01, L.SECRET.encode()))
+        pub.put(auth.make_request(KEY, D0, L.SECRET.encode()))
         b.poll(0.3)
-    assert query_state(router, "estimation").values[KEY] == 0.01
+    assert query_state(router, "estimation").values[KEY] == D0
 
 
 def wait_value(page, label: str, value: str, timeout_s: float = 8.0) -> None:

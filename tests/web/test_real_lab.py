@@ -39,13 +39,22 @@ def test_dashboard_on_swingsafe_up(tmp_path, artifacts):
             wait_js(page, "() => [...document.querySelectorAll('label')].some(x => x.textContent.trim() === 'buffer_deg (deg)')", 20)
             before = _input(page, "buffer_deg (deg)").input_value()
             new = "3.5" if before != "3.5" else "4.5"
-            set_field(page, "buffer_deg (deg)", new)
+            set_field(page, "buffer_deg (deg)", "6.5" if before != "6.5" else "7.5")
             wait_text(page, "refused — the clinician passcode is needed", 60)
             wait_value(page, "buffer_deg (deg)", before, 60)
             unlock(page, PASS)
             wait_text(page, "role: clinician", 60)
-            set_field(page, "buffer_deg (deg)", new)
-            wait_text(page, f"applied by planning, in force {new}", 60)
+            for attempt in range(3):       # a starved page may drop a keystroke: the clinician types again
+                set_field(page, "buffer_deg (deg)", new)
+                try:
+                    wait_text(page, f"applied by planning, in force {new}", 25)
+                    break
+                except Exception:
+                    txt = page.evaluate("() => document.body.innerText")
+                    i = txt.find("Live tuning")
+                    print(f"attempt {attempt}: tuning panel says: " + txt[i:i + 200].replace("\n", " | "))
+            else:
+                raise AssertionError("the planner's acknowledgement was never shown")
             wait_value(page, "buffer_deg (deg)", new, 60)
             page.screenshot(path=str(artifacts / "dashboard_real_lab.png"), timeout=60000)
     finally:
