@@ -25,18 +25,7 @@ from schemas import topics
 
 log = logging.getLogger("swingsafe.bus")
 
-def _enc_hook(obj: Any) -> Any:
-    """numpy scalars and arrays encode as plain JSON numbers and lists."""
-    import numpy as np
-
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
-
-
-_encoder = msgspec.json.Encoder(enc_hook=_enc_hook)
+from services.common.codec import ENCODER as _encoder  # noqa: E402
 
 
 def encode(msg: Any) -> bytes:

@@ -47,18 +47,7 @@ _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, None: 
                 "none": CompressionType.NONE, "": CompressionType.NONE}
 
 
-def _enc_hook(obj: Any) -> Any:
-    """numpy scalars and arrays encode as JSON numbers and lists."""
-    import numpy as np
-
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
-
-
-_ENCODER = msgspec.json.Encoder(enc_hook=_enc_hook)
+from services.common.codec import ENCODER as _ENCODER  # noqa: E402  (one encoder for wire and file)
 
 
 def topic_type(key_expr: str) -> type | None:
