@@ -83,6 +83,7 @@ def test_no_restart_when_not_wanted():
 def test_stop_within_3s_leaves_no_process_even_if_a_child_ignores_sigterm():
     sup = Supervisor([ChildSpec("sleeper", SLEEPER), ChildSpec("stubborn", STUBBORN),
                       ChildSpec("family", FAMILY), ChildSpec("router", SLEEPER, stop_stage=1)])
+    before = set(descendants(os.getpid()))  # what other tests left running is not this supervisor's
     sup.start()
     time.sleep(0.5)                   # let the family fork and the stubborn one ignore SIGTERM
     pgids = dict(sup.pids())
@@ -97,7 +98,7 @@ def test_stop_within_3s_leaves_no_process_even_if_a_child_ignores_sigterm():
     time.sleep(0.1)
     for name, pgid in pgids.items():
         assert not [p for p in process_group_members(pgid) if _alive(p)], f"{name} left processes behind"
-    assert not [p for p in descendants(os.getpid()) if _alive(p)]
+    assert not [p for p in descendants(os.getpid()) if p not in before and _alive(p)]
 
 
 def test_stop_stages_the_router_after_the_services(tmp_path):

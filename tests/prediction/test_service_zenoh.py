@@ -54,9 +54,13 @@ def test_service_forecasts_over_zenoh(router, gp_model_path):
             ev = bus.publisher("gait/events")
             est = bus.publisher("estimate/leg")
             assert _wait(bus, lambda: est._pub.matching_status.matching, 5)
+            assert _wait(bus, lambda: ev._pub.matching_status.matching, 5)
             t0 = 100.0
             ev.put(GaitEvent(t=t0 - 0.7, kind="heel_strike", swing=4, controller="reactive"))
             ev.put(GaitEvent(t=t0, kind="toe_off", swing=5, controller="reactive"))
+            # events and poses travel on different publishers, which zenoh does not order
+            # between each other: let the toe-off land before the swing's poses
+            _wait(bus, lambda: False, 0.5)
             st, a, h = synthetic_swings(1, 8, rate_hz=1000)[0]
             for i in range(300):
                 if 0.150 <= st[i] < 0.190:
