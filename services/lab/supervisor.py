@@ -274,9 +274,8 @@ def _wait_all(children: list[_Child], deadline: float) -> None:
             return
 
 
-def process_group_members(pgid: int) -> list[int]:
-    """PIDs whose process group is ``pgid`` (from /proc; zombies included)."""
-    out = []
+def _proc_stats():
+    """(pid, stat fields after ``comm``) for every process in /proc; fields[0] is state, [1] ppid, [2] pgrp."""
     for d in os.listdir("/proc"):
         if not d.isdigit():
             continue
@@ -285,25 +284,19 @@ def process_group_members(pgid: int) -> list[int]:
                 stat = f.read()
         except OSError:
             continue
-        fields = stat[stat.rindex(")") + 2:].split()
-        if int(fields[2]) == pgid:        # field 5 (pgrp) after pid, comm, state
-            out.append(int(d))
-    return out
+        yield int(d), stat[stat.rindex(")") + 2:].split()
+
+
+def process_group_members(pgid: int) -> list[int]:
+    """PIDs whose process group is ``pgid`` (from /proc; zombies included)."""
+    return [pid for pid, fields in _proc_stats() if int(fields[2]) == pgid]
 
 
 def descendants(pid: int) -> list[int]:
     """Every live descendant of ``pid`` (from /proc)."""
     children: dict[int, list[int]] = {}
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            with open(f"/proc/{d}/stat") as f:
-                stat = f.read()
-        except OSError:
-            continue
-        fields = stat[stat.rindex(")") + 2:].split()
-        children.setdefault(int(fields[1]), []).append(int(d))
+    for pid_, fields in _proc_stats():
+        children.setdefault(int(fields[1]), []).append(pid_)
     out, todo = [], [pid]
     while todo:
         p = todo.pop()
