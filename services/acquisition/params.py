@@ -48,6 +48,8 @@ PARAMS = [
           0.3, 1.0, service=A),
     Param("rig.heel_preload_m", 0.008, "m", "terminal-swing fitting: heel this far below ground at the user's heel strike",
           0.0, 0.05, service=A),
+    Param("rig.impact_s", 0.06, "s", "heel-strike impact: the hip's swing velocity meets the planted leg's over this time "
+          "(heel cushion and socket compliance); 0 = instantaneous", 0.0, 0.2, service=A),
     Param("rig.midstance_knee_deg", 5.0, "deg", "knee flexion assumed at the user's mid-stance when fitting the leg length",
           0.0, 30.0, service=A),
     Param("rig.terminal_swing_frac", 0.4, "", "fraction of swing over which the user lowers the pelvis to meet the ground",

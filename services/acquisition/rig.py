@@ -116,6 +116,7 @@ class RigParams:
     friction: float = 0.8
     landing_window_frac: float = 0.75
     heel_preload_m: float = 0.008
+    impact_s: float = 0.06
     midstance_knee_deg: float = 5.0
     terminal_swing_frac: float = 0.4
     loading_s: float = 0.15
@@ -383,8 +384,17 @@ class RigSimulator:
         P = np.array(pivot_pos, float)
         P[2] = 0.0
         P_heel, P_toe = (P, P + sole) if pivot == "heel" else (P - sole, P)
-        hip = np.where(on_toe[:, None], P_toe - rel["toe"], P_heel - rel["heel"])
-        pts = {k: hip + v for k, v in rel.items() if k in ("knee", "ankle", "heel", "toe")}
+        hip = hip_leg = np.where(on_toe[:, None], P_toe - rel["toe"], P_heel - rel["heel"])
+        # Heel-strike impact: the user's momentum is not stopped in a millisecond.  The hip keeps
+        # its swing velocity and meets the planted leg's kinematics over rig.impact_s, the
+        # difference taken up by the heel cushion and socket (≤ ~1 cm), so the hip is C¹ and
+        # the thigh IMU feels the impact as a short acceleration pulse (2–4 g), as real IMUs do.
+        if p.impact_s > 0 and n > 2:
+            v_nat = (hip[1] - hip[0]) * RIG_HZ
+            dv = np.array([hip_vx - v_nat[0], 0.0, hip_vz - v_nat[2]])
+            hip = hip + dv * (t * (1 - smoothstep(t / p.impact_s)))[:, None]
+        pts = {k: hip_leg + v for k, v in rel.items() if k in ("ankle", "heel", "toe")}
+        pts["knee"] = hip + rel["knee"]       # the thigh is rigid; the compliance is below the knee
         pts["hip"] = hip
         hv = np.gradient(hip, DT, axis=0)
         ha = np.gradient(hv, DT, axis=0)
