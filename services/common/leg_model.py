@@ -25,6 +25,7 @@ which makes the Jacobians the EKF needs (eqs. 8, 10, 12, 18–20) simple.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields
 from typing import Mapping
 
@@ -155,6 +156,55 @@ def thigh_angle_from_rot(R_thigh: np.ndarray) -> np.ndarray:
     return np.arctan2(axis[..., 0], -axis[..., 2])
 
 
+# ---------------------------------------------------------------- scalar fast path (the 1 kHz EKF)
+#
+# The same formulas as the vectorised functions above, evaluated with Python floats: on 3-vectors a numpy
+# call costs about a microsecond, so the EKF's per-sample kinematics (eqs. 8, 10, 12, 17–20) use these.
+# Rotations are row-major 9-tuples, Jacobians are rows (lists) over q = (w, x, y, z).
+# ``tests/common/test_leg_model.py`` checks every one against its vectorised twin to 1e-12.
+
+def quat_to_rot9(q) -> tuple:
+    """:func:`quat_to_rot` (homogeneous form) of one quaternion, as a row-major 9-tuple."""
+    w, x, y, z = q
+    ww, xx, yy, zz = w * w, x * x, y * y, z * z
+    return (ww + xx - yy - zz, 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), ww - xx + yy - zz, 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), ww - xx - yy + zz)
+
+
+def rot9_apply(R, v) -> tuple:
+    """R v for a row-major 9-tuple R and a 3-vector v."""
+    v0, v1, v2 = v
+    return (R[0] * v0 + R[1] * v1 + R[2] * v2,
+            R[3] * v0 + R[4] * v1 + R[5] * v2,
+            R[6] * v0 + R[7] * v1 + R[8] * v2)
+
+
+def drot_vec_dq_rows(q, v) -> tuple[list, list, list]:
+    """:func:`drot_vec_dq` of one (q, v): ∂(R(q) v)/∂q as three rows (x, y, z) of 4."""
+    w, a, b, c = q
+    v0, v1, v2 = v
+    uv = a * v0 + b * v1 + c * v2
+    # column w: 2 (w v + u × v); columns u: −2 v uᵀ + 2 (u·v) I + 2 u vᵀ − 2 w [v]×
+    return ([2 * (w * v0 + b * v2 - c * v1), 2 * uv, 2 * (a * v1 - b * v0 + w * v2), 2 * (a * v2 - c * v0 - w * v1)],
+            [2 * (w * v1 + c * v0 - a * v2), 2 * (b * v0 - a * v1 - w * v2), 2 * uv, 2 * (b * v2 - c * v1 + w * v0)],
+            [2 * (w * v2 + a * v1 - b * v0), 2 * (c * v0 - a * v2 + w * v1), 2 * (c * v1 - b * v2 - w * v0), 2 * uv])
+
+
+def drot_vec_dq_z(q, v) -> list:
+    """The third row of :func:`drot_vec_dq_rows`: ∂(R(q) v)_z/∂q (heights: eqs. 10, 19, 20)."""
+    w, a, b, c = q
+    v0, v1, v2 = v
+    return [2 * (w * v2 + a * v1 - b * v0), 2 * (c * v0 - a * v2 + w * v1), 2 * (c * v1 - b * v2 - w * v0),
+            2 * (a * v0 + b * v1 + c * v2)]
+
+
+def gravity_direction_rows(q) -> tuple[list, list, list]:
+    """∂h1/∂q of eq. 8 (:meth:`LegModel.gravity_direction`, columns of q) as three rows of 4."""
+    w, x, y, z = q
+    return ([-2 * y, 2 * z, -2 * w, 2 * x], [2 * x, 2 * w, 2 * z, 2 * y], [2 * w, -2 * x, -2 * y, 2 * z])
+
+
 # ---------------------------------------------------------------- the model
 
 @dataclass
@@ -174,6 +224,7 @@ class LegModel:
         self.lidar_in_imu = self.R_TI.T @ (self.r_L - self.r_I)
         self.beam_in_imu = self.R_TI.T @ self.beam_thigh
         self.hip_in_imu = self.R_TI.T @ (-self.r_I)
+        self._fast_init()
 
     # -- points below the hip, in the thigh frame, vectorised over knee/ankle
     def thigh_frame_points(self, knee: np.ndarray, ankle: np.ndarray) -> dict[str, np.ndarray]:
@@ -286,3 +337,59 @@ class LegModel:
         with np.errstate(divide="ignore", invalid="ignore"):
             ell = np.where(dz < -1e-6, -lid0[..., 2] / dz, np.inf)
         return ell
+
+    # -- scalar fast path (one sample; the formulas of the vectorised methods above, tested equal to them)
+    def _fast_init(self) -> None:
+        """Constants of the scalar fast path, as tuples of floats (set by ``__post_init__``)."""
+        def tf(a):
+            return tuple(float(v) for v in np.ravel(a))
+        self.R_TI9 = tf(self.R_TI)
+        self.R_TI9_T = tf(self.R_TI.T)
+        self.r_I3 = tf(self.r_I)
+        self.hip_in_imu3 = tf(self.hip_in_imu)
+        self.lidar_in_imu3 = tf(self.lidar_in_imu)
+        self.beam_in_imu3 = tf(self.beam_in_imu)
+        self.thigh_x_in_imu3 = tf(self.R_TI.T[:, 0])          # thigh x axis, IMU coordinates (yaw, eq. 17)
+        self.femur_in_imu3 = tf(-self.R_TI.T[:, 2])           # hip → knee direction, IMU coordinates
+
+    def imu_frame_points_fast(self, knee: float, ankle: float) -> dict[str, tuple]:
+        """:meth:`LegModel.imu_frame_point` of knee, ankle, heel and toe for one (θk, θa), as 3-tuples.
+
+        Thigh frame (:meth:`LegModel.thigh_frame_points`): knee K = (0, 0, −L_t), ankle A = K + R_y(θk)(0, 0, −L_s),
+        toe / heel = A + R_y(θk) R_y(−θa) (toe_fwd or −heel_back, 0, −ankle_h); then c = R_TIᵀ (point − r_I).
+        """
+        p = self.params
+        Lt, Ls, ah = p.thigh_length_m, p.shank_length_m, p.ankle_height_m
+        sk, ck = math.sin(knee), math.cos(knee)
+        f = knee - ankle                       # foot rotation in the thigh: R_y(θk) R_y(−θa) = R_y(θk − θa)
+        sf, cf = math.sin(f), math.cos(f)
+        ax, az = -Ls * sk, -Lt - Ls * ck
+        tf, hb = p.toe_forward_m, p.heel_back_m
+        r0, r1, r2 = self.r_I3
+        Rt = self.R_TI9_T
+        return {"knee": rot9_apply(Rt, (-r0, -r1, -Lt - r2)),
+                "ankle": rot9_apply(Rt, (ax - r0, -r1, az - r2)),
+                "heel": rot9_apply(Rt, (ax - cf * hb - sf * ah - r0, -r1, az + sf * hb - cf * ah - r2)),
+                "toe": rot9_apply(Rt, (ax + cf * tf - sf * ah - r0, -r1, az - sf * tf - cf * ah - r2))}
+
+    def lidar_length_fast(self, q, R, p_z: float):
+        """:meth:`LegModel.lidar_length` (eq. 10) from q, its ``quat_to_rot9`` R and the IMU height p_z.
+
+        Returns (ℓ, ∂ℓ/∂q as a list of 4, ∂ℓ/∂p_z); (inf, None, 0.0) when the beam does not point down.
+        """
+        lid, d = self.lidar_in_imu3, self.beam_in_imu3
+        lid0_z = p_z + R[6] * lid[0] + R[7] * lid[1] + R[8] * lid[2]
+        d_z = R[6] * d[0] + R[7] * d[1] + R[8] * d[2]
+        if d_z >= -1e-6:
+            return math.inf, None, 0.0
+        dl = drot_vec_dq_z(q, lid)
+        dd = drot_vec_dq_z(q, d)
+        k = lid0_z / (d_z * d_z)
+        i = -1.0 / d_z
+        return (-lid0_z / d_z,
+                [i * dl[0] + k * dd[0], i * dl[1] + k * dd[1], i * dl[2] + k * dd[2], i * dl[3] + k * dd[3]], i)
+
+    def thigh_angle_fast(self, R) -> float:
+        """:func:`thigh_angle_from_rot` of the thigh R_OI R_TIᵀ, from R_OI as a ``quat_to_rot9`` 9-tuple."""
+        f = rot9_apply(R, self.femur_in_imu3)
+        return math.atan2(f[0], -f[2])

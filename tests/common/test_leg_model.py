@@ -2,8 +2,9 @@
 import numpy as np
 import pytest
 
-from services.common.leg_model import (LegModel, LegParams, drot_vec_dq, quat_to_rot, rot_to_quat, rot_y,
-                                       rpy_matrix, thigh_angle_from_rot)
+from services.common.leg_model import (LegModel, LegParams, drot_vec_dq, drot_vec_dq_rows, drot_vec_dq_z,
+                                       gravity_direction_rows, quat_to_rot, quat_to_rot9, rot9_apply, rot_to_quat,
+                                       rot_y, rpy_matrix, thigh_angle_from_rot)
 
 rng = np.random.default_rng(0)
 
@@ -134,3 +135,73 @@ def test_lidar_pointing_up_is_infinite():
     q, p = m.imu_pose_from_hip(np.array([0, 0, 0.9]), rot_y(np.pi))
     ell, J = m.lidar_length(q, p)
     assert ell == float("inf") and not J.any()
+
+
+# ---------------------------------------------------------------- the scalar fast path (the EKF's 1 kHz kinematics)
+
+FAST_MODELS = [LegModel(), LegModel(LegParams(imu_rpy_deg=(3.0, -8.0, 2.0), imu_offset_m=(0.04, 0.01, -0.12),
+                                              lidar_rpy_deg=(1.0, -20.0, 0.5), lidar_offset_m=(0.08, 0.01, -0.28)))]
+
+
+@pytest.mark.parametrize("model", FAST_MODELS)
+def test_scalar_fast_path_equals_the_vectorised_model(model):
+    """One source of truth: every scalar formula equals its vectorised twin (FK and Jacobians) to 1e-12."""
+    g = np.random.default_rng(30)
+    for _ in range(50):
+        q = g.normal(size=4)
+        q *= g.uniform(0.9, 1.1) / np.linalg.norm(q)      # homogeneous R(q): also off the unit sphere
+        v = g.normal(size=3)
+        R9 = quat_to_rot9(q.tolist())
+        np.testing.assert_allclose(np.reshape(R9, (3, 3)), quat_to_rot(q), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(rot9_apply(R9, v.tolist()), quat_to_rot(q) @ v, rtol=0, atol=1e-12)
+        J = drot_vec_dq(q, v)
+        np.testing.assert_allclose(np.array(drot_vec_dq_rows(q.tolist(), v.tolist())), J, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(drot_vec_dq_z(q.tolist(), v.tolist()), J[2], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.array(gravity_direction_rows(q.tolist())), model.gravity_direction(q)[1][:, :4],
+                                   rtol=0, atol=1e-12)
+        # forward kinematics of every point: c(θk, θa) and p + R c, with the Jacobian of eqs. 12, 18-20
+        knee, ankle = g.uniform(-0.1, 1.6), g.uniform(-0.5, 0.4)
+        pts = model.imu_frame_points_fast(knee, ankle)
+        assert set(pts) == {"knee", "ankle", "heel", "toe"}
+        p_imu = g.normal(size=3)
+        for name, c in pts.items():
+            np.testing.assert_allclose(c, model.imu_frame_point(name, knee, ankle), rtol=0, atol=1e-12)
+            w = rot9_apply(R9, c)
+            pt, Jp = model.point_and_jacobian(name, q, p_imu, knee, ankle)
+            np.testing.assert_allclose(np.add(w, p_imu), pt, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(np.array(drot_vec_dq_rows(q.tolist(), c)), Jp[:, :4], rtol=0, atol=1e-12)
+        local = model.thigh_frame_points(knee, ankle)
+        for name in pts:      # back in the thigh frame: R_TI c + r_I
+            np.testing.assert_allclose(model.R_TI @ np.array(pts[name]) + model.r_I, local[name], rtol=0, atol=1e-12)
+        for name, c in (("hip", model.hip_in_imu3), ("lidar", model.lidar_in_imu3)):
+            np.testing.assert_allclose(c, model.imu_frame_point(name, knee, ankle), rtol=0, atol=1e-12)
+        # the whole world-frame forward kinematics from the EKF state
+        qu = q / np.linalg.norm(q)
+        Ru = quat_to_rot9(qu.tolist())
+        fw = model.forward_from_imu(qu[None], p_imu[None], np.array([knee]), np.array([ankle]))
+        for name, c in list(pts.items()) + [("hip", model.hip_in_imu3), ("lidar", model.lidar_in_imu3)]:
+            np.testing.assert_allclose(np.add(rot9_apply(Ru, c), p_imu), fw[name][0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(rot9_apply(Ru, model.beam_in_imu3), fw["beam"][0], rtol=0, atol=1e-12)
+        th = float(thigh_angle_from_rot(quat_to_rot(qu) @ model.R_TI.T))
+        assert model.thigh_angle_fast(Ru) == pytest.approx(th, abs=1e-12)
+        # eq. 10: beam length and its Jacobian, with the beam pointing down
+        qd = rot_to_quat(rpy_matrix((g.uniform(-10, 10), g.uniform(-30, 30), g.uniform(-5, 5))) @ model.R_TI)
+        qd = qd * g.uniform(0.95, 1.05)
+        pd = np.array([0.1, 0.02, g.uniform(0.5, 0.9)])
+        ell_ref, J_ref = model.lidar_length(qd, pd)
+        ell, dq, dpz = model.lidar_length_fast(qd.tolist(), quat_to_rot9(qd.tolist()), float(pd[2]))
+        assert ell == pytest.approx(ell_ref, abs=1e-12) and dpz == pytest.approx(J_ref[6], abs=1e-12)
+        np.testing.assert_allclose(dq, J_ref[:4], rtol=0, atol=1e-12)
+    # and a beam pointing up: no length, as the vectorised form says
+    qu = rot_to_quat(rot_y(np.pi) @ model.R_TI)
+    ell, dq, _ = model.lidar_length_fast(qu.tolist(), quat_to_rot9(qu.tolist()), 0.9)
+    assert ell == float("inf") == model.lidar_length(qu, np.array([0.0, 0.0, 0.9]))[0] and dq is None
+
+
+def test_scalar_fast_path_follows_the_parameters():
+    """A changed leg (lengths, mountings) moves the fast path with it: nothing is cached from the defaults."""
+    m = LegModel(LegParams(thigh_length_m=0.40, shank_length_m=0.45, toe_forward_m=0.2, heel_back_m=0.05,
+                           ankle_height_m=0.07, imu_rpy_deg=(0.0, 10.0, 0.0)))
+    for name, c in m.imu_frame_points_fast(0.5, 0.2).items():
+        np.testing.assert_allclose(c, m.imu_frame_point(name, 0.5, 0.2), rtol=0, atol=1e-12)
+    assert not np.allclose(m.imu_frame_points_fast(0.5, 0.2)["toe"], LegModel().imu_frame_points_fast(0.5, 0.2)["toe"])
