@@ -56,6 +56,12 @@ PARAMS = [
     Param("planner.sqp_iters", 3, "", "joint mode: SQP iterations at most", 1, 10, service="planning"),
     Param("planner.trust_region_deg", 30.0, "deg", "joint mode: SQP step bound per sample", 5.0, 90.0,
           service="planning"),
+    Param("planner.initial_state", "plan", "",
+          "QP start state: plan (the command in force, C² across replans; the PD drive keeps its tracking error) "
+          "or measured (the paper: encoders every replan, which resets the drive's lag)",
+          choices=("plan", "measured"), tunable=True, service="planning"),
+    Param("planner.reseed_deg", 10.0, "deg", "initial_state=plan: re-seed from the encoders beyond this deviation",
+          1.0, 45.0, tunable=True, service="planning"),
     # planning node
     Param("planner.rate_hz", 100.0, "Hz", "replanning rate in swing, in rig time", 20.0, 500.0, service="planning"),
     Param("planner.pose_max_age_s", 0.020, "s", "a pose older than this (rig time) triggers the min-jerk fallback",

@@ -62,6 +62,8 @@ class PlannerParams:
     sqp_iters: int = 3
     sqp_tol_m: float = 0.002             # accept the SQP iterate once true clearance is within this
     trust_region: float = math.radians(30.0)
+    initial_state: str = "plan"          # "plan": continue the plan in force; "measured": the paper
+    reseed: float = math.radians(10.0)   # "plan": re-seed from the measurement beyond this deviation
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -70,6 +72,8 @@ class PlannerParams:
             raise ValueError(f"angle_reference must be 'zero' or 'minjerk', got {self.angle_reference!r}")
         if self.uncertainty_margin not in ("auto", "on", "off"):
             raise ValueError(f"uncertainty_margin must be auto/on/off, got {self.uncertainty_margin!r}")
+        if self.initial_state not in ("plan", "measured"):
+            raise ValueError(f"initial_state must be 'plan' or 'measured', got {self.initial_state!r}")
         if self.n_samples < 4:
             raise ValueError(f"n_samples must be ≥ 4, got {self.n_samples}")
 
@@ -98,6 +102,8 @@ class PlannerParams:
             min_horizon_s=float(g("min_horizon_s", d.min_horizon_s)),
             sqp_iters=int(g("sqp_iters", d.sqp_iters)),
             trust_region=math.radians(float(g("trust_region_deg", 30.0))),
+            initial_state=str(g("initial_state", d.initial_state)),
+            reseed=math.radians(float(g("reseed_deg", 10.0))),
         )
 
 
@@ -244,8 +250,8 @@ class SwingPlanner:
             ks = tuple(knee_state) + (0.0,) * (3 - len(knee_state))
             as_ = tuple(ankle_state) + (0.0,) * (3 - len(ankle_state))
             self.start_swing(tf, ks, as_, t0)
-        ks = _state3(knee_state, self.knee, t0, "knee")
-        as_ = _state3(ankle_state, self.ankle, t0, "ankle")
+        ks = self._initial(knee_state, self.knee, t0, "knee")
+        as_ = self._initial(ankle_state, self.ankle, t0, "ankle")
         self._last_t = t0
         self.cycles += 1
 
@@ -277,6 +283,24 @@ class SwingPlanner:
                            point_height(self.leg, thigh[ground], zh[ground], kv, av, "heel"))
             res.clearance_min_m = float(z.min())
         return self._finish(res, tic)
+
+    def _initial(self, measured, plan: PiecewiseQuintic | None, t0: float, name: str) -> tuple[float, float, float]:
+        """The QP's start state (eqs. 37–39).
+
+        The paper starts each replan from the measured joint state.  Its joints tracked
+        well; a PD drive lags its command (here 5–15° at the knee in early swing), and
+        re-starting every 10 ms from where the joint *is* resets that error, so the lag
+        compounds and the knee never reaches its planned flexion.  ``initial_state = plan``
+        continues the commanded trajectory instead (the tracking loop owns the error, as
+        in MPC with a low-level servo) and re-seeds from the measurement only when the
+        joint is more than ``reseed`` away from its command (a collision, a catch).
+        """
+        x = _state3(measured, plan, t0, name)
+        if self.p.initial_state == "plan" and plan is not None:
+            cmd = plan.state(t0)
+            if abs(cmd[0] - x[0]) <= self.p.reseed and all(math.isfinite(v) for v in cmd):
+                return tuple(float(v) for v in cmd)
+        return x
 
     def _finish(self, res: PlanResult, tic: float) -> PlanResult:
         res.cycle_ms = (time.perf_counter() - tic) * 1e3
