@@ -22,6 +22,7 @@ decode into its topic's Struct is counted in :class:`ReadStats` and skipped, nev
 from __future__ import annotations
 
 import heapq
+from array import array
 import os
 import threading
 import time
@@ -33,10 +34,11 @@ from struct import error as struct_error
 from typing import Any, Iterable, Iterator
 
 import msgspec
+import numpy as np
 from mcap.exceptions import McapError
 from mcap.records import Attachment, Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, Writer  # recover() only
 
 from schemas.export import schema_name, schema_text
 from schemas.topics import split_key, type_for
@@ -48,6 +50,15 @@ _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, None: 
 
 
 from services.common.codec import ENCODER as _ENCODER  # noqa: E402  (one encoder for wire and file)
+
+
+_U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_REC = struct.Struct("<BQ")
+_MSG = struct.Struct("<HIQQ")
+_CHUNK = struct.Struct("<QQQI")
+_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_FOOTER, _OP_METADATA = 0x03, 0x04, 0x05, 0x06, 0x02, 0x0C
 
 
 def topic_type(key_expr: str) -> type | None:
@@ -72,6 +83,14 @@ class McapWriter:
     pushes it to the OS, so a process kill loses only messages written after the last flush.  With
     ``flush_interval_s`` the writer flushes by itself when a write finds the last flush older than
     that (monotonic clock); the recorder also flushes on its heartbeat, so a quiet bus loses nothing.
+
+    The records are written here rather than by ``mcap.Writer``, whose per-message object and stream
+    calls cost ~7 µs a message (a batch session writes ~5000 a simulated second).  A message is one
+    ``struct.pack_into`` and one ``msgspec`` ``encode_into`` straight into the open chunk's buffer;
+    the chunk's message indexes are built in bulk when it closes.  The layout is the MCAP spec's:
+    schema and channel records inside the chunk that first uses them (a file cut short stays
+    readable by streaming), message indexes after each chunk, and on close a summary (schemas,
+    channels, statistics, chunk and metadata indexes), summary offsets and the footer.
     """
 
     def __init__(self, path: str | os.PathLike, *, metadata: dict[str, dict[str, str]] | None = None,
@@ -80,23 +99,38 @@ class McapWriter:
         if compression not in _COMPRESSION:
             raise ValueError(f"compression {compression!r}: expected zstd, lz4 or None")
         self.path = Path(path)
+        self.compression = _COMPRESSION_NAME[compression]
+        self._compress = _compressor(self.compression)
+        self.chunk_size = int(chunk_size)
         self._fh = open(self.path, "wb")
-        self._w = Writer(self._fh, chunk_size=chunk_size, compression=_COMPRESSION[compression])
-        self._w.start(profile=profile, library="swingsafe mcap_io")
+        head = _MAGIC + _record(0x01, _s(profile) + _s("swingsafe mcap_io"))
+        self._fh.write(head)
         self._fh.flush()  # the header is on disk at once: even an empty crashed file is MCAP
-        self._schemas: dict[type, int] = {}
-        self._channels: dict[str, int] = {}
+        self._pos = len(head)                     # file offset of the next record
         self._lock = threading.Lock()
         self._closed = False
         self.flush_interval_s = flush_interval_s
         self._last_flush = time.monotonic()
-        self.counts: dict[str, int] = {}
-        self.messages = 0
-        self._unflushed = 0
+        self._schemas: dict[type, int] = {}
+        self._channels: dict[str, int] = {}
+        self._schema_recs: list[bytes] = []
+        self._channel_recs: list[bytes] = []
+        self._seq: list[int] = [0]                 # per channel id (1-based), next sequence number
+        self._chunk_indexes: list[bytes] = []
+        self._metadata_indexes: list[bytes] = []
+        self._t_lo: int | None = None
+        self._t_hi: int | None = None
+        self._done = 0            # messages in closed chunks
+        self._flushed = 0         # messages handed to the OS
+        self._new_chunk()
         for name, data in (metadata or {}).items():
             self.add_metadata(name, data)
 
     # ------------------------------------------------------------ writing
+    def _new_chunk(self) -> None:
+        self._buf = bytearray()
+        self._idx = array("Q")   # (channel id, log time, offset in the chunk) per message
+
     def _channel(self, key_expr: str) -> int:
         cid = self._channels.get(key_expr)
         if cid is None:
@@ -105,33 +139,137 @@ class McapWriter:
             if tp is not None:
                 sid = self._schemas.get(tp, 0)
                 if not sid:
-                    sid = self._w.register_schema(schema_name(tp), "jsonschema", schema_text(tp).encode())
-                    self._schemas[tp] = sid
-            cid = self._w.register_channel(key_expr, "json", sid)
-            self._channels[key_expr] = cid
+                    sid = self._schemas[tp] = len(self._schemas) + 1
+                    rec = _record(0x03, _U16.pack(sid) + _s(schema_name(tp)) + _s("jsonschema")
+                                  + _s(schema_text(tp).encode()))
+                    self._schema_recs.append(rec)
+                    self._buf += rec
+            cid = self._channels[key_expr] = len(self._channels) + 1
+            if cid > 0xFFFF:
+                raise ValueError(f"{self.path}: more than 65535 channels")
+            rec = _record(0x04, struct.pack("<HH", cid, sid) + _s(key_expr) + _s("json") + _U32.pack(0))
+            self._channel_recs.append(rec)
+            self._buf += rec
+            self._seq.append(0)
         return cid
 
     def write(self, key_expr: str, msg: Any, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Write one message: a msgspec Struct (or anything msgspec encodes) or JSON bytes as received."""
-        data = msg if isinstance(msg, (bytes, bytearray, memoryview)) else _ENCODER.encode(msg)
-        log_time_ns = int(log_time_ns)
+        lt = int(log_time_ns)
+        self._write(((key_expr, msg, lt, lt if publish_time_ns is None else int(publish_time_ns)),))
+
+    def write_many(self, items: Iterable[tuple[str, Any, int]]) -> None:
+        """Write ``(key_expr, msg, log_time_ns)`` items in order (publish time = log time)."""
+        self._write((k, msg, int(lt), int(lt)) for k, msg, lt in items)
+
+    def write_rig_time(self, items: Iterable[tuple[str, Any]], fallback_ns: int) -> None:
+        """Batch sessions: write ``(key_expr, msg)`` items logged at their rig time ``msg.t`` (ns; at
+        ``fallback_ns`` when the message has no finite ``t``).  One call per simulated step."""
+        fallback_ns = int(fallback_ns)
         with self._lock:
             if self._closed:
                 raise ValueError(f"{self.path}: writer is closed")
-            cid = self._channel(key_expr)
-            seq = self.counts.get(key_expr, 0)
-            self._w.add_message(cid, log_time_ns, bytes(data),
-                                log_time_ns if publish_time_ns is None else int(publish_time_ns), sequence=seq)
-            self.counts[key_expr] = seq + 1
-            self.messages += 1
-            self._unflushed += 1
-            if self.flush_interval_s is not None and time.monotonic() - self._last_flush >= self.flush_interval_s:
-                self._flush_locked()
+            add = self._add
+            for key_expr, msg in items:
+                t = getattr(msg, "t", None)
+                if t.__class__ is float and -_INF < t < _INF:
+                    ns = round(t * 1e9)
+                    ns = ns if ns > 0 else 0
+                else:
+                    ns = fallback_ns
+                add(key_expr, msg, ns, ns)
+            self._after_write()
+
+    def _write(self, items) -> None:
+        with self._lock:
+            if self._closed:
+                raise ValueError(f"{self.path}: writer is closed")
+            add = self._add
+            for key_expr, msg, lt, pt in items:
+                add(key_expr, msg, lt, pt)
+            self._after_write()
+
+    def _add(self, key_expr: str, msg: Any, lt: int, pt: int) -> None:
+        cid = self._channels.get(key_expr) or self._channel(key_expr)
+        buf = self._buf
+        o = len(buf)
+        buf += _MSG_PAD
+        if isinstance(msg, (bytes, bytearray, memoryview)):
+            buf += msg
+        else:
+            try:
+                _ENCODE_INTO(msg, buf, o + _MSG_HEAD)
+            except BaseException:
+                del buf[o:]   # nothing half-written stays in the chunk
+                raise
+        seq = self._seq[cid]
+        self._seq[cid] = seq + 1
+        _MSG_HDR.pack_into(buf, o, 0x05, len(buf) - o - 9, cid, seq & 0xFFFFFFFF, lt, pt)
+        self._idx.extend((cid, lt, o))
+        if o >= self.chunk_size:
+            self._close_chunk()
+
+    def _after_write(self) -> None:
+        if self.flush_interval_s is not None and time.monotonic() - self._last_flush >= self.flush_interval_s:
+            self._flush_locked()
+
+    @property
+    def messages(self) -> int:
+        """Messages written so far."""
+        return self._done + len(self._idx) // 3
+
+    def _close_chunk(self) -> None:
+        """Compress the open chunk and write it with its message indexes (to the file object)."""
+        buf, idx = self._buf, self._idx
+        if not buf:
+            return
+        self._new_chunk()
+        self._done += len(idx) // 3
+        records = bytes(buf)
+        crc = zlib.crc32(records)
+        if idx:
+            a = np.frombuffer(idx, dtype=np.uint64).reshape(-1, 3)
+            t_lo, t_hi = int(a[:, 1].min()), int(a[:, 1].max())
+            self._t_lo = t_lo if self._t_lo is None else min(self._t_lo, t_lo)
+            self._t_hi = t_hi if self._t_hi is None else max(self._t_hi, t_hi)
+        else:
+            a, t_lo, t_hi = None, 0, 0
+        data = self._compress(records) if self._compress is not None else records
+        body = (_CHUNK.pack(t_lo, t_hi, len(records), crc) + _s(self.compression) + _U64.pack(len(data)))
+        chunk_start = self._pos
+        chunk_len = 9 + len(body) + len(data)
+        parts = [_REC.pack(0x06, len(body) + len(data)), body, data]
+        pos = chunk_start + chunk_len
+        offsets = []
+        if a is not None:
+            order = np.argsort(a[:, 0], kind="stable")
+            a = a[order]
+            cids, starts = np.unique(a[:, 0], return_index=True)
+            bounds = list(starts[1:]) + [len(a)]
+            for cid, lo, hi in zip(cids.tolist(), starts.tolist(), bounds):
+                pairs = np.ascontiguousarray(a[lo:hi, 1:], dtype="<u8").tobytes()
+                rec = _REC.pack(0x07, 2 + 4 + len(pairs)) + _U16.pack(cid) + _U32.pack(len(pairs)) + pairs
+                offsets.append((cid, pos))
+                parts.append(rec)
+                pos += len(rec)
+        self._fh.write(b"".join(parts))
+        mi_len = pos - chunk_start - chunk_len
+        self._pos = pos
+        offs = b"".join(struct.pack("<HQ", c, o) for c, o in offsets)
+        self._chunk_indexes.append(_record(0x08, struct.pack("<QQQQ", t_lo, t_hi, chunk_start, chunk_len)
+                                           + _U32.pack(len(offs)) + offs + _U64.pack(mi_len)
+                                           + _s(self.compression) + _U64.pack(len(data)) + _U64.pack(len(records))))
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         """A metadata record; values are stringified (MCAP metadata is str → str)."""
+        kv = b"".join(_s(str(k)) + _s(v if isinstance(v, str) else str(v)) for k, v in data.items())
+        rec = _record(0x0C, _s(name) + _U32.pack(len(kv)) + kv)
         with self._lock:
-            self._w.add_metadata(name, {str(k): v if isinstance(v, str) else str(v) for k, v in data.items()})
+            if self._closed:
+                raise ValueError(f"{self.path}: writer is closed")
+            self._metadata_indexes.append(_record(0x0D, _U64.pack(self._pos) + _U64.pack(len(rec)) + _s(name)))
+            self._fh.write(rec)
+            self._pos += len(rec)
 
     def flush(self) -> None:
         """Close the current chunk and hand everything to the OS (no fsync: a process kill keeps it)."""
@@ -142,7 +280,7 @@ class McapWriter:
     def flush_if_due(self) -> bool:
         """Flush when messages are waiting and the last flush is ``flush_interval_s`` old (quiet-bus path)."""
         with self._lock:
-            if self._closed or not self._unflushed or self.flush_interval_s is None:
+            if self._closed or not self.unflushed or self.flush_interval_s is None:
                 return False
             if time.monotonic() - self._last_flush < self.flush_interval_s:
                 return False
@@ -152,13 +290,38 @@ class McapWriter:
     @property
     def unflushed(self) -> int:
         """Messages written since the last flush (lost if the process is killed now)."""
-        return self._unflushed
+        return self.messages - self._flushed
 
     def _flush_locked(self) -> None:
-        self._w.flush()
+        self._close_chunk()
         self._fh.flush()
         self._last_flush = time.monotonic()
-        self._unflushed = 0
+        self._flushed = self._done
+
+    def _finish(self) -> None:
+        self._close_chunk()
+        fh = self._fh
+        fh.write(_record(0x0F, _U32.pack(0)))       # data end; 0 = no data-section CRC
+        self._pos += 13
+        summary_start = self._pos
+        groups = [(0x03, self._schema_recs), (0x04, self._channel_recs)]
+        counts = b"".join(struct.pack("<HQ", cid, n) for cid, n in enumerate(self._seq) if cid)
+        stats = (struct.pack("<QHIIIIQQ", self.messages, len(self._schema_recs), len(self._channel_recs), 0,
+                             len(self._metadata_indexes), len(self._chunk_indexes), self._t_lo or 0, self._t_hi or 0)
+                 + _U32.pack(len(counts)) + counts)
+        groups += [(0x0B, [_record(0x0B, stats)]), (0x08, self._chunk_indexes), (0x0D, self._metadata_indexes)]
+        summary, offsets, pos = [], [], summary_start
+        for op, recs in groups:
+            if recs:
+                n = sum(len(r) for r in recs)
+                summary += recs
+                offsets.append(_record(0x0E, struct.pack("<BQQ", op, pos, n)))
+                pos += n
+        summary_offset_start = pos
+        tail = b"".join(summary) + b"".join(offsets)
+        footer_head = _REC.pack(0x02, 20) + _U64.pack(summary_start) + _U64.pack(summary_offset_start)
+        crc = zlib.crc32(footer_head, zlib.crc32(tail))
+        fh.write(tail + footer_head + _U32.pack(crc) + _MAGIC)
 
     def close(self) -> None:
         """Finish the file: last chunk, summary (schemas, channels, statistics, indexes) and footer."""
@@ -167,7 +330,7 @@ class McapWriter:
                 return
             self._closed = True
             try:
-                self._w.finish()
+                self._finish()
                 self._fh.flush()
                 os.fsync(self._fh.fileno())
             finally:
@@ -177,11 +340,48 @@ class McapWriter:
     def closed(self) -> bool:
         return self._closed
 
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages written per key expression."""
+        return {k: self._seq[cid] for k, cid in self._channels.items()}
+
     def __enter__(self) -> "McapWriter":
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+_MAGIC = b"\x89MCAP0\r\n"
+_MSG_HDR = struct.Struct("<BQHIQQ")      # record opcode and length, then the Message fields before the data
+_MSG_HEAD = _MSG_HDR.size
+_MSG_PAD = bytes(_MSG_HEAD)
+_COMPRESSION_NAME = {"zstd": "zstd", "lz4": "lz4", None: "", "none": "", "": ""}
+_ENCODE_INTO = _ENCODER.encode_into
+_INF = float("inf")
+
+
+def _s(v: str | bytes) -> bytes:
+    """An MCAP string (or byte array): u32 length, then the bytes."""
+    b = v.encode() if isinstance(v, str) else v
+    return struct.pack("<I", len(b)) + b
+
+
+def _record(op: int, body: bytes) -> bytes:
+    return struct.pack("<BQ", op, len(body)) + body
+
+
+def _compressor(name: str):
+    if name == "zstd":
+        import zstandard
+
+        # Level 1, not the library's 3: on SwingSafe sessions it is ~2.5x faster and 10% smaller.
+        return zstandard.ZstdCompressor(level=1).compress
+    if name == "lz4":
+        import lz4.frame
+
+        return lz4.frame.compress
+    return None
 
 
 # ---------------------------------------------------------------- reading
@@ -260,13 +460,6 @@ _ANY = msgspec.json.Decoder()
 # session that way costs ~100 µs/message.  This scanner walks the records with struct.unpack_from on
 # the decompressed chunk bytes.  It reads only what the analysis needs (schemas are not needed:
 # the type comes from the topic map) and stops, like the stream reader, where the file is cut short.
-_U16 = struct.Struct("<H")
-_U32 = struct.Struct("<I")
-_U64 = struct.Struct("<Q")
-_REC = struct.Struct("<BQ")
-_MSG = struct.Struct("<HIQQ")
-_CHUNK = struct.Struct("<QQQI")
-_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_FOOTER, _OP_METADATA = 0x03, 0x04, 0x05, 0x06, 0x02, 0x0C
 
 
 class _Cut(Exception):

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import struct
 
 import pytest
 from mcap.reader import make_reader
@@ -208,3 +209,93 @@ def test_flush_interval(tmp_path, monkeypatch):
     w.close()
     with pytest.raises(ValueError):
         w.write("swingsafe/sim0/sensors/imu", _imu(0.2), 2)
+
+
+def _record_at(data: bytes, off: int) -> tuple[int, bytes]:
+    op, n = struct.unpack_from("<BQ", data, off)
+    return op, data[off + 9: off + 9 + n]
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", None])
+def test_indexes_and_statistics_are_exact(tmp_path, compression):
+    """Every index the writer builds by hand points at the record it names (what Foxglove seeks by)."""
+    import zlib
+
+    import lz4.frame
+    import zstandard
+
+    p = tmp_path / "i.mcap"
+    keys = ["swingsafe/sim0/sensors/imu", "swingsafe/sim0/sensors/joints", "other/raw"]
+    with mcap_io.McapWriter(p, chunk_size=3000, compression=compression, metadata={"a": {"x": "1"}}) as w:
+        for i in range(400):
+            w.write(keys[0], _imu(i * 1e-3), 10 * i)
+            w.write(keys[1], _joints(i * 1e-3), 10 * i + 1)
+            if i % 50 == 0:
+                w.write(keys[2], b'{"i": %d}' % i, 10 * i + 2)
+                w.add_metadata(f"m{i}", {"i": i})
+    data = p.read_bytes()
+    with open(p, "rb") as fh:
+        r = make_reader(fh)
+        s = r.get_summary()
+        seen = [(c.topic, m.log_time, m.sequence, m.data) for _, c, m in r.iter_messages(log_time_order=False)]
+        metas = {m.name: dict(m.metadata) for m in r.iter_metadata()}
+    st = s.statistics
+    assert st.message_count == len(seen) == 808 and st.chunk_count == len(s.chunk_indexes) > 5
+    assert st.channel_count == 3 and st.schema_count == 2 and st.metadata_count == 9
+    assert (st.message_start_time, st.message_end_time) == (0, 3991)
+    by_id = {c.id: c.topic for c in s.channels.values()}
+    assert {by_id[c]: n for c, n in st.channel_message_counts.items()} == {keys[0]: 400, keys[1]: 400, keys[2]: 8}
+    assert metas["m350"] == {"i": "350"} and metas["a"] == {"x": "1"}
+    for mi in s.metadata_indexes:
+        assert _record_at(data, mi.offset)[0] == 0x0C
+    indexed = 0
+    for ci in s.chunk_indexes:
+        op, body = _record_at(data, ci.chunk_start_offset)
+        assert op == 0x06 and 9 + len(body) == ci.chunk_length
+        t0, t1, usize, crc = struct.unpack_from("<QQQI", body)
+        comp = body[32:32 + struct.unpack_from("<I", body, 28)[0]].decode()
+        raw = body[32 + len(comp) + 8:]
+        assert (t0, t1, comp, len(raw)) == (ci.message_start_time, ci.message_end_time, ci.compression, ci.compressed_size)
+        recs = {"": lambda b: b, "zstd": lambda b: zstandard.ZstdDecompressor().decompress(b, max_output_size=usize),
+                "lz4": lz4.frame.decompress}[comp](raw)
+        assert len(recs) == usize == ci.uncompressed_size and zlib.crc32(recs) == crc
+        total = 0
+        for cid, off in ci.message_index_offsets.items():
+            op, mi = _record_at(data, off)
+            assert op == 0x07 and struct.unpack_from("<H", mi)[0] == cid
+            total += 9 + len(mi)
+            pairs = struct.unpack_from(f"<{(len(mi) - 6) // 8}Q", mi, 6)
+            for lt, o in zip(pairs[::2], pairs[1::2]):
+                mop, msg = _record_at(recs, o)
+                assert mop == 0x05 and struct.unpack_from("<HIQ", msg)[::2] == (cid, lt)
+                indexed += 1
+        assert total == ci.message_index_length
+    assert indexed == 808
+    # sequence numbers count per channel; raw payloads are kept byte for byte
+    imu = [x for x in seen if x[0] == keys[0]]
+    assert [x[2] for x in imu] == list(range(400))
+    assert [x[3] for x in seen if x[0] == keys[2]][1] == b'{"i": 50}'
+    assert len(list(mcap_io.read_messages(p))) == 808
+
+
+def test_write_rig_time_logs_at_t(tmp_path):
+    p = tmp_path / "r.mcap"
+    st = m.Status(service="x", t=None, wall_time=0.0, rate_hz=0.0, lateness_ms=0.0, drops=0)
+    with mcap_io.McapWriter(p) as w:
+        w.write_rig_time([("swingsafe/sim0/sensors/imu", _imu(0.25)), ("swingsafe/sim0/status/x", st),
+                          ("swingsafe/sim0/sensors/imu", _imu(-1.0))], 7)
+        w.write_many([("swingsafe/sim0/sensors/imu", _imu(0.5), 500)])
+        assert w.messages == 4 and w.counts == {"swingsafe/sim0/sensors/imu": 3, "swingsafe/sim0/status/x": 1}
+    with open(p, "rb") as fh:   # file order, not the reader's log-time order
+        out = [(c.topic[15:], msg.log_time) for _, c, msg in make_reader(fh).iter_messages(log_time_order=False)]
+    assert out == [("sensors/imu", 250_000_000), ("status/x", 7), ("sensors/imu", 0), ("sensors/imu", 500)]
+
+
+def test_failed_encode_leaves_no_partial_record(tmp_path):
+    p = tmp_path / "e.mcap"
+    with mcap_io.McapWriter(p) as w:
+        w.write("swingsafe/sim0/sensors/imu", _imu(0.0), 0)
+        with pytest.raises((TypeError, NotImplementedError)):
+            w.write("other/x", {"bad": object()}, 1)
+        w.write("swingsafe/sim0/sensors/imu", _imu(0.002), 2)
+    assert [lt for *_, lt in mcap_io.read_messages(p)] == [0, 2] and mcap_io.summary_ok(p)
