@@ -140,6 +140,8 @@ class PredictHip(Msg):
     stale: Annotated[bool, _f("the pose feeding this forecast was late")] = False
     note: Annotated[str, _f("why the forecast is degraded, if it is")] = ""
     sensor_t: Annotated[float, _f("rig time of the newest sensor sample behind it, s")] = 0.0
+    hip_height_prior_m: Annotated[list[float], _f("unconditioned GP mean hip height at horizon_s, m "
+                                                  "(empty if not sent)")] = msgspec.field(default_factory=list)
 
 
 # ---------------------------------------------------------------- planning

@@ -243,3 +243,22 @@ def joint_bounds(p: LegParams, joint: str, thigh, hip_h, other, lo: float, hi: f
         ilo = np.where(valid, np.take_along_axis(a, order_s, axis=1), np.nan)
         ihi = np.where(valid, np.take_along_axis(b, order_e, axis=1), np.nan)
     return JointBoundSet(joint, ground.copy(), toe, heel, ilo, ihi)
+
+
+def clip_intervals(lo: np.ndarray, hi: np.ndarray, floor: np.ndarray, ceil: np.ndarray):
+    """Intersect each sample's valid intervals (N, M; NaN-padded, ascending) with [floor, ceil] (N,).
+
+    ±inf leaves a side free.  Intervals left empty are dropped and the rest compacted to
+    the left, so the result has the layout :func:`joint_bounds` produces.
+    """
+    lo = np.asarray(lo, float)
+    hi = np.asarray(hi, float)
+    L = np.maximum(lo, np.asarray(floor, float)[:, None])
+    H = np.minimum(hi, np.asarray(ceil, float)[:, None])
+    with np.errstate(invalid="ignore"):
+        valid = ~np.isnan(lo) & (H > L)
+    order = np.argsort(~valid, axis=1, kind="stable")
+    L = np.take_along_axis(np.where(valid, L, np.nan), order, axis=1)
+    H = np.take_along_axis(np.where(valid, H, np.nan), order, axis=1)
+    width = max(1, int(valid.sum(axis=1).max()))
+    return L[:, :width], H[:, :width]

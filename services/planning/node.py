@@ -64,6 +64,7 @@ class PlanningNode(Node):
         self.pose_t = -math.inf
         self.pose_thigh = math.nan
         self.pose_hip = math.nan
+        self.hip_hist: deque[tuple[float, float]] = deque(maxlen=64)
         self.forecast: PredictHip | None = None
         # counters
         self.cycle_ms: deque[float] = deque(maxlen=500)
@@ -103,6 +104,18 @@ class PlanningNode(Node):
     def _pose(self, t: float, thigh_deg: float, hip_m: float) -> None:
         if math.isfinite(t) and math.isfinite(thigh_deg) and math.isfinite(hip_m) and t >= self.pose_t:
             self.pose_t, self.pose_thigh, self.pose_hip = t, thigh_deg * RAD, hip_m
+            self.hip_hist.append((t, hip_m))
+
+    def hip_rate(self, window_s: float = 0.02) -> float | None:
+        """Measured dz_h/dt (m/s) over about the last ``window_s`` of poses, or None."""
+        h = self.hip_hist
+        if len(h) < 2:
+            return None
+        t1, z1 = h[-1]
+        for t0, z0 in reversed(h):
+            if t1 - t0 >= window_s - 1e-9:
+                return (z1 - z0) / (t1 - t0)
+        return None
 
     def on_forecast(self, msg: PredictHip) -> None:
         self.forecast = msg
@@ -193,9 +206,10 @@ class PlanningNode(Node):
             self._fallback(t, st, ks, as_, "fallback_minjerk", "no fresh hip forecast")
             return
         try:
-            ft, th, sth, zh, szh = self._forecast_arrays(fc, st)
+            ft, th, sth, zh, szh, prior = self._forecast_arrays(fc, st)
             res = self.planner.plan(st, self.duration, ks, as_, ft, th, sth, zh, szh,
-                                    with_bounds=self.cfg["planner.publish_bounds"])
+                                    with_bounds=self.cfg["planner.publish_bounds"], height_prior=prior,
+                                    height_rate=self.hip_rate())
         except ValueError as e:
             self.planner_errors += 1
             self.last_error = str(e)[:300]
@@ -221,14 +235,18 @@ class PlanningNode(Node):
         n = ft.size
         if not (th.size == sth.size == zh.size == szh.size == n):
             raise ValueError("forecast arrays differ in length")
+        prior = np.asarray(fc.hip_height_prior_m, float) if len(fc.hip_height_prior_m) == n and n else None
         keep = ft > st + 1e-6
+        prior_now = float(np.interp(st, ft, prior)) if prior is not None else math.nan
         ft, th, sth, zh, szh = ft[keep], th[keep], sth[keep], zh[keep], szh[keep]
         ft = np.concatenate([[st], ft])
         th = np.concatenate([[self.pose_thigh], th])
         sth = np.concatenate([[0.0], sth])
         zh = np.concatenate([[self.pose_hip], zh])
         szh = np.concatenate([[0.0], szh])
-        return ft, th, sth, zh, szh
+        if prior is not None:
+            prior = np.concatenate([[prior_now], prior[keep]])
+        return ft, th, sth, zh, szh, prior
 
     def _fallback(self, t: float, st: float, ks, as_, status: str, why: str) -> None:
         """Minimum jerk from the measured joint state, computed once per fallback episode."""

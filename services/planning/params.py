@@ -62,6 +62,17 @@ PARAMS = [
           choices=("plan", "measured"), tunable=True, service="planning"),
     Param("planner.reseed_deg", 10.0, "deg", "initial_state=plan: re-seed from the encoders beyond this deviation",
           1.0, 45.0, tunable=True, service="planning"),
+    Param("planner.hip_persistence", True, "",
+          "plan against min(forecast, GP prior + current deviation): a lowered hip is assumed to stay low "
+          "(the GP, trained on normal walking, reverts it within ~60 ms)", tunable=True, service="planning"),
+    Param("planner.drop_extrapolation_s", 0.05, "s",
+          "hip_persistence: a hip still falling below its prior keeps falling at its rate for this long (0: off)",
+          0.0, 0.2, tunable=True, service="planning"),
+    Param("planner.heel_first_frac", 0.7, "",
+          "from this fraction of the planned swing on, keep the foot pitch ≥ heel_first_pitch_deg so a landing "
+          "is on the heel (0: off)", 0.0, 1.0, tunable=True, service="planning"),
+    Param("planner.heel_first_pitch_deg", 2.0, "deg", "heel-first: least foot pitch (toe above heel)", -10.0, 20.0,
+          tunable=True, service="planning"),
     # planning node
     Param("planner.rate_hz", 100.0, "Hz", "replanning rate in swing, in rig time", 20.0, 500.0, service="planning"),
     Param("planner.pose_max_age_s", 0.020, "s", "a pose older than this (rig time) triggers the min-jerk fallback",

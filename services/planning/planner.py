@@ -25,6 +25,7 @@ through the kinematics, σ_z = √((∂z/∂θh σθh)² + σ_zh²) (``uncertain
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -34,7 +35,8 @@ import numpy as np
 
 from schemas.messages import JointBounds, PlanBounds
 from services.common.leg_model import LegParams
-from services.planning.ik_bounds import JointBoundSet, joint_bounds, point_height, point_height_grad
+from services.planning.ik_bounds import (JointBoundSet, clip_intervals, joint_bounds, point_height,
+                                         point_height_grad)
 from services.planning.minjerk import MinJerkParams, MinJerkPlanner, SwingPlan
 from services.planning.regions import RegionPath, apply_buffer, choose_path
 from services.planning.safety import JointLimits, limits_from_config
@@ -63,6 +65,10 @@ class PlannerParams:
     sqp_tol_m: float = 0.002             # accept the SQP iterate once true clearance is within this
     trust_region: float = math.radians(30.0)
     initial_state: str = "plan"          # "plan": continue the plan in force; "measured": the paper
+    hip_persistence: bool = True         # a hip below its GP prior stays that far below (see plan())
+    drop_extrapolation_s: float = 0.05   # … and keeps falling at its current rate for this long
+    heel_first_frac: float = 0.7         # from this fraction of the swing on, the foot pitch is kept ≥ …
+    heel_first_pitch: float = math.radians(2.0)   # … this, so a landing is on the heel (0 frac = off)
     reseed: float = math.radians(10.0)   # "plan": re-seed from the measurement beyond this deviation
 
     def __post_init__(self) -> None:
@@ -103,6 +109,10 @@ class PlannerParams:
             sqp_iters=int(g("sqp_iters", d.sqp_iters)),
             trust_region=math.radians(float(g("trust_region_deg", 30.0))),
             initial_state=str(g("initial_state", d.initial_state)),
+            hip_persistence=bool(g("hip_persistence", d.hip_persistence)),
+            drop_extrapolation_s=float(g("drop_extrapolation_s", d.drop_extrapolation_s)),
+            heel_first_frac=float(g("heel_first_frac", d.heel_first_frac)),
+            heel_first_pitch=math.radians(float(g("heel_first_pitch_deg", 2.0))),
             reseed=math.radians(float(g("reseed_deg", 10.0))),
         )
 
@@ -226,11 +236,19 @@ class SwingPlanner:
     # ------------------------------------------------------------ the cycle
     def plan(self, swing_time_s: float, swing_duration_s: float, knee_state, ankle_state,
              forecast_times, thigh_mean, thigh_std, height_mean, height_std,
-             with_bounds: bool = True) -> PlanResult:
+             with_bounds: bool = True, height_prior=None, height_rate: float | None = None) -> PlanResult:
         """One 100 Hz planning cycle. Angles rad, heights m, times s (swing time).
 
         ``*_state`` is (θ, ω[, α]); without α the plan in force gives it.  The
         forecast arrays (same length ≥ 1) are interpolated onto the sample times.
+
+        ``height_prior`` (optional, same length) is the GP's unconditioned mean.  With
+        ``hip_persistence`` the hip height planned against is
+        min(forecast, prior + d), d = the current height − the prior now: a GP trained on
+        normal walking reverts a lowered hip to normal within one lengthscale (≈ 50–80 ms),
+        but an elicited drop lasts 100–250 ms, so a drop is assumed to persist.  A hip
+        above its prior changes nothing.  With ``height_rate`` (the measured dz_h/dt, m/s),
+        a deviation that is still growing keeps growing for ``drop_extrapolation_s``.
         """
         tic = time.perf_counter()
         t0, tf = float(swing_time_s), float(swing_duration_s)
@@ -266,13 +284,27 @@ class SwingPlanner:
         ft, th_m, th_s, zh_m, zh_s = fc
         thigh = np.interp(ts, ft, th_m)
         zh = np.interp(ts, ft, zh_m)
+        if height_prior is not None and self.p.hip_persistence:
+            prior = np.asarray(height_prior, float).ravel()
+            if prior.shape != ft.shape or not np.all(np.isfinite(prior)):
+                raise ValueError("SwingPlanner.plan: height_prior must be finite and match the forecast times")
+            d = float(np.interp(t0, ft, zh_m) - np.interp(t0, ft, prior))
+            dev = np.full(ts.size, d)
+            if height_rate is not None and math.isfinite(height_rate) and self.p.drop_extrapolation_s > 0:
+                h = 1e-3
+                prior_rate = (np.interp(t0 + h, ft, prior) - np.interp(t0, ft, prior)) / h
+                rate = min(float(height_rate) - float(prior_rate), 0.0)
+                dev = dev + rate * np.minimum(ts - t0, self.p.drop_extrapolation_s)
+            zh = np.minimum(zh, np.interp(ts, ft, prior) + dev)
         sth = np.interp(ts, ft, th_s)
         szh = np.interp(ts, ft, zh_s)
         knots = np.linspace(t0, tf, 4)
+        # heel first: from heel_first_frac of the swing on, foot pitch θh − θk + θa ≥ heel_first_pitch
+        hf = ts >= self.p.heel_first_frac * tf - 1e-12 if self.p.heel_first_frac > 0 else np.zeros(n, bool)
         if self.p.mode == "alternating":
-            res = self._alternating(t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds)
+            res = self._alternating(t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds, hf)
         else:
-            res = self._joint(t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds)
+            res = self._joint(t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds, hf)
         # the predicted clearance of what we return (forecast mean), over the ground samples
         if "knee_vals" in res.detail:
             kv, av = res.detail.pop("knee_vals")[ground], res.detail.pop("ankle_vals")[ground]
@@ -324,9 +356,18 @@ class SwingPlanner:
 
     # ------------------------------------------------------------ one joint (alternating)
     def _solve_joint(self, joint: str, t0, tf, ts, ground, var: JointVar, thigh, zh, other_vals, margin,
-                     state, final, ref: PiecewiseQuintic, last: PiecewiseQuintic):
+                     state, final, ref: PiecewiseQuintic, last: PiecewiseQuintic, hf=None):
         lim = self.knee_lim if joint == "knee" else self.ankle_lim
         bset = joint_bounds(self.leg, joint, thigh, zh, other_vals, lim.lo, lim.hi, ground, margin)
+        if hf is not None and hf.any():
+            # heel first, given the other joint: ankle ≥ φ_min − θh + θk, knee ≤ θh + θa − φ_min
+            free = np.full(ts.size, np.inf)
+            if joint == "ankle":
+                floor, ceil = np.where(hf, self.p.heel_first_pitch - thigh + other_vals, -np.inf), free
+            else:
+                floor, ceil = -free, np.where(hf, thigh + other_vals - self.p.heel_first_pitch, np.inf)
+            lo_, hi_ = clip_intervals(bset.intervals_lo, bset.intervals_hi, floor, ceil)
+            bset = dataclasses.replace(bset, intervals_lo=lo_, intervals_hi=hi_)
         ref_vals = ref.eval(ts) if self.p.angle_reference == "minjerk" else np.zeros_like(ts)
         path = choose_path(ts, bset.intervals_lo, bset.intervals_hi, state[0], final, ref_vals, t0, tf,
                            self.p.buffer, self.p.region_volume_weight)
@@ -392,7 +433,7 @@ class SwingPlanner:
             lo[k] = hi[k] = best
         return apply_buffer(ts, lo, hi, self.p.buffer, t0, tf)
 
-    def _alternating(self, t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds) -> PlanResult:
+    def _alternating(self, t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds, hf) -> PlanResult:
         kF, aF = self.p_final
         ref = self.reference
         knee_prev = self.knee.eval(ts)
@@ -401,9 +442,9 @@ class SwingPlanner:
         # one coefficient layout for both joints: the sample rows are built once per cycle
         var = JointVar("joint", knots)
         ankle, st_a, info_a, qa, na, why_a, ankle_vals = self._solve_joint(
-            "ankle", t0, tf, ts, ground, var, thigh, zh, knee_prev, margin, as_, aF, ref.ankle, self.ankle)
+            "ankle", t0, tf, ts, ground, var, thigh, zh, knee_prev, margin, as_, aF, ref.ankle, self.ankle, hf)
         knee, st_k, info_k, qk, nk, why_k, knee_vals = self._solve_joint(
-            "knee", t0, tf, ts, ground, var, thigh, zh, ankle_vals, margin, ks, kF, ref.knee, self.knee)
+            "knee", t0, tf, ts, ground, var, thigh, zh, ankle_vals, margin, ks, kF, ref.knee, self.knee, hf)
         statuses = (st_a, st_k)
         status = "reused" if "reused" in statuses else ("soft" if "soft" in statuses else "ok")
         if st_a != "reused":
@@ -416,7 +457,7 @@ class SwingPlanner:
                           detail={"ankle": st_a, "knee": st_k, "knee_vals": knee_vals, "ankle_vals": ankle_vals})
 
     # ------------------------------------------------------------ both joints (joint)
-    def _joint(self, t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds) -> PlanResult:
+    def _joint(self, t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds, hf) -> PlanResult:
         p = self.p
         kF, aF = self.p_final
         ref = self.reference
@@ -430,6 +471,10 @@ class SwingPlanner:
         eqs = [InitialState(kv, ks), FinalState(kv, kF), Continuity(kv),
                InitialState(av, as_), FinalState(av, aF), Continuity(av)]
         vel = [VelocityLimits(kv, ts, self.knee_lim.vel), VelocityLimits(av, ts, self.ankle_lim.vel)]
+        if hf.any():
+            # heel first: −θk + θa ≥ φ_min − θh (linear, exact)
+            one = np.ones(int(hf.sum()))
+            vel.append(LinearClearance(kv, av, ts[hf], -one, one, self.p.heel_first_pitch - thigh[hf]))
         span = max(tf - t0, 1e-9)
         shape = np.sin(np.pi * np.clip((ts - t0) / span, 0, 1))
         tg = ts[ground]

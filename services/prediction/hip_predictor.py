@@ -42,6 +42,7 @@ class Forecast:
     height_mean: np.ndarray
     height_std: np.ndarray
     n_conditioning: int
+    height_prior: np.ndarray | None = None   # the unconditioned mean (the planner's persistence model)
 
     def finite(self) -> bool:
         return bool(np.all(np.isfinite(self.thigh_mean)) and np.all(np.isfinite(self.thigh_std))
@@ -178,7 +179,7 @@ class HipPredictor:
         mean = GK[:, M, :] + self._off                     # (2, n)
         if nc == 0:
             var = self._diag0 + (Kut * GK[:, :M, :]).sum(axis=1)
-            return self._pack(tf, mean, var, 0)
+            return self._pack(tf, mean, var, 0, mean[1])
         # rows of the joint covariance (eq. 25) for the conditioning samples against every sample
         lag2 = np.subtract.outer(tc, tj) ** 2              # (nc, n)
         Sc = (np.exp(self._c * lag2) * self._s2
@@ -190,12 +191,12 @@ class HipPredictor:
         mf = mean[:, nc:] + (X[:, None, :, -1] @ Scf)[:, 0, :]
         var = (self._diag0 + (Kut[:, :, nc:] * GK[:, :M, nc:]).sum(axis=1)
                - (Scf * X[:, :, :-1]).sum(axis=1))
-        return self._pack(tf, mf, var, nc)
+        return self._pack(tf, mf, var, nc, mean[1, nc:])
 
     @staticmethod
-    def _pack(tf, mean, var, nc) -> Forecast:
+    def _pack(tf, mean, var, nc, height_prior) -> Forecast:
         std = np.sqrt(np.maximum(var, 0.0))
-        return Forecast(tf, mean[0], std[0], mean[1], std[1], nc)
+        return Forecast(tf, mean[0], std[0], mean[1], std[1], nc, height_prior)
 
     def unconditioned(self, future_t_s) -> Forecast:
         return self.forecast((), (), (), future_t_s)

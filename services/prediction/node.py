@@ -154,4 +154,5 @@ class PredictionNode(Node):
             hip_height_m=f.height_mean.tolist(), hip_height_std=f.height_std.tolist(), swing=out.swing,
             n_conditioning=f.n_conditioning, cond_time_s=out.cond_t_s.tolist(),
             cond_thigh_angle_deg=(out.cond_thigh_rad * DEG).tolist(), cond_hip_height_m=out.cond_height_m.tolist(),
-            stale=out.stale, note=note, sensor_t=out.sensor_t)
+            stale=out.stale, note=note, sensor_t=out.sensor_t,
+            hip_height_prior_m=f.height_prior.tolist() if f.height_prior is not None else [])
