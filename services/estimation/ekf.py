@@ -42,9 +42,12 @@ Deviations from the paper, and why:
   above a bound, or one sensor gated for too long) is re-initialised at the
   next stance.
 
-The per-step kinematics use :mod:`services.estimation.fastkin`, a scalar
-evaluation of the leg model's own formulas (tested equal to it), because the
-vectorised leg-model calls alone would exceed the 150 µs budget.
+Cost (the step's budget is 150 µs at p99, ``bench/bench_estimation.py``): the per-step kinematics use
+the leg model's scalar fast path (``quat_to_rot9``, ``drot_vec_dq_rows``, ``LegModel.imu_frame_points_fast``
+…; tested equal to its vectorised FK and Jacobians), small quantities are Python floats, and each stage is
+a handful of numpy calls on preallocated buffers: the prediction is one product
+[F B] blockdiag(Σ, σ²) [F B]ᵀ (eqs. 2, 4), the stacked update one Cholesky solve, and the projection
+(see :mod:`~services.estimation.projection`) solves its 2×2 to 6×6 systems in closed form.
 """
 from __future__ import annotations
 
@@ -54,9 +57,8 @@ from typing import Mapping
 
 import numpy as np
 
-from services.common.leg_model import (LegModel, LegParams, drot_vec_dq, quat_to_rot, rot_to_quat,
-                                       rpy_matrix, thigh_angle_from_rot)
-from services.estimation import fastkin as fk
+from services.common.leg_model import (LegModel, LegParams, drot_vec_dq_rows, drot_vec_dq_z, gravity_direction_rows,
+                                       quat_to_rot, quat_to_rot9, rot9_apply, rot_to_quat, rpy_matrix)
 from services.estimation.projection import Projector, spd_solve
 
 G = 9.81
@@ -169,41 +171,72 @@ def quat_right(r) -> list:
 
 # ---------------------------------------------------------------- the dynamics (eq. 1)
 
+def _quat_step(q, phi):
+    """q ⊗ exp(φ); M_R(exp φ) = ∂(q ⊗ exp φ)/∂q as a row-major 16-tuple; ∂(q ⊗ exp φ)/∂φ as its 3 columns."""
+    w, a, b, c = q
+    p0, p1, p2 = phi
+    th2 = p0 * p0 + p1 * p1 + p2 * p2
+    th = math.sqrt(th2)
+    d0 = math.cos(th)
+    s = math.sin(th) / th if th > 1e-8 else 1.0 - th2 / 6.0
+    d1, d2, d3 = s * p0, s * p1, s * p2
+    qn = (w * d0 - a * d1 - b * d2 - c * d3, w * d1 + a * d0 + b * d3 - c * d2,
+          w * d2 - a * d3 + b * d0 + c * d1, w * d3 + a * d2 - b * d1 + c * d0)
+    MR = (d0, -d1, -d2, -d3, d1, d0, d3, -d2, d2, -d3, d0, d1, d3, d2, -d1, d0)
+    # ∂ exp(φ)/∂φ (as quat_exp_jacobian), then M_L(q) times it: the columns are q ⊗ (∂exp/∂φ_j)
+    if th > 1e-4:
+        sj = s
+        c2 = (d0 - s) / th2
+    else:  # series: sin θ/θ ≈ 1 − θ²/6, (cos θ − sin θ/θ)/θ² ≈ −1/3 + θ²/30
+        sj = 1.0 - th2 / 6.0
+        c2 = -1.0 / 3.0 + th2 / 30.0
+    cols = []
+    for j, pj in ((0, p0), (1, p1), (2, p2)):
+        e0 = -sj * pj
+        e1 = c2 * p0 * pj + (sj if j == 0 else 0.0)
+        e2 = c2 * p1 * pj + (sj if j == 1 else 0.0)
+        e3 = c2 * p2 * pj + (sj if j == 2 else 0.0)
+        cols.append((w * e0 - a * e1 - b * e2 - c * e3, a * e0 + w * e1 - c * e2 + b * e3,
+                     b * e0 + c * e1 + w * e2 - a * e3, c * e0 - b * e1 + a * e2 + w * e3))
+    return qn, MR, cols
+
+
 def dynamics(x, gyro, accel, dt: float, g: float = G):
     """f(x, u) of eq. 1 and its Jacobians F = ∂f/∂x (10, 10) and B = ∂f/∂u (10, 6).
 
     f_gyro is q ⊗ exp(ω Δt / 2), the exact integral of a constant body rate;
-    position and velocity use R_OI(q_{t−1}) as eq. 1 does.
+    position and velocity use R_OI(q_{t−1}) as eq. 1 does.  (The reference form of
+    :meth:`LegEKF._predict`, which fills the same F and B into its buffer.)
     """
-    xl = x.tolist() if isinstance(x, np.ndarray) else list(x)
-    q = xl[0:4]
-    phi = (0.5 * dt * gyro[0], 0.5 * dt * gyro[1], 0.5 * dt * gyro[2])
-    dq = quat_exp(phi)
-    MR = quat_right(dq)
-    R = fk.rot(q)
-    aw = fk.matvec(R, accel)
-    aw = (aw[0], aw[1], aw[2] - g)
-    hdt2 = 0.5 * dt * dt
-    xn = np.empty(N)
-    xn[0:4] = [MR[i][0] * q[0] + MR[i][1] * q[1] + MR[i][2] * q[2] + MR[i][3] * q[3] for i in range(4)]
-    xn[4:7] = [xl[4 + i] + dt * xl[7 + i] + hdt2 * aw[i] for i in range(3)]
-    xn[7:10] = [xl[7 + i] + dt * aw[i] for i in range(3)]
-    F = _EYE10.copy()
-    F[IQ, IQ] = MR
-    dRa = np.array(fk.drot(q, accel))               # ∂(R(q) a)/∂q
-    F[IP, IQ] = hdt2 * dRa
-    F[IV, IQ] = dt * dRa
-    F[IP, IV] = _DT_EYE3 if dt == 1e-3 else dt * np.eye(3)
+    xl = x.tolist() if isinstance(x, np.ndarray) else [float(v) for v in x]
+    xn, vals = LegEKF._predict_values(xl, [float(v) for v in gyro], [float(v) for v in accel], dt, g)
+    F = np.eye(N)
     B = np.zeros((N, 6))
-    B[IQ, 0:3] = (np.array(quat_left(q)) @ quat_exp_jacobian(phi)) * (0.5 * dt)
-    Rm = np.array(R).reshape(3, 3)
-    B[IP, 3:6] = hdt2 * Rm
-    B[IV, 3:6] = dt * Rm
-    return xn, F, B
+    full = np.zeros((N, N + 6))
+    full.reshape(-1)[_M_IDX] = np.multiply(vals, _m_scale(dt))
+    F[:, 0:4] = full[:, 0:4]
+    F[IP, IV] = dt * np.eye(3)
+    B[:] = full[:, N:]
+    return np.array(xn), F, B
 
 
-_EYE10 = np.eye(N)
-_DT_EYE3 = 1e-3 * np.eye(3)
+def _m_index() -> np.ndarray:
+    """Flat indices into the (10, 16) buffer [F B] of the entries :meth:`LegEKF._predict_values` fills."""
+    W = N + 6
+    idx = [i * W + j for i in range(4) for j in range(4)]                 # F: ∂q/∂q = M_R(exp φ)
+    idx += [(4 + i) * W + j for i in range(6) for j in range(4)]          # F: ∂(p, v)/∂q = [½Δt²; Δt] ∂(R a)/∂q
+    idx += [i * W + N + j for j in range(3) for i in range(4)]            # B: ∂q/∂ω, by columns
+    idx += [(4 + i) * W + N + 3 + j for i in range(6) for j in range(3)]  # B: ∂(p, v)/∂a = [½Δt² R; Δt R]
+    return np.array(idx, dtype=np.intp)
+
+
+def _m_scale(dt: float) -> np.ndarray:
+    """The factors of those entries: 1 (M_R), ½Δt² and Δt (∂(R a)/∂q), Δt/2 (∂q/∂ω), ½Δt² and Δt (R)."""
+    h = 0.5 * dt * dt
+    return np.array([1.0] * 16 + [h] * 12 + [dt] * 12 + [0.5 * dt] * 12 + [h] * 9 + [dt] * 9)
+
+
+_M_IDX = _m_index()
 
 
 # ---------------------------------------------------------------- stance detection
@@ -255,7 +288,14 @@ class Estimate:
 
 COUNTERS = ("steps", "imu_rejected", "imu_saturated", "joints_rejected", "lidar_invalid", "lidar_rejected",
             "lidar_gated", "lidar_used", "accel_gated", "accel_skipped", "toe_gated", "toe_used", "anchors",
-            "divergences", "reinits", "projection_qp_calls", "projection_qp_failures", "projection_unconverged", "projection_active_set")
+            "divergences", "reinits", "projection_qp_calls", "projection_qp_failures", "projection_unconverged",
+            "projection_active_set", "projection_skipped")
+
+_ZERO6 = [0.0] * 6
+_EPS_RADIAL = 1e-12          # variance kept along q itself so Σ stays positive definite
+_P_ROWS = ([1.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+_QQ_IDX = np.array([i * N + j for i in range(4) for j in range(4)], dtype=np.intp)   # the q block of a (10, 10)
+_DIAG = {n: np.arange(0, n * n, n + 1) for n in range(1, N + 1)}                    # flat diagonal of an (n, n)
 
 
 class LegEKF:
@@ -263,7 +303,6 @@ class LegEKF:
 
     def __init__(self, model: LegModel | None = None, params: EKFParams | None = None):
         self.model = model or LegModel()
-        self.fast = fk.FastLeg(self.model)
         self.params = params or EKFParams()
         self.projector = Projector(unit_block=IQ, solver=self.params.projection_solver)
         self.counters: dict[str, int] = {k: 0 for k in COUNTERS}
@@ -281,18 +320,19 @@ class LegEKF:
         self.ankle = 0.0
         self._consec = {"accel": 0, "lidar": 0, "toe": 0}
         self.last: Estimate | None = None
-        self._F = np.eye(N)
-        self._F_dt = None
         # The thigh's own acceleration makes the tilt error of eq. 8 correlated over ~accel_corr_time_s, not
         # white at 1 kHz: R is scaled by (τ / Δt) so a swing's worth of samples is not over-trusted.
         self._corr = math.sqrt(max(self.params.accel_corr_time_s, self.params.dt) / self.params.dt)
-        # eq. 2, accelerometer part: [½Δt² R; Δt R] σ_a² [·]ᵀ with R Rᵀ = I (unit q after every projection)
-        self._set_qpv(self.params.dt)
-
-    def _set_qpv(self, dt: float) -> None:
-        k = np.array([[dt ** 4 / 4, dt ** 3 / 2], [dt ** 3 / 2, dt ** 2]])
-        self._Qpv = np.kron(k, np.eye(3))
-        self._Qpv_dt = dt
+        # Buffers of the prediction (eqs. 2, 4): M = [F B] (10, 16) and blockdiag(Σ, σ_ω² I, σ_a² I) (16, 16).
+        self._M = np.zeros((N, N + 6))
+        self._M_dt = None
+        self._M_scale = None
+        self._Saug = np.zeros((N + 6, N + 6))
+        self._Saug_sig = None
+        # P = blockdiag(I − q qᵀ, I): the tangent-space projector of the update (see step)
+        self._P = np.eye(N)
+        R_TI = self.model.R_TI
+        self._rti_identity = bool(np.array_equal(R_TI, np.eye(3)))
 
     # -- parameters
     def set_params(self, params: EKFParams) -> None:
@@ -300,8 +340,6 @@ class LegEKF:
         self.params = params
         self.projector.solver = params.projection_solver
         self._corr = math.sqrt(max(params.accel_corr_time_s, params.dt) / params.dt)
-        if params.dt != self._Qpv_dt:
-            self._set_qpv(params.dt)
 
     # -- initialisation
     def _tilt_quat(self, accel) -> np.ndarray:
@@ -330,7 +368,7 @@ class LegEKF:
         x = np.zeros(N)
         x[IQ] = q
         if p is None:
-            c_toe = self.fast.points(self.knee, self.ankle)["toe"]
+            c_toe = self.model.imu_frame_points_fast(self.knee, self.ankle)["toe"]
             p = -quat_to_rot(q) @ np.asarray(c_toe)
         x[IP] = p
         if v is not None:
@@ -358,31 +396,44 @@ class LegEKF:
         self.why_diverged = why
 
     # -- constraints (eqs. 16–20)
-    def constraints(self, c_toe, c_heel, toe_xy: bool):
-        """cons(x) for :class:`Projector`: equalities eqs. 16–18 (= 0), then inequalities eqs. 19–20 (≥ 0)."""
-        cx = self.fast.thigh_x
-        n_eq = 4 if toe_xy else 2
-        z6 = _ZERO6
+    def _cons_values(self, xl: list, c_toe, c_heel, toe_xy: bool):
+        """g (equalities eqs. 16–18 = 0, then inequalities eqs. 19–20 ≥ 0), a function returning ∂g/∂x as a
+        flat row-major list (evaluated only if the projector needs it), and the number of equalities."""
+        q = xl[0:4]
+        w, a, b, c = q
+        R = quat_to_rot9(q)
+        tx = self.model.thigh_x_in_imu3
+        r0, r1, _ = rot9_apply(R, tx)                              # thigh x axis in the world
+        toe = rot9_apply(R, c_toe)
+        pz = xl[6]
+        g = [w * w + a * a + b * b + c * c - 1.0,                  # eq. 16
+             math.atan2(r1, r0)]                                   # eq. 17, the thigh's yaw
+        if toe_xy:                                                 # eq. 18
+            g += (toe[0] + xl[4], toe[1] + xl[5])
+        g += (toe[2] + pz, R[6] * c_heel[0] + R[7] * c_heel[1] + R[8] * c_heel[2] + pz)   # eqs. 19–20
 
-        def cons(x):
-            xl = x.tolist()
-            q = xl[0:4]
-            R = fk.rot(q)
-            r0, r1, _ = fk.matvec(R, cx)                   # thigh x axis in the world
-            dr = fk.drot(q, cx)
+        def jac() -> list:
+            dr0, dr1, _ = drot_vec_dq_rows(q, tx)
             den = r0 * r0 + r1 * r1
-            toe = fk.matvec(R, c_toe)
-            Jt = fk.drot(q, c_toe)
-            g = [q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3] - 1.0,   # eq. 16
-                 math.atan2(r1, r0)]                                          # eq. 17, the thigh's yaw
-            J = [[2 * q[0], 2 * q[1], 2 * q[2], 2 * q[3]] + z6,
-                 [(r0 * dr[1][i] - r1 * dr[0][i]) / den for i in range(4)] + z6]
-            if toe_xy:                                                        # eq. 18
-                g += [toe[0] + xl[4], toe[1] + xl[5]]
-                J += [Jt[0] + _UNIT_P[0], Jt[1] + _UNIT_P[1]]
-            g += [toe[2] + xl[6], R[6] * c_heel[0] + R[7] * c_heel[1] + R[8] * c_heel[2] + xl[6]]   # eqs. 19–20
-            J += [Jt[2] + _UNIT_P[2], fk.drot(q, c_heel)[2] + _UNIT_P[2]]
-            return g, np.array(J), n_eq
+            J = [2 * w, 2 * a, 2 * b, 2 * c, *_ZERO6,
+                 (r0 * dr1[0] - r1 * dr0[0]) / den, (r0 * dr1[1] - r1 * dr0[1]) / den,
+                 (r0 * dr1[2] - r1 * dr0[2]) / den, (r0 * dr1[3] - r1 * dr0[3]) / den, *_ZERO6]
+            Jh = drot_vec_dq_z(q, c_heel)
+            if toe_xy:
+                Jt0, Jt1, Jt2 = drot_vec_dq_rows(q, c_toe)
+                J += (*Jt0, *_P_ROWS[0], *Jt1, *_P_ROWS[1], *Jt2, *_P_ROWS[2], *Jh, *_P_ROWS[2])
+            else:
+                J += (*drot_vec_dq_z(q, c_toe), *_P_ROWS[2], *Jh, *_P_ROWS[2])
+            return J
+
+        return g, jac, (4 if toe_xy else 2)
+
+    def constraints(self, c_toe, c_heel, toe_xy: bool):
+        """cons(x) for :class:`Projector`: equalities eqs. 16–18 (= 0), then inequalities eqs. 19–20 (≥ 0);
+        returns (g, J (n, 10) array, n_eq)."""
+        def cons(x):
+            g, jac, n_eq = self._cons_values(x.tolist(), c_toe, c_heel, toe_xy)
+            return g, np.array(jac()).reshape(len(g), N), n_eq
 
         return cons
 
@@ -392,11 +443,19 @@ class LegEKF:
         The quaternion is first normalised: with Σ q = ε q (kept by :meth:`step`) the radial move is
         exactly the Σ⁻¹-nearest point for eq. 16 alone, and it leaves the QP well conditioned (a radial
         residual would cost ~1/ε in the metric).  Eq. 16 stays in the QP, linearised, so the other
-        corrections keep |q| = 1 to first order.
+        corrections keep |q| = 1 to first order.  When the state then satisfies every constraint to the
+        projector's tolerance the QP is skipped (counted in ``projection_skipped``).
         """
-        x = x.copy()
-        x[IQ] /= math.sqrt(float(x[IQ] @ x[IQ]))
-        return self.projector.project(x, Sigma, self.constraints(c_toe, c_heel, toe_xy))
+        xl = x.tolist()
+        w, a, b, c = xl[0:4]
+        s = 1.0 / math.sqrt(w * w + a * a + b * b + c * c)
+        xl[0], xl[1], xl[2], xl[3] = w * s, a * s, b * s, c * s
+        cv = self._cons_values
+
+        def cons(xx):              # ∂g/∂x lazily, as a function returning a flat list (see Projector.project)
+            return cv(xx.tolist(), c_toe, c_heel, toe_xy)
+
+        return self.projector.project(np.array(xl), Sigma, cons)
 
     # -- one 1 kHz sample
     def step(self, t: float, gyro, accel, knee: float, ankle: float, lidar_range: float | None,
@@ -405,19 +464,21 @@ class LegEKF:
         pr = self.params
         C = self.counters
         C["steps"] += 1
+        isfinite = math.isfinite
 
         # ---- input validation (before any update)
         try:
-            g3 = [float(v) for v in gyro]
-            a3 = [float(v) for v in accel]
-            imu_ok = len(g3) == 3 and len(a3) == 3 and all(map(math.isfinite, g3 + a3))
+            g0, g1, g2 = map(float, gyro)
+            a0, a1, a2 = map(float, accel)
+            imu_ok = (isfinite(g0) and isfinite(g1) and isfinite(g2)
+                      and isfinite(a0) and isfinite(a1) and isfinite(a2))
         except (TypeError, ValueError):
             imu_ok = False
         if not imu_ok:
-            g3 = a3 = [0.0, 0.0, 0.0]
+            g0 = g1 = g2 = a0 = a1 = a2 = 0.0
         try:
             knee, ankle = float(knee), float(ankle)
-            joints_ok = math.isfinite(knee) and math.isfinite(ankle) and -0.6 < knee < 2.6 and -1.2 < ankle < 1.2
+            joints_ok = isfinite(knee) and isfinite(ankle) and -0.6 < knee < 2.6 and -1.2 < ankle < 1.2
         except (TypeError, ValueError):
             joints_ok = False
         if joints_ok:
@@ -425,10 +486,11 @@ class LegEKF:
         else:
             C["joints_rejected"] += 1                      # keep the last valid encoder values
         knee, ankle = self.knee, self.ankle
-        c = self.fast.points(knee, ankle)
+        c = self.model.imu_frame_points_fast(knee, ankle)
+        c_toe = c["toe"]
 
         if not self.initialized:
-            self.reset(a3 if imu_ok else None)
+            self.reset([a0, a1, a2] if imu_ok else None)
 
         # ---- stance timing and re-anchoring of the step frame
         if stance and not self.stance:
@@ -450,56 +512,64 @@ class LegEKF:
             self.anchored_this_stance = True
             if self.diverged:
                 C["reinits"] += 1
-                self.reset(a3 if imu_ok else None)
+                self.reset([a0, a1, a2] if imu_ok else None)
             else:
-                self._anchor(c["toe"])
+                self._anchor(c_toe)
 
         # ---- predict (eqs. 1–4)
         sat = bool(imu_saturated)
+        grav = pr.gravity
         if imu_ok:
-            gn = math.sqrt(g3[0] * g3[0] + g3[1] * g3[1] + g3[2] * g3[2])
-            an = math.sqrt(a3[0] * a3[0] + a3[1] * a3[1] + a3[2] * a3[2])
+            gn = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+            an = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
             sat = sat or gn >= pr.gyro_range or an >= pr.accel_range
             if sat:
                 C["imu_saturated"] += 1                    # clipped rates: trust the prediction less
-            sg = pr.sigma_gyro * (100.0 if sat else 1.0)
-            sa = pr.sigma_accel * (100.0 if sat else 1.0)
+                sg, sa = pr.sigma_gyro * 100.0, pr.sigma_accel * 100.0
+            else:
+                sg, sa = pr.sigma_gyro, pr.sigma_accel
         else:
             C["imu_rejected"] += 1
             # Coast: no rotation, gravity only, with a process noise that says we learnt nothing.
-            gn, an = 0.0, pr.gravity
+            gn, an = 0.0, grav
             sg, sa = 10.0 * pr.sigma_gyro + 0.5, 10.0 * pr.sigma_accel + 5.0
-            R0 = fk.rot(self.x[0:4].tolist())
-            a3 = [R0[6] * pr.gravity, R0[7] * pr.gravity, R0[8] * pr.gravity]
-        x, F, Bq = self._predict(g3, a3, pr.dt, pr.gravity)
-        Sigma = F @ self.Sigma @ F.T                        # eq. 4
-        Sigma[IQ, IQ] += (sg * sg) * (Bq @ Bq.T)            # eq. 2: gyro part ∂f/∂ω σ_ω² ∂f/∂ωᵀ
-        Sigma[4:10, 4:10] += (sa * sa) * self._Qpv          # eq. 2: accelerometer part (R Rᵀ = I)
+            R0 = quat_to_rot9(self.x[0:4].tolist())
+            a0, a1, a2 = R0[6] * grav, R0[7] * grav, R0[8] * grav
+        xl = self._predict((g0, g1, g2), (a0, a1, a2), pr.dt, grav)
+        Sigma = self._predict_cov(sg, sa)
 
         # ---- updates (eqs. 5–15), stacked; each block gated on its own first
-        xl = x.tolist()
         q = xl[0:4]
-        R = fk.rot(q)
-        Hs, ys, rs, blocks = [], [], [], []
+        R = quat_to_rot9(q)
+        H: list = []                                       # stacked rows, flat (m × 10)
+        ys: list = []
+        rs: list = []
+        blocks: list = []                                  # [name, first row, rows, accepted, gate]
 
-        if imu_ok and not sat and an > 0.2 * pr.gravity:
+        if imu_ok and not sat and an > 0.2 * grav:
             # eq. 8: normalised accelerometer against the third row of R_OI, expressed in thigh axes
             # (R_TI z vs R_TI h, a constant rotation) so that R can be diagonal there: the thigh's own
             # acceleration (swing about the hip, stance about the ankle) lies in its sagittal x–z plane,
             # so only those two axes get the dynamic inflation; the lateral axis keeps σ_a/g.
             # The sensor noise is white (σ_a/g per sample); the dynamic part is correlated over
             # accel_corr_time_s, hence its √(τ/Δt) scaling.
-            s_lat = pr.sigma_accel / pr.gravity
-            s_dyn = (pr.accel_dyn_gain * abs(an - pr.gravity) + pr.accel_gyro_gain * gn) / pr.gravity * self._corr
-            s_sag = math.sqrt(s_lat * s_lat + s_dyn * s_dyn)
-            Jg = fk.gravity_jac(q)
-            e = (a3[0] / an - R[6], a3[1] / an - R[7], a3[2] / an - R[8])
-            T = self.fast.RTI
-            H1 = [[T[3 * i] * Jg[0][j] + T[3 * i + 1] * Jg[1][j] + T[3 * i + 2] * Jg[2][j] for j in range(4)]
-                  + _ZERO6 for i in range(3)]
-            y1 = list(fk.matvec(T, e))
-            self._add("accel", H1, y1, [s_sag * s_sag, s_lat * s_lat, s_sag * s_sag], pr.gate_accel,
-                      Hs, ys, rs, blocks)
+            s_lat = pr.sigma_accel / grav
+            s_dyn = (pr.accel_dyn_gain * abs(an - grav) + pr.accel_gyro_gain * gn) / grav * self._corr
+            v_sag = s_lat * s_lat + s_dyn * s_dyn
+            v_lat = s_lat * s_lat
+            Jg0, Jg1, Jg2 = gravity_direction_rows(q)
+            e = (a0 / an - R[6], a1 / an - R[7], a2 / an - R[8])
+            if self._rti_identity:
+                H += Jg0 + _ZERO6 + Jg1 + _ZERO6 + Jg2 + _ZERO6
+                ys += e
+            else:
+                T = self.model.R_TI9
+                for i in (0, 3, 6):
+                    t0, t1, t2 = T[i], T[i + 1], T[i + 2]
+                    H += [t0 * Jg0[j] + t1 * Jg1[j] + t2 * Jg2[j] for j in range(4)] + _ZERO6
+                ys += rot9_apply(T, e)
+            rs += (v_sag, v_lat, v_sag)
+            blocks.append(["accel", 0, 3, True, pr.gate_accel])
         else:
             C["accel_skipped"] += 1
 
@@ -511,71 +581,86 @@ class LegEKF:
                 lr = math.nan
             if not lidar_valid:
                 C["lidar_invalid"] += 1                    # dropout: skip this update
-            elif not (math.isfinite(lr) and pr.lidar_min_m <= lr <= pr.lidar_max_m):
+            elif not (isfinite(lr) and pr.lidar_min_m <= lr <= pr.lidar_max_m):
                 C["lidar_rejected"] += 1
             else:
-                ell, dq_, dpz = self.fast.lidar(q, R, xl[6])   # eq. 10
-                if math.isfinite(ell):
-                    H2 = [dq_ + [0.0, 0.0, dpz, 0.0, 0.0, 0.0]]
+                ell, dq_, dpz = self.model.lidar_length_fast(q, R, xl[6])   # eq. 10
+                if isfinite(ell):
                     lidar_ok = True
-                    self._add("lidar", H2, [lr - ell], pr.sigma_lidar ** 2, pr.gate_lidar, Hs, ys, rs, blocks)
+                    blocks.append(["lidar", len(ys), 1, True, pr.gate_lidar])
+                    H += dq_ + [0.0, 0.0, dpz, 0.0, 0.0, 0.0]
+                    ys.append(lr - ell)
+                    rs.append(pr.sigma_lidar ** 2)
                 else:
                     C["lidar_rejected"] += 1
 
         if toe_active:
-            ct = c["toe"]                                  # eq. 12: toe at the origin, z3 = 0
-            toe = fk.matvec(R, ct)
-            Jt = fk.drot(q, ct)
-            H3 = [Jt[i] + _UNIT_P[i] for i in range(3)]
-            y3 = [-(toe[i] + xl[4 + i]) for i in range(3)]
-            self._add("toe", H3, y3, pr.sigma_foot ** 2, pr.gate_toe, Hs, ys, rs, blocks)
+            toe = rot9_apply(R, c_toe)                     # eq. 12: toe at the origin, z3 = 0
+            Jt0, Jt1, Jt2 = drot_vec_dq_rows(q, c_toe)
+            blocks.append(["toe", len(ys), 3, True, pr.gate_toe])
+            H += Jt0 + _P_ROWS[0] + Jt1 + _P_ROWS[1] + Jt2 + _P_ROWS[2]
+            ys += (-(toe[0] + xl[4]), -(toe[1] + xl[5]), -(toe[2] + xl[6]))
+            vf = pr.sigma_foot ** 2
+            rs += (vf, vf, vf)
 
-        if Hs:
-            H = np.array(Hs)
-            PHt = Sigma @ H.T
-            S = H @ PHt
-            S[_diag(len(rs))] += rs
-            if not self._gate_all(S, ys, blocks):
-                keep = [i for b in blocks if b[3] for i in range(b[1], b[1] + b[2])]
-                H, PHt, S = H[keep], PHt[:, keep], S[np.ix_(keep, keep)]
-                ys = [ys[i] for i in keep]
-                rs = [rs[i] for i in keep]
         # Σ is kept on the tangent space of the unit quaternion, P = I − q qᵀ (q block).  The homogeneous
         # R(q) of the leg model makes every Jacobian partly radial (∂(R c)/∂q · q = 2 R c), so p and v pick
         # up correlations with the radial direction, whose variance is ~0; the Σ⁻¹-metric projection of
         # eq. 16 would then "fix" |q| = 1 by moving p, v and the tilt.  With Σ q = ε q it is the plain
         # radial normalisation.  P is folded into the Joseph form: P(I − KH) Σ (·)ᵀ + PK R (PK)ᵀ.
-        K = None
-        if Hs and ys:
-            r = np.array(rs)
-            try:
-                K = spd_solve(S, PHt.T).T                  # eq. 5
-            except (np.linalg.LinAlgError, ValueError):
-                self._diverge("innovation covariance not positive definite")
-        if K is not None:
-            x = x + K @ np.array(ys)                       # eq. 6
-        qv = x[IQ] / math.sqrt(float(x[IQ] @ x[IQ]))
-        qq = np.outer(qv, qv)
-        if K is not None:
-            K[0:4] -= np.outer(qv, qv @ K[0:4])
-            A = _EYE10 - K @ H
-            A[IQ, IQ] -= qq
-            Sigma = A @ Sigma @ A.T + (K * r) @ K.T        # eq. 7, Joseph form (with P)
+        x = None
+        Kt = None
+        if blocks:
+            m = len(ys)
+            Hm = np.array(H).reshape(m, N)
+            PHt = Sigma @ Hm.T
+            S = Hm @ PHt
+            S.reshape(-1)[_DIAG[m]] += rs
+            if not self._gate_all(S.tolist(), ys, blocks):
+                keep = [i for b in blocks if b[3] for i in range(b[1], b[1] + b[2])]
+                if keep:
+                    Hm, PHt, S = Hm[keep], PHt[:, keep], S[np.ix_(keep, keep)]
+                    ys = [ys[i] for i in keep]
+                    rs = [rs[i] for i in keep]
+                else:
+                    ys = []
+            if ys:
+                try:
+                    Kt = spd_solve(S, PHt.T)               # eq. 5, Kᵀ = S⁻¹ H Σ
+                except (np.linalg.LinAlgError, ValueError):
+                    self._diverge("innovation covariance not positive definite")
+        if Kt is not None:
+            x = np.array(xl) + np.dot(ys, Kt)              # eq. 6
+            xl = x.tolist()
+        w, a, b, cq = xl[0:4]
+        s = 1.0 / math.sqrt(w * w + a * a + b * b + cq * cq)
+        w, a, b, cq = w * s, a * s, b * s, cq * s
+        qq = (w * w, w * a, w * b, w * cq, a * w, a * a, a * b, a * cq,
+              b * w, b * a, b * b, b * cq, cq * w, cq * a, cq * b, cq * cq)
+        P = self._P
+        P.reshape(-1)[_QQ_IDX] = (1.0 - qq[0], -qq[1], -qq[2], -qq[3], -qq[4], 1.0 - qq[5], -qq[6], -qq[7],
+                                 -qq[8], -qq[9], 1.0 - qq[10], -qq[11], -qq[12], -qq[13], -qq[14], 1.0 - qq[15])
+        if Kt is not None:
+            PK = P @ Kt.T
+            A = P - PK @ Hm
+            Sigma = A @ Sigma @ A.T + (PK * rs) @ PK.T     # eq. 7, Joseph form (with P)
         else:
-            A = _EYE10.copy()
-            A[IQ, IQ] -= qq
-            Sigma = A @ Sigma @ A
-        Sigma[IQ, IQ] += _EPS_RADIAL * qq
+            x = np.array(xl)
+            Sigma = P @ Sigma @ P
+        Sigma.reshape(-1)[_QQ_IDX] += [_EPS_RADIAL * v for v in qq]
         Sigma = 0.5 * (Sigma + Sigma.T)
-        lidar_used = lidar_ok and all(b[3] for b in blocks if b[0] == "lidar")
-        if lidar_used:
-            C["lidar_used"] += 1
-        if toe_active and any(b[3] for b in blocks if b[0] == "toe"):
-            C["toe_used"] += 1
+        lidar_used = False
+        for b_ in blocks:
+            if b_[0] == "lidar":
+                lidar_used = lidar_ok and b_[3]
+                if lidar_used:
+                    C["lidar_used"] += 1
+            elif b_[0] == "toe" and b_[3]:
+                C["toe_used"] += 1
 
         # ---- constraint projection (eqs. 16–23)
         try:
-            x = self.project(x, Sigma, c["toe"], c["heel"], toe_active)
+            x = self.project(x, Sigma, c_toe, c["heel"], toe_active)
         except (np.linalg.LinAlgError, ValueError):
             self._diverge("singular covariance in the projection")
             x = x.copy()
@@ -586,14 +671,19 @@ class LegEKF:
         C["projection_qp_failures"] = ps.qp_failures
         C["projection_unconverged"] = ps.unconverged
         C["projection_active_set"] = ps.active_set_solves
+        C["projection_skipped"] = ps.skipped
 
         # ---- divergence checks
-        if not (math.isfinite(float(x.sum())) and math.isfinite(float(Sigma.sum()))):
+        xl = x.tolist()
+        cov = Sigma.diagonal().copy()
+        if not (isfinite(sum(xl)) and isfinite(_add_reduce(Sigma, None))):
             self._diverge("non-finite state")
-            self.reset(a3 if imu_ok else None)             # NaN cannot be propagated; anchor again at stance
+            self.reset([a0, a1, a2] if imu_ok else None)   # NaN cannot be propagated; anchor again at stance
             x, Sigma = self.x, self.Sigma
+            xl = x.tolist()
+            cov = Sigma.diagonal().copy()
         else:
-            pos_var = max(Sigma[4, 4], Sigma[5, 5], Sigma[6, 6])
+            pos_var = max(cov[4], cov[5], cov[6])
             if pos_var > pr.max_pos_std_m ** 2:
                 self._diverge(f"position std {math.sqrt(pos_var):.2f} m")
             for k, n in self._consec.items():
@@ -601,28 +691,23 @@ class LegEKF:
                     self._diverge(f"{k} innovations gated {n} times in a row")
         self.x, self.Sigma, self.t = x, Sigma, t
 
-        est = self._estimate(t, c, toe_active, lidar_used, knee, ankle)
+        est = self._estimate(t, c, toe_active, lidar_used, knee, ankle, xl, cov)
         self.last = est
         return est
 
-    def _add(self, name, H, y, r, gate, Hs, ys, rs, blocks) -> None:
-        """Stack one observation block; [name, first row, rows, accepted, gate]."""
-        blocks.append([name, len(ys), len(y), True, gate])
-        Hs.extend(H)
-        ys.extend(y)
-        rs.extend(r if isinstance(r, list) else [r] * len(y))
-
-    def _gate_all(self, S: np.ndarray, ys: list, blocks: list) -> bool:
+    def _gate_all(self, S: list, ys: list, blocks: list) -> bool:
         """Mahalanobis gate of each block, d² = yᵀ (H Σ Hᵀ + R)⁻¹ y ≤ gate (the diagonal block of S).
 
         Marks rejected blocks and counts them; True when every block passed.
         """
-        Sl = S.tolist()
         ok = True
         for b in blocks:
             name, i0, n, _, gate = b
-            blk = [row[i0:i0 + n] for row in Sl[i0:i0 + n]]
-            d2 = _mahalanobis(blk, ys[i0:i0 + n])
+            if n == 1:
+                y = ys[i0]
+                d2 = y * y / S[i0][i0]
+            else:
+                d2 = _mahalanobis3(S[i0][i0:i0 + 3], S[i0 + 1][i0:i0 + 3], S[i0 + 2][i0:i0 + 3], ys[i0:i0 + 3])
             if d2 <= gate:                                 # NaN fails too
                 self._consec[name] = 0
             else:
@@ -631,78 +716,98 @@ class LegEKF:
                 self._consec[name] += 1
         return ok
 
-    def _predict(self, gyro, accel, dt: float, g: float):
-        """f(x, u) of eq. 1, F = ∂f/∂x, and ∂f_q/∂ω (4, 3) — the cheap form of :func:`dynamics`."""
-        xl = self.x.tolist()
+    @staticmethod
+    def _predict_values(xl: list, gyro, accel, dt: float, g: float):
+        """f(x, u) of eq. 1 (a list) and the 70 entries of [F B] that depend on (x, u), in ``_M_IDX`` order
+        and without their factors ``_m_scale(dt)``."""
         q = xl[0:4]
-        phi = (0.5 * dt * gyro[0], 0.5 * dt * gyro[1], 0.5 * dt * gyro[2])
-        dq = quat_exp(phi)
-        MR = quat_right(dq)
-        R = fk.rot(q)
-        aw = fk.matvec(R, accel)
-        aw = (aw[0], aw[1], aw[2] - g)
+        qn, MR, Bq = _quat_step(q, (0.5 * dt * gyro[0], 0.5 * dt * gyro[1], 0.5 * dt * gyro[2]))
+        R = quat_to_rot9(q)
+        a0, a1, a2 = accel
+        aw0 = R[0] * a0 + R[1] * a1 + R[2] * a2
+        aw1 = R[3] * a0 + R[4] * a1 + R[5] * a2
+        aw2 = R[6] * a0 + R[7] * a1 + R[8] * a2 - g
         hdt2 = 0.5 * dt * dt
-        xn = np.array([MR[i][0] * q[0] + MR[i][1] * q[1] + MR[i][2] * q[2] + MR[i][3] * q[3] for i in range(4)]
-                      + [xl[4 + i] + dt * xl[7 + i] + hdt2 * aw[i] for i in range(3)]
-                      + [xl[7 + i] + dt * aw[i] for i in range(3)])
-        F = self._F
-        if self._F_dt != dt:
-            F[IP, IV] = dt * np.eye(3)
-            self._F_dt = dt
-        dRa = fk.drot(q, accel)
-        F[0:4, 0:4] = MR
-        F[4:10, 0:4] = [[hdt2 * v for v in row] for row in dRa] + [[dt * v for v in row] for row in dRa]
-        Bq = np.array(quat_left(q)) @ quat_exp_jacobian(phi)
-        Bq *= 0.5 * dt
-        return xn, F, Bq
+        px, py, pz, vx, vy, vz = xl[4:10]
+        xn = [*qn, px + dt * vx + hdt2 * aw0, py + dt * vy + hdt2 * aw1, pz + dt * vz + hdt2 * aw2,
+              vx + dt * aw0, vy + dt * aw1, vz + dt * aw2]
+        d0, d1, d2 = drot_vec_dq_rows(q, accel)           # ∂(R(q) a)/∂q
+        c0, c1, c2 = Bq
+        # unscaled, in _M_IDX order (the factors are _m_scale(dt))
+        return xn, [*MR, *d0, *d1, *d2, *d0, *d1, *d2, *c0, *c1, *c2, *R, *R]
+
+    def _predict(self, gyro, accel, dt: float, g: float) -> list:
+        """Eq. 1 from ``self.x``: returns f(x, u) as a list and fills the buffer ``_M`` = [F B] (eqs. 2, 4)."""
+        xn, vals = self._predict_values(self.x.tolist(), gyro, accel, dt, g)
+        M = self._M
+        if self._M_dt != dt:
+            M[:, 0:N] = np.eye(N)
+            M[IP, IV] = dt * np.eye(3)
+            self._M_scale = _m_scale(dt)
+            self._M_dt = dt
+        M.reshape(-1)[_M_IDX] = np.multiply(vals, self._M_scale)
+        return xn
+
+    def _predict_cov(self, sg: float, sa: float) -> np.ndarray:
+        """Eq. 4 with Q of eq. 2, Σ⁻ = F Σ Fᵀ + B diag(σ_ω² I, σ_a² I) Bᵀ, as one product
+        [F B] blockdiag(Σ, σ_ω² I, σ_a² I) [F B]ᵀ of the buffers filled by :meth:`_predict`."""
+        Sa = self._Saug
+        if self._Saug_sig != (sg, sa):
+            Sa[_SAUG_DIAG] = (sg * sg,) * 3 + (sa * sa,) * 3
+            self._Saug_sig = (sg, sa)
+        Sa[0:N, 0:N] = self.Sigma
+        M = self._M
+        return M @ Sa @ M.T
 
     def _anchor(self, c_toe) -> None:
         """Re-anchor the step frame: the stance toe becomes the origin (x, y only; the ground stays z = 0)."""
-        toe = fk.matvec(fk.rot(self.x[0:4].tolist()), c_toe)
+        toe = rot9_apply(quat_to_rot9(self.x[0:4].tolist()), c_toe)
         self.x = self.x.copy()
         self.x[4] = -toe[0]
         self.x[5] = -toe[1]
         self.counters["anchors"] += 1
 
-    def _estimate(self, t, c, toe_active, lidar_used, knee, ankle) -> Estimate:
-        xl = self.x.tolist()
-        q, p = xl[0:4], xl[4:7]
-        R = fk.rot(q)
+    def _estimate(self, t, c, toe_active, lidar_used, knee, ankle, xl=None, cov=None) -> Estimate:
+        if xl is None:
+            xl = self.x.tolist()
+        if cov is None:
+            cov = self.Sigma.diagonal().copy()
+        q = xl[0:4]
+        p0, p1, p2 = xl[4:7]
+        R = quat_to_rot9(q)
+        m = self.model
         pts = {}
-        for k, ck in list(c.items()) + [("hip", self.fast.hip), ("lidar", self.fast.lid)]:
-            w = fk.matvec(R, ck)
-            pts[k] = (p[0] + w[0], p[1] + w[1], p[2] + w[2])
-        pts["imu"] = tuple(p)
-        # thigh angle of leg_model.thigh_angle_from_rot: femur = −(thigh z axis) = −R R_TIᵀ e_z
-        fz = self.fast.femur
-        f = fk.matvec(R, fz)
-        return Estimate(t=t, q=self.x[IQ].copy(), p=self.x[IP].copy(), v=self.x[IV].copy(), points=pts,
-                        thigh_angle=math.atan2(f[0], -f[2]), hip_height=pts["hip"][2],
-                        cov_diag=self.Sigma.diagonal().copy(), stance=self.stance, toe_active=toe_active,
+        for k, ck in (("knee", c["knee"]), ("ankle", c["ankle"]), ("heel", c["heel"]), ("toe", c["toe"]),
+                      ("hip", m.hip_in_imu3), ("lidar", m.lidar_in_imu3)):
+            w0, w1, w2 = rot9_apply(R, ck)
+            pts[k] = (p0 + w0, p1 + w1, p2 + w2)
+        pts["imu"] = (p0, p1, p2)
+        x = self.x.copy()                                  # one copy; q, p, v are views of it
+        return Estimate(t=t, q=x[0:4], p=x[4:7], v=x[7:10], points=pts,
+                        thigh_angle=m.thigh_angle_fast(R), hip_height=pts["hip"][2],
+                        cov_diag=cov, stance=self.stance, toe_active=toe_active,
                         lidar_used=lidar_used, knee=knee, ankle=ankle)
 
 
-_ZERO6 = [0.0] * 6
-_EPS_RADIAL = 1e-12          # variance kept along q itself so Σ stays positive definite
-_UNIT_P = ([1.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
-_DIAG = {n: np.diag_indices(n) for n in range(1, 11)}
+_SAUG_DIAG = (np.arange(N, N + 6), np.arange(N, N + 6))
+_add_reduce = np.add.reduce
 
 
-def _diag(n: int):
-    return _DIAG[n]
+def _mahalanobis3(r0, r1, r2, y) -> float:
+    """yᵀ S⁻¹ y for a 3×3 SPD S given by its rows, in closed form (numpy's solve costs more than the rest)."""
+    a, b, c = r0
+    d, e, f = r1
+    g, h, i = r2
+    A, B, Cc = e * i - f * h, -(d * i - f * g), d * h - e * g
+    det = a * A + b * B + c * Cc
+    y0, y1, y2 = y
+    return (y0 * (A * y0 - (b * i - c * h) * y1 + (b * f - c * e) * y2)
+            + y1 * (B * y0 + (a * i - c * g) * y1 - (a * f - c * d) * y2)
+            + y2 * (Cc * y0 - (a * h - b * g) * y1 + (a * e - b * d) * y2)) / det
 
 
 def _mahalanobis(S: list, y: list) -> float:
-    """yᵀ S⁻¹ y for a 1×1 or 3×3 SPD S, in closed form (numpy's solve costs more than the rest)."""
+    """yᵀ S⁻¹ y for a 1×1 or 3×3 SPD S (lists), in closed form."""
     if len(y) == 1:
         return y[0] * y[0] / S[0][0]
-    (a, b, c), (d, e, f), (g, h, i) = S
-    A, B, Cc = e * i - f * h, -(d * i - f * g), d * h - e * g
-    det = a * A + b * B + c * Cc
-    inv = ((A, -(b * i - c * h), b * f - c * e),
-           (B, a * i - c * g, -(a * f - c * d)),
-           (Cc, -(a * h - b * g), a * e - b * d))
-    y0, y1, y2 = y
-    return (y0 * (inv[0][0] * y0 + inv[0][1] * y1 + inv[0][2] * y2)
-            + y1 * (inv[1][0] * y0 + inv[1][1] * y1 + inv[1][2] * y2)
-            + y2 * (inv[2][0] * y0 + inv[2][1] * y1 + inv[2][2] * y2)) / det
+    return _mahalanobis3(S[0], S[1], S[2], y)

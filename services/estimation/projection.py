@@ -7,9 +7,13 @@ The QP of eq. 21,
 with the constraints linearised at x̂, is the paper's single solve (phase 1).
 Design choice, for the 150 µs step budget:
 
+* a state that already satisfies every constraint to ``tol`` is returned as it
+  is: no QP (counted in ``stats.skipped``);
 * with only equalities (and inequalities that stay satisfied) the QP has the
   closed-form KKT solution ``x = x̂ − Σ Aᵀ (A Σ Aᵀ)⁻¹ (A x̂ − b)``, which needs
-  no Σ⁻¹ at all (one 2×2 to 4×4 Cholesky);
+  no Σ⁻¹ at all (one 2×2 to 4×4 Cholesky, in Python floats: :func:`chol_solve`);
+  Σ Jᵀ and J Σ Jᵀ are formed once over all rows, so every active set below is
+  a sub-block of them;
 * when an inequality (toe / heel above the ground, eqs. 19–20) would be
   violated, the QP is still solved exactly: with two inequalities the
   active-set candidates can be enumerated (≤ 3 more closed-form KKT solves,
@@ -28,8 +32,9 @@ equalities and active inequalities, until the *nonlinear* constraints hold to
 ``tol`` (5e-10).  So the published estimate is feasible to 1e-9 — unit
 quaternion, zero yaw, toe x, y = 0, toe and heel z ≥ 0 — not only to first
 order.  The residual after phase 1 is second order in the correction (≈1e-8
-at 1 kHz), so phase 2 usually takes one step and moves the estimate by that
-much.  With a unit-quaternion block every iterate is renormalised: the radial
+at 1 kHz), so phase 2 usually only checks it (its Jacobians are then never
+evaluated: ``cons`` may return them lazily); on a synthetic walk ~5 % of the
+steps need a Newton step.  With a unit-quaternion block every iterate is renormalised: the radial
 move is the exact Σ⁻¹-nearest fix of eq. 16 when Σ q ≈ 0, as the EKF keeps it.
 """
 from __future__ import annotations
@@ -42,8 +47,8 @@ import numpy as np
 import piqp
 from scipy.linalg.lapack import dposv as _dposv
 
-# cons(x) -> (g: list[float], J: ndarray (n_eq + n_in, n), n_eq): equalities g[:n_eq] = 0,
-# inequalities g[n_eq:] ≥ 0.
+# cons(x) -> (g: list[float], J, n_eq): equalities g[:n_eq] = 0, inequalities g[n_eq:] ≥ 0; J = ∂g/∂x as an
+# (n_eq + n_in, n) array, a flat row-major list, or a function returning either (lazy).
 Constraints = Callable[[np.ndarray], tuple[list, np.ndarray, int]]
 
 
@@ -59,6 +64,7 @@ class ProjectionStats:
     active_set_solves: int = 0  # inequality cases solved by closed-form active-set enumeration
     unconverged: int = 0        # projections left with a violation above 1e-6
     max_violation: float = 0.0  # of the last projection
+    skipped: int = 0            # calls whose input already satisfied every constraint to tol (no QP)
 
 
 def spd_solve(M: np.ndarray, rhs: np.ndarray) -> np.ndarray:
@@ -80,6 +86,66 @@ def _violation(g: list, n_eq: int, active: list) -> float:
         if e > v:
             v = e
     return v
+
+
+def chol_solve(M: list, b: list) -> list:
+    """M⁻¹ b for a small SPD M (rows as lists, n ≤ ~6) by a closed-form Cholesky in Python floats.
+
+    For the projection's 1×1 to 6×6 KKT systems a LAPACK call costs more than the arithmetic.  Raises
+    ``LinAlgError`` when a pivot is not positive, as ``dposv`` does.
+    """
+    n = len(b)
+    if n == 1:
+        d = M[0][0]
+        if not d > 0.0:
+            raise np.linalg.LinAlgError("matrix not positive definite")
+        return [b[0] / d]
+    if n == 2:
+        a, c = M[0][0], M[1][1]
+        bb = M[1][0]
+        det = a * c - bb * bb
+        if not (a > 0.0 and det > 0.0):
+            raise np.linalg.LinAlgError("matrix not positive definite")
+        return [(c * b[0] - bb * b[1]) / det, (a * b[1] - bb * b[0]) / det]
+    L = [[0.0] * n for _ in range(n)]
+    for j in range(n):
+        Lj = L[j]
+        d = M[j][j]
+        for k in range(j):
+            d -= Lj[k] * Lj[k]
+        if not d > 0.0:
+            raise np.linalg.LinAlgError("matrix not positive definite")
+        d = math.sqrt(d)
+        Lj[j] = d
+        for i in range(j + 1, n):
+            Li = L[i]
+            v = M[i][j]
+            for k in range(j):
+                v -= Li[k] * Lj[k]
+            Li[j] = v / d
+    y = [0.0] * n
+    for i in range(n):                     # L y = b
+        Li = L[i]
+        v = b[i]
+        for k in range(i):
+            v -= Li[k] * y[k]
+        y[i] = v / Li[i]
+    for i in range(n - 1, -1, -1):         # Lᵀ x = y
+        v = y[i]
+        for k in range(i + 1, n):
+            v -= L[k][i] * y[k]
+        y[i] = v / L[i][i]
+    return y
+
+
+def _matrix(J, n: int) -> np.ndarray:
+    """∂g/∂x as an (n, dim) array: cons may return it as an array, a flat row-major list, or a function
+    returning either (evaluated only when the projection needs the Jacobian)."""
+    if callable(J):
+        J = J()
+    if isinstance(J, np.ndarray) and J.ndim == 2:
+        return J
+    return np.array(J, dtype=float).reshape(n, -1)
 
 
 class Projector:
@@ -129,60 +195,89 @@ class Projector:
             return None
         return x_hat + L @ np.asarray(solver.result.x)
 
-    def _active_set(self, x_hat, Sigma, g, J, n_eq, lin):
+    def _active_set(self, x_hat, SJt, JSJ, g, n_eq, lin):
         """Exact solution of the linearised QP by active-set enumeration (two inequalities: at most
-        three more KKT solves), or None when no candidate satisfies the KKT conditions (then piqp)."""
+        three more KKT solves), or None when no candidate satisfies the KKT conditions (then piqp).
+
+        ``SJt`` = Σ Jᵀ and ``JSJ`` = J Σ Jᵀ (lists) over every constraint row: each candidate's
+        A Σ Aᵀ is a sub-block of JSJ and its Σ Aᵀ a subset of SJt's columns.
+        """
         n_in = len(g) - n_eq
-        viol = [i for i in range(n_in) if lin[i] < -self.tol]
+        tol = self.tol
+        viol = [i for i in range(n_in) if lin[i] < -tol]
         cands = [[i] for i in viol] + ([list(range(n_in))] if n_in > 1 else [])
         cands += [[i] for i in range(n_in) if i not in viol]
-        J_in = J[n_eq:]
-        g_in = g[n_eq:]
         for act in cands:
             rows = list(range(n_eq)) + [n_eq + i for i in act]
-            A = J[rows]
-            SAt = Sigma @ A.T
             try:
-                lam = spd_solve(A @ SAt, np.array([g[i] for i in rows]))
+                lam = chol_solve([[JSJ[i][j] for j in rows] for i in rows], [g[i] for i in rows])
             except np.linalg.LinAlgError:
                 continue                    # dependent rows (e.g. toe and heel at once on a flat foot)
             # valid: active multipliers have the sign of g ≥ 0 (λ ≤ 0 here), inactive rows hold
             if any(lam[n_eq + k] > 1e-12 for k in range(len(act))):
                 continue
-            x = x_hat - SAt @ lam
-            li = (np.array(g_in) + J_in @ (x - x_hat)).tolist()
-            if all(li[i] >= -self.tol for i in range(n_in) if i not in act):
+            ok = True
+            for i in range(n_in):
+                if i in act:
+                    continue
+                r = JSJ[n_eq + i]
+                li = g[n_eq + i]
+                for k, j in enumerate(rows):
+                    li -= r[j] * lam[k]
+                if li < -tol:
+                    ok = False
+                    break
+            if ok:
                 self.stats.active_set_solves += 1
-                return x, [i in act for i in range(n_in)]
+                return x_hat - SJt[:, rows] @ lam, [i in act for i in range(n_in)]
         return None
 
     def _kkt(self, x_hat, Sigma, A, r):
         """x̂ − Σ Aᵀ (A Σ Aᵀ)⁻¹ r: the Σ⁻¹-nearest point to x̂ with A (x − x̂) = −r."""
         SAt = Sigma @ A.T
-        return x_hat - SAt @ spd_solve(A @ SAt, r)
+        return x_hat - SAt @ chol_solve((A @ SAt).tolist(), list(r))
 
     def project(self, x_hat: np.ndarray, Sigma: np.ndarray, cons: Constraints) -> np.ndarray:
-        """Feasible point nearest to x̂ in the Σ⁻¹ metric (eq. 21)."""
+        """Feasible point nearest to x̂ in the Σ⁻¹ metric (eq. 21).
+
+        ``cons(x)`` returns (g, J, n_eq); J may be an (n, dim) array, a flat row-major list, or a function
+        returning one (the Newton check of phase 2 usually needs g only).  When x̂
+        already satisfies every constraint to ``tol`` it is returned as it is (no QP; ``stats.skipped``).
+        """
         st = self.stats
         st.calls += 1
+        tol = self.tol
         g, J, n_eq = cons(x_hat)
-        n_in = len(g) - n_eq
+        n = len(g)
+        n_in = n - n_eq
         active = [False] * n_in
         viol = _violation(g, n_eq, active)
-        if viol <= self.tol:
+        if viol <= tol:
+            st.skipped += 1
             st.max_violation = viol
             return x_hat
 
-        # ---- phase 1: the QP of eqs. 21–23 with the constraints linearised at x̂ (the paper's single solve)
-        g_eq = np.array(g[:n_eq])
-        x = self._kkt(x_hat, Sigma, J[:n_eq], g_eq)
-        J_in = J[n_eq:]
-        g_in = np.array(g[n_eq:])
-        lin = (g_in + J_in @ (x - x_hat)).tolist()
-        if any(v < -self.tol for v in lin):
-            found = self._active_set(x_hat, Sigma, g, J, n_eq, lin) if self.solver == "kkt" else None
+        # ---- phase 1: the QP of eqs. 21–23 with the constraints linearised at x̂ (the paper's single solve).
+        # One Σ Jᵀ and J Σ Jᵀ over all rows serve the equality-only KKT solution and every active set.
+        J = _matrix(J, n)
+        SJt = Sigma @ J.T
+        JSJ = (J @ SJt).tolist()
+        lam = chol_solve([r[:n_eq] for r in JSJ[:n_eq]], g[:n_eq])
+        x = x_hat - SJt @ (lam + [0.0] * n_in)
+        lin = []
+        for i in range(n_eq, n):                 # the inequalities at x, linearised: g + J (x − x̂)
+            r = JSJ[i]
+            v = g[i]
+            for k in range(n_eq):
+                v -= r[k] * lam[k]
+            lin.append(v)
+        if any(v < -tol for v in lin):
+            found = self._active_set(x_hat, SJt, JSJ, g, n_eq, lin) if self.solver == "kkt" else None
             x_qp = None
             if found is None:
+                g_eq = np.array(g[:n_eq])
+                J_in = J[n_eq:]
+                g_in = np.array(g[n_eq:])
                 x_qp = self._piqp(x_hat, Sigma, J[:n_eq], J[:n_eq] @ x_hat - g_eq, -J_in, g_in - J_in @ x_hat)
             if found is not None:
                 x, active = found
@@ -194,32 +289,39 @@ class Projector:
                 # piqp failed: hold every violated inequality as an equality (the safe side).
                 active = [v < 0 for v in lin]
                 rows = list(range(n_eq)) + [n_eq + i for i in range(n_in) if active[i]]
-                x = self._kkt(x_hat, Sigma, J[rows], np.array([g[i] for i in rows]))
+                x = x_hat - SJt[:, rows] @ chol_solve([[JSJ[i][j] for j in rows] for i in rows], [g[i] for i in rows])
 
         # ---- phase 2: Newton steps onto the nonlinear constraints (active inequalities held at 0), each
         # the Σ⁻¹-smallest correction from the current point; quadratic, and second order in size.
-        best = (math.inf, x)
+        ub = self.unit_block
+        if ub is not None:
+            u0, u1, _ = ub.indices(x.size)
+        best_v, best_x = math.inf, x
         it = 0
         while True:
-            if self.unit_block is not None:
-                x = x.copy()
-                u = x[self.unit_block]
-                x[self.unit_block] = u / math.sqrt(float(u @ u))
+            if ub is not None:
+                xl = x.tolist()
+                s = 1.0 / math.sqrt(sum(v * v for v in xl[u0:u1]))
+                xl[u0:u1] = [v * s for v in xl[u0:u1]]
+                x = np.array(xl)
             g, J, n_eq = cons(x)
             for i in range(n_in):
-                if not active[i] and g[n_eq + i] < -self.tol:
+                if not active[i] and g[n_eq + i] < -tol:
                     active[i] = True
             viol = _violation(g, n_eq, active)
-            if viol < best[0]:
-                best = (viol, x)
-            if viol <= self.tol or it >= self.max_iter:
+            if viol < best_v:
+                best_v, best_x = viol, x
+            if viol <= tol or it >= self.max_iter:
                 break
             it += 1
-            rows = list(range(n_eq)) + [n_eq + i for i in range(n_in) if active[i]]
-            x = self._kkt(x, Sigma, J[rows] if len(rows) > n_eq else J[:n_eq], np.array([g[i] for i in rows]))
+            J = _matrix(J, n)
+            if any(active):
+                rows = list(range(n_eq)) + [n_eq + i for i in range(n_in) if active[i]]
+                x = self._kkt(x, Sigma, J[rows], [g[i] for i in rows])
+            else:
+                x = self._kkt(x, Sigma, J[:n_eq], g[:n_eq])
         st.iterations += it
-        viol, x = best
-        st.max_violation = viol
-        if viol > 1e-6:
+        st.max_violation = best_v
+        if best_v > 1e-6:
             st.unconverged += 1
-        return x
+        return best_x

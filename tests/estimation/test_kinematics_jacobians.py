@@ -7,7 +7,7 @@ import pytest
 
 from services.common.leg_model import (LegModel, LegParams, drot_vec_dq, quat_to_rot, rot_to_quat, rpy_matrix,
                                        thigh_angle_from_rot)
-from services.estimation import fastkin as fk
+from services.common.leg_model import quat_to_rot9
 from services.estimation.ekf import (EKFParams, LegEKF, dynamics, quat_exp, quat_exp_jacobian, quat_left,
                                      quat_right)
 
@@ -30,29 +30,15 @@ def _fd(f, x, eps=1e-7):
     return np.stack(cols, axis=-1)
 
 
-@pytest.mark.parametrize("model", MODELS)
-def test_fastkin_matches_leg_model(model):
-    rng = np.random.default_rng(0)
-    fast = fk.FastLeg(model)
-    for _ in range(20):
-        q = _rand_q(rng) * rng.uniform(0.9, 1.1)   # homogeneous form: also off the unit sphere
-        v = rng.normal(size=3)
-        np.testing.assert_allclose(np.array(fk.rot(q)).reshape(3, 3), quat_to_rot(q), atol=1e-13)
-        np.testing.assert_allclose(np.array(fk.drot(q, v)), drot_vec_dq(q, v), atol=1e-12)
-        np.testing.assert_allclose(np.array(fk.gravity_jac(q)), model.gravity_direction(q)[1][:, :4], atol=1e-13)
-        knee, ankle = rng.uniform(0, 1.2), rng.uniform(-0.4, 0.4)
-        pts = fast.points(knee, ankle)
-        for name in ("knee", "ankle", "heel", "toe"):
-            np.testing.assert_allclose(pts[name], model.imu_frame_point(name, knee, ankle), atol=1e-13)
-        np.testing.assert_allclose(fast.hip, model.imu_frame_point("hip", knee, ankle), atol=1e-13)
-        # eq. 10 against the leg model, with the beam pointing down
-        qd = rot_to_quat(rpy_matrix((rng.uniform(-10, 10), rng.uniform(-30, 30), 0.0)) @ model.R_TI)
-        p = np.array([0.1, 0.0, 0.7])
-        ell_ref, J_ref = model.lidar_length(qd, p)
-        ell, dq, dpz = fast.lidar(qd, fk.rot(qd), p[2])
-        assert ell == pytest.approx(ell_ref, abs=1e-12)
-        np.testing.assert_allclose(dq, J_ref[:4], atol=1e-12)
-        assert dpz == pytest.approx(J_ref[6], abs=1e-12)
+def test_ekf_uses_the_leg_models_scalar_fast_path():
+    """One source of truth: the EKF's per-step points are the leg model's (no private copy of the formulas)."""
+    model = MODELS[1]
+    ekf = LegEKF(model)
+    ekf.reset(q=rot_to_quat(rpy_matrix((0.0, 12.0, 0.0)) @ model.R_TI), p=[0.0, 0.0, 0.8], knee=0.3, ankle=0.1)
+    e = ekf.step(0.0, [0.0, 0.0, 0.0], list(quat_to_rot(ekf.x[:4]).T @ [0, 0, 9.81]), 0.3, 0.1, None, False, False)
+    fw = model.forward_from_imu(e.q[None], e.p[None], np.array([0.3]), np.array([0.1]))
+    for name in ("hip", "knee", "ankle", "heel", "toe", "lidar", "imu"):
+        np.testing.assert_allclose(e.points[name], fw[name][0], rtol=0, atol=1e-12)
 
 
 def test_thigh_angle_output_matches_leg_model():
@@ -60,7 +46,7 @@ def test_thigh_angle_output_matches_leg_model():
     ekf = LegEKF(model)
     q = rot_to_quat(rpy_matrix((0.0, 17.0, 0.0)) @ model.R_TI)
     ekf.reset(q=q, p=[0.0, 0.0, 0.8], knee=0.2, ankle=0.0)
-    est = ekf._estimate(0.0, ekf.fast.points(0.2, 0.0), False, False, 0.2, 0.0)
+    est = ekf._estimate(0.0, ekf.model.imu_frame_points_fast(0.2, 0.0), False, False, 0.2, 0.0)
     ref = thigh_angle_from_rot(quat_to_rot(q) @ model.R_TI.T)
     assert est.thigh_angle == pytest.approx(float(ref), abs=1e-12)
     pts = model.forward_from_imu(q[None], np.array([[0.0, 0.0, 0.8]]), np.array([0.2]), np.array([0.0]))
@@ -104,24 +90,25 @@ def test_dynamics_jacobians_against_finite_differences():
         np.testing.assert_allclose(B, _fd(lambda uu: dynamics(x, uu[:3], uu[3:], dt)[0], u, 1e-5), atol=1e-10)
 
 
-def test_predict_fast_path_equals_dynamics():
+def test_predict_fast_path_equals_eqs_1_2_4():
+    """The step's prediction: f(x, u) of eq. 1 (dynamics) and Σ⁻ = F Σ Fᵀ + ∂f/∂u diag(σ_ω², σ_a²) ∂f/∂uᵀ
+    (eqs. 2, 4) with F and ∂f/∂u from finite differences, not from the code under test."""
     rng = np.random.default_rng(3)
     ekf = LegEKF()
-    x = np.concatenate((_rand_q(rng), rng.normal(size=3), rng.normal(size=3)))
-    ekf.x = x
-    gyro, accel = list(rng.normal(size=3)), list(rng.normal(size=3) + [0, 0, 9.81])
-    xn, F, Bq = ekf._predict(gyro, accel, 1e-3, 9.81)
-    xr, Fr, Br = dynamics(x, gyro, accel, 1e-3)
-    np.testing.assert_allclose(xn, xr, atol=1e-15)
-    np.testing.assert_allclose(F, Fr, atol=1e-15)
-    np.testing.assert_allclose(Bq, Br[:4, :3], atol=1e-15)
-    # eq. 2: the accelerometer block of Q is [½Δt² R; Δt R] σ² [·]ᵀ; with a unit q, R Rᵀ = I
-    Qpv = Br[4:, 3:] @ Br[4:, 3:].T
-    xq = x.copy()
-    xq[:4] /= np.linalg.norm(xq[:4])
-    _, _, Bu = dynamics(xq, gyro, accel, 1e-3)
-    np.testing.assert_allclose(Bu[4:, 3:] @ Bu[4:, 3:].T, ekf._Qpv, atol=1e-18)
-    assert Qpv.shape == (6, 6)
+    for sg, sa in ((0.054, 0.15), (5.4, 15.0), (0.054, 0.15)):     # the saturated noise, and back
+        x = np.concatenate((_rand_q(rng), rng.normal(size=3), rng.normal(size=3)))
+        ekf.x = x
+        A = rng.normal(size=(10, 10))
+        ekf.Sigma = A @ A.T
+        gyro, accel = list(rng.normal(size=3) * 3), list(rng.normal(size=3) + [0, 0, 9.81])
+        xn = ekf._predict(gyro, accel, 1e-3, 9.81)
+        xr, _, _ = dynamics(x, gyro, accel, 1e-3)
+        np.testing.assert_allclose(xn, xr, atol=1e-15)
+        F = _fd(lambda xx: dynamics(xx, gyro, accel, 1e-3)[0], x)
+        u = np.concatenate((gyro, accel))
+        B = _fd(lambda uu: dynamics(x, uu[:3], uu[3:], 1e-3)[0], u, 1e-5)
+        ref = F @ ekf.Sigma @ F.T + B @ np.diag([sg ** 2] * 3 + [sa ** 2] * 3) @ B.T
+        np.testing.assert_allclose(ekf._predict_cov(sg, sa), ref, rtol=1e-6, atol=1e-12)
 
 
 @pytest.mark.parametrize("model", MODELS)
@@ -147,7 +134,7 @@ def test_observation_jacobians_against_finite_differences(model):
 def test_constraint_jacobians_against_finite_differences(model, toe_xy):
     rng = np.random.default_rng(5)
     ekf = LegEKF(model)
-    c = ekf.fast.points(0.5, 0.1)
+    c = ekf.model.imu_frame_points_fast(0.5, 0.1)
     cons = ekf.constraints(c["toe"], c["heel"], toe_xy)
     for _ in range(5):
         q = rot_to_quat(rpy_matrix((rng.uniform(-5, 5), rng.uniform(-30, 30), rng.uniform(-5, 5))))
@@ -159,7 +146,7 @@ def test_constraint_jacobians_against_finite_differences(model, toe_xy):
 
 def test_yaw_constraint_is_eq17_for_the_default_mounting():
     ekf = LegEKF()
-    c = ekf.fast.points(0.0, 0.0)
+    c = ekf.model.imu_frame_points_fast(0.0, 0.0)
     cons = ekf.constraints(c["toe"], c["heel"], False)
     rng = np.random.default_rng(6)
     for _ in range(10):

@@ -18,7 +18,7 @@ def _sigma(rng, q, scale=1e-4):
 def _state(ekf, rng, pitch_deg, knee, ankle, toe_z=0.0, toe_x=0.0):
     """A unit-q state whose toe is at (toe_x, 0, toe_z)."""
     q = rot_to_quat(rpy_matrix((0.0, pitch_deg, 0.0)) @ ekf.model.R_TI)
-    c = np.array(ekf.fast.points(knee, ankle)["toe"])
+    c = np.array(ekf.model.imu_frame_points_fast(knee, ankle)["toe"])
     from services.common.leg_model import quat_to_rot
     p = np.array([toe_x, 0.0, toe_z]) - quat_to_rot(q) @ c
     return np.concatenate((q, p, rng.normal(size=3) * 0.1))
@@ -39,7 +39,7 @@ def test_projection_satisfies_every_constraint_to_1e9(stance):
         Sigma = _sigma(rng, x[:4])
         # a perturbation like an update step: off the sphere, some yaw, toe off the origin, toe/heel below ground
         x_hat = x + np.concatenate((rng.normal(size=4) * 3e-3, rng.normal(size=3) * 5e-3, rng.normal(size=3) * 1e-2))
-        c = ekf.fast.points(knee, ankle)
+        c = ekf.model.imu_frame_points_fast(knee, ankle)
         cons = ekf.constraints(c["toe"], c["heel"], stance)
         xp = ekf.project(x_hat, Sigma, c["toe"], c["heel"], stance)
         assert _max_violation(cons, xp) <= 1e-9, k
@@ -58,7 +58,7 @@ def test_inequality_case_solves_the_linearised_qp_of_eqs_21_23():
         x[:4] += np.array([0.0, 1.0, 0.0, 1.0]) * 2e-3 * rng.normal()             # and some yaw
         x[:4] /= np.linalg.norm(x[:4])
         Sigma = _sigma(rng, x[:4], 1e-5)
-        c = ekf.fast.points(knee, ankle)
+        c = ekf.model.imu_frame_points_fast(knee, ankle)
         cons = ekf.constraints(c["toe"], c["heel"], False)
         g, J, n_eq = cons(x)
         p1 = Projector(max_iter=0, solver="piqp")
@@ -89,7 +89,7 @@ def test_projection_of_a_feasible_point_is_the_identity():
     rng = np.random.default_rng(12)
     ekf = LegEKF()
     x = _state(ekf, rng, 10.0, 0.5, 0.0, toe_z=0.03)
-    c = ekf.fast.points(0.5, 0.0)
+    c = ekf.model.imu_frame_points_fast(0.5, 0.0)
     xp = Projector().project(x, _sigma(rng, x[:4]), ekf.constraints(c["toe"], c["heel"], False))
     np.testing.assert_array_equal(xp, x)
 
@@ -101,7 +101,7 @@ def test_unit_norm_only_is_a_radial_normalisation_with_a_tangent_covariance():
     x = _state(ekf, rng, 5.0, 0.3, 0.0, toe_z=0.05)
     x_hat = x.copy()
     x_hat[:4] *= 1.001
-    c = ekf.fast.points(0.3, 0.0)
+    c = ekf.model.imu_frame_points_fast(0.3, 0.0)
     xp = Projector().project(x_hat, _sigma(rng, x[:4]), ekf.constraints(c["toe"], c["heel"], False))
     np.testing.assert_allclose(xp, x, atol=1e-8)
 
@@ -115,7 +115,7 @@ def test_flat_foot_below_ground_both_inequalities_kkt_equals_piqp():
         x = _state(ekf, rng, np.degrees(th), knee, ankle, toe_z=0.0)
         x[6] -= 0.004                                          # the whole foot 4 mm into the ground
         Sigma = _sigma(rng, x[:4], 1e-5)
-        c = ekf.fast.points(knee, ankle)
+        c = ekf.model.imu_frame_points_fast(knee, ankle)
         cons = ekf.constraints(c["toe"], c["heel"], False)
         assert min(cons(x)[0][2:]) < -0.003
         pk, pq = Projector(solver="kkt", unit_block=slice(0, 4)), Projector(solver="piqp", unit_block=slice(0, 4))
