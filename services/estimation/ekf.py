@@ -433,7 +433,7 @@ class LegEKF:
         returns (g, J (n, 10) array, n_eq)."""
         def cons(x):
             g, jac, n_eq = self._cons_values(x.tolist(), c_toe, c_heel, toe_xy)
-            return g, np.array(jac()).reshape(len(g), N), n_eq
+            return g, np.array(jac(), float).reshape(len(g), N), n_eq
 
         return cons
 
@@ -455,7 +455,7 @@ class LegEKF:
         def cons(xx):              # ∂g/∂x lazily, as a function returning a flat list (see Projector.project)
             return cv(xx.tolist(), c_toe, c_heel, toe_xy)
 
-        return self.projector.project(np.array(xl), Sigma, cons)
+        return self.projector.project(np.array(xl, float), Sigma, cons)
 
     # -- one 1 kHz sample
     def step(self, t: float, gyro, accel, knee: float, ankle: float, lidar_range: float | None,
@@ -612,16 +612,17 @@ class LegEKF:
         Kt = None
         if blocks:
             m = len(ys)
-            Hm = np.array(H).reshape(m, N)
+            Hm = np.array(H, float).reshape(m, N)       # (lists convert 2× faster with the dtype given)
             PHt = Sigma @ Hm.T
             S = Hm @ PHt
-            S.reshape(-1)[_DIAG[m]] += rs
+            r_a = np.array(rs, float)
+            S.reshape(-1)[_DIAG[m]] += r_a
             if not self._gate_all(S.tolist(), ys, blocks):
                 keep = [i for b in blocks if b[3] for i in range(b[1], b[1] + b[2])]
                 if keep:
                     Hm, PHt, S = Hm[keep], PHt[:, keep], S[np.ix_(keep, keep)]
                     ys = [ys[i] for i in keep]
-                    rs = [rs[i] for i in keep]
+                    r_a = r_a[keep]
                 else:
                     ys = []
             if ys:
@@ -630,7 +631,8 @@ class LegEKF:
                 except (np.linalg.LinAlgError, ValueError):
                     self._diverge("innovation covariance not positive definite")
         if Kt is not None:
-            x = np.array(xl) + np.dot(ys, Kt)              # eq. 6
+            x = np.array(xl, float)
+            x += np.array(ys, float) @ Kt                  # eq. 6
             xl = x.tolist()
         w, a, b, cq = xl[0:4]
         s = 1.0 / math.sqrt(w * w + a * a + b * b + cq * cq)
@@ -643,11 +645,11 @@ class LegEKF:
         if Kt is not None:
             PK = P @ Kt.T
             A = P - PK @ Hm
-            Sigma = A @ Sigma @ A.T + (PK * rs) @ PK.T     # eq. 7, Joseph form (with P)
+            Sigma = A @ Sigma @ A.T + (PK * r_a) @ PK.T    # eq. 7, Joseph form (with P)
         else:
-            x = np.array(xl)
+            x = np.array(xl, float)
             Sigma = P @ Sigma @ P
-        Sigma.reshape(-1)[_QQ_IDX] += [_EPS_RADIAL * v for v in qq]
+        Sigma += (_EYE10 - P) * _EPS_RADIAL                # ε q qᵀ in the q block (I − P is q qᵀ there, 0 elsewhere)
         Sigma = 0.5 * (Sigma + Sigma.T)
         lidar_used = False
         for b_ in blocks:
@@ -745,7 +747,9 @@ class LegEKF:
             M[IP, IV] = dt * np.eye(3)
             self._M_scale = _m_scale(dt)
             self._M_dt = dt
-        M.reshape(-1)[_M_IDX] = np.multiply(vals, self._M_scale)
+        v = np.array(vals, float)
+        v *= self._M_scale
+        M.reshape(-1)[_M_IDX] = v
         return xn
 
     def _predict_cov(self, sg: float, sa: float) -> np.ndarray:
@@ -791,6 +795,7 @@ class LegEKF:
 
 _SAUG_DIAG = (np.arange(N, N + 6), np.arange(N, N + 6))
 _add_reduce = np.add.reduce
+_EYE10 = np.eye(N)
 
 
 def _mahalanobis3(r0, r1, r2, y) -> float:

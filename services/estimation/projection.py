@@ -229,13 +229,13 @@ class Projector:
                     break
             if ok:
                 self.stats.active_set_solves += 1
-                return x_hat - SJt[:, rows] @ lam, [i in act for i in range(n_in)]
+                return x_hat - SJt[:, rows] @ np.array(lam, float), [i in act for i in range(n_in)]
         return None
 
     def _kkt(self, x_hat, Sigma, A, r):
         """x̂ − Σ Aᵀ (A Σ Aᵀ)⁻¹ r: the Σ⁻¹-nearest point to x̂ with A (x − x̂) = −r."""
         SAt = Sigma @ A.T
-        return x_hat - SAt @ chol_solve((A @ SAt).tolist(), list(r))
+        return x_hat - SAt @ np.array(chol_solve((A @ SAt).tolist(), list(r)), float)
 
     def project(self, x_hat: np.ndarray, Sigma: np.ndarray, cons: Constraints) -> np.ndarray:
         """Feasible point nearest to x̂ in the Σ⁻¹ metric (eq. 21).
@@ -263,7 +263,7 @@ class Projector:
         SJt = Sigma @ J.T
         JSJ = (J @ SJt).tolist()
         lam = chol_solve([r[:n_eq] for r in JSJ[:n_eq]], g[:n_eq])
-        x = x_hat - SJt @ (lam + [0.0] * n_in)
+        x = x_hat - SJt @ np.array(lam + [0.0] * n_in, float)
         lin = []
         for i in range(n_eq, n):                 # the inequalities at x, linearised: g + J (x − x̂)
             r = JSJ[i]
@@ -289,7 +289,8 @@ class Projector:
                 # piqp failed: hold every violated inequality as an equality (the safe side).
                 active = [v < 0 for v in lin]
                 rows = list(range(n_eq)) + [n_eq + i for i in range(n_in) if active[i]]
-                x = x_hat - SJt[:, rows] @ chol_solve([[JSJ[i][j] for j in rows] for i in rows], [g[i] for i in rows])
+                lam = chol_solve([[JSJ[i][j] for j in rows] for i in rows], [g[i] for i in rows])
+                x = x_hat - SJt[:, rows] @ np.array(lam, float)
 
         # ---- phase 2: Newton steps onto the nonlinear constraints (active inequalities held at 0), each
         # the Σ⁻¹-smallest correction from the current point; quadratic, and second order in size.
@@ -303,7 +304,7 @@ class Projector:
                 xl = x.tolist()
                 s = 1.0 / math.sqrt(sum(v * v for v in xl[u0:u1]))
                 xl[u0:u1] = [v * s for v in xl[u0:u1]]
-                x = np.array(xl)
+                x = np.array(xl, float)
             g, J, n_eq = cons(x)
             for i in range(n_in):
                 if not active[i] and g[n_eq + i] < -tol:
