@@ -71,39 +71,38 @@ def simulate(cfg, minutes: float, out: str | Path, progress: bool = True) -> dic
         "minutes": repr(minutes), "controller": cfg["rig.controller"], "seed": str(cfg["rig.seed"]),
         "trip_elicitation": str(bool(cfg["trip.enabled"])).lower(), "user_gait": cfg["gait.user_gait_csv"] or "default",
         "nodes": ",".join(c.__name__ for c in classes), "missing_nodes": ",".join(missing)}})
-    state = {"t": 0.0, "ns": 0}
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=round(t_end), unit="sim s", file=sys.stderr, leave=False, dynamic_ncols=True)
 
-    def on_message(key, msg):
-        t = getattr(msg, "t", None)
-        ns = int(round(t * 1e9)) if isinstance(t, float) and math.isfinite(t) else state["ns"]
-        writer.write(key, msg, max(ns, 0))
+    write = writer.write_rig_time
 
-    acq = {}
+    def on_messages(nodes, items):
+        # once per step: the step's messages, logged at their rig time (no t: this step's)
+        write(items, round(nodes[0].sim.t * 1e9))
 
     def until(nodes):
-        if not acq:
-            acq["node"] = nodes[0]
         sim = nodes[0].sim
-        state["ns"] = int(round(sim.t * 1e9))
         if bar is not None and sim.step_index % 1000 == 0 and sim.step_index:
             bar.update(1)
         return sim.t >= t_end - 1e-9
 
-    wall0 = time.perf_counter()
+    wall0, cpu0 = time.perf_counter(), time.process_time()
     try:
-        nodes = run_batch(classes, cfg, until=until, on_message=on_message)
+        nodes = run_batch(classes, cfg, until=until, on_messages=on_messages)
+    except BaseException:
+        writer.close()     # what was simulated stays a complete recording
+        raise
     finally:
         if bar is not None:
             bar.close()
-    wall = time.perf_counter() - wall0
+    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     node = nodes[0]
     counts = dict(node.sim.counts)
     summary = {
         "sim_s": round(node.sim.t, 3), "wall_s": round(wall, 3), "realtime_factor": round(node.sim.t / wall, 2),
+        "cpu_s": round(cpu, 3), "realtime_factor_cpu": round(node.sim.t / max(cpu, 1e-9), 2),
         "swings": counts["swings"], "tripped_swings": counts["tripped_swings"],
         "trip_rate": counts["tripped_swings"] / counts["swings"] if counts["swings"] else 0.0,
         "scuffs": counts["scuffs"], "toe_strikes": counts["toe_strikes"],

@@ -40,6 +40,7 @@ class LocalBus:
     def __init__(self, rig: str = topics.DEFAULT_RIG, on_message: Callable[[str, Any], None] | None = None):
         self.rig = rig
         self.on_message = on_message
+        self.tap: list | None = None      # when a list, drain() appends every (key, msg) it delivers
         self.drops = _Drops()
         self._queue: deque = deque()
         self._subs: dict[str, list[Callable]] = defaultdict(list)
@@ -69,12 +70,16 @@ class LocalBus:
     def drain(self) -> int:
         n = 0
         q = self._queue
+        pop, subs, tap, on_message = q.popleft, self._subs, self.tap, self.on_message
         while q:
-            key, msg = q.popleft()
+            item = pop()
+            key, msg = item
             n += 1
-            if self.on_message is not None:
-                self.on_message(key, msg)
-            for h in self._subs.get(key, ()):
+            if tap is not None:
+                tap.append(item)
+            if on_message is not None:
+                on_message(key, msg)
+            for h in subs.get(key, ()):
                 h(msg)
             if self._raw:
                 raw = self._raw_for(key)
@@ -103,14 +108,21 @@ def build_nodes(node_classes: Iterable[type[Node]], cfg: Config, bus: LocalBus) 
 
 def run_batch(node_classes: Iterable[type[Node]], cfg: Config, *, until: Callable[[list[Node]], bool],
               on_message: Callable[[str, Any], None] | None = None, heartbeats: bool = True,
-              on_step: Callable[[list[Node]], None] | None = None) -> list[Node]:
+              on_step: Callable[[list[Node]], None] | None = None,
+              on_messages: Callable[[list[Node], list[tuple[str, Any]]], None] | None = None) -> list[Node]:
     """Run nodes in lockstep until ``until(nodes)`` is true; returns the nodes (for their counters).
 
     One step = every ticking node ticks once at the fastest ``tick_hz``, then
     every message is delivered.  Heartbeats go out on ``status/{service}`` every
     ``1/runtime.heartbeat_hz`` of simulated time, as they would live.
+    ``on_message(key, msg)`` sees each message as it is delivered; ``on_messages(nodes, items)``
+    gets the step's ``(key, msg)`` items in delivery order once per step (cheaper: one call per
+    step, e.g. to record them in bulk; the list is reused, so copy what you keep).
     """
     bus = LocalBus(cfg["bus.rig"], on_message)
+    batch: list = []
+    if on_messages is not None:
+        bus.tap = batch
     nodes = build_nodes(node_classes, cfg, bus)
     tickers = [n for n in nodes if n.tick_hz]
     if not tickers:
@@ -131,6 +143,9 @@ def run_batch(node_classes: Iterable[type[Node]], cfg: Config, *, until: Callabl
                     n.handled = 0
                     status_pubs[n.name].put(st)
                 bus.drain()
+            if on_messages is not None:
+                on_messages(nodes, batch)
+                batch.clear()
             if on_step is not None:
                 on_step(nodes)
     finally:
