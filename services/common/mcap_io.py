@@ -514,7 +514,8 @@ def _metadata(body) -> tuple[str, dict[str, str]]:
     return name, out
 
 
-def _scan(path: Path, stats: ReadStats, want_metadata: bool = False, want_chunks: bool = True) -> Iterator[tuple]:
+def _scan(path: Path, stats: ReadStats, want_metadata: bool = False, want_chunks: bool = True,
+          keep: set[int] | None = None) -> Iterator[tuple]:
     """("channel", id, topic, encoding) | ("messages", [(channel, log_time, data), ...]) |
     ("metadata", name, {str: str}) in file order."""
     import mmap
@@ -553,10 +554,11 @@ def _scan(path: Path, stats: ReadStats, want_metadata: bool = False, want_chunks
                         except Exception as e:  # noqa: BLE001 - a damaged chunk is skipped, the rest is read
                             stats.errors.append(f"{path}: a damaged chunk was skipped ({type(e).__name__})")
                         else:
-                            yield from _chunk_records(data, path, stats)
+                            yield from _chunk_records(data, path, stats, keep)
                     elif op == _OP_MESSAGE:
                         cid, _seq, lt, _pt = _MSG.unpack_from(buf, body_at)
-                        yield ("messages", [(cid, lt, bytes(buf[body_at + 22:body_at + length]))])
+                        if keep is None or cid in keep:
+                            yield ("messages", [(cid, lt, bytes(buf[body_at + 22:body_at + length]))])
                     elif op == _OP_METADATA and want_metadata:
                         yield ("metadata", *_metadata(buf[body_at:body_at + length]))
                     elif op == _OP_FOOTER:
@@ -571,22 +573,34 @@ def _scan(path: Path, stats: ReadStats, want_metadata: bool = False, want_chunks
                 stats.truncated.append(str(path))
 
 
-def _chunk_records(data: bytes, path, stats: ReadStats) -> Iterator[tuple]:
+def _chunk_records(data: bytes, path, stats: ReadStats, keep: set[int] | None = None) -> Iterator[tuple]:
+    """The records of one decompressed chunk; messages of channels outside ``keep`` (when given) are
+    skipped unsliced.  ``keep`` may grow while this runs: channel records are yielded before the
+    messages that follow them."""
     msgs = []
+    add = msgs.append
     off, end = 0, len(data)
-    unpack_rec, unpack_msg = _REC.unpack_from, _MSG.unpack_from
+    view = memoryview(data)
+    unpack_rec, unpack_msg = _REC.unpack_from, _MSG_HDR.unpack_from
     try:
         while off + 9 <= end:
+            if data[off] == _OP_MESSAGE:
+                _op, length, cid, _seq, lt, _pt = unpack_msg(data, off)
+                stop = off + 9 + length
+                if stop > end:
+                    raise _Cut
+                if keep is None or cid in keep:
+                    add((cid, lt, view[off + 31:stop]))
+                off = stop
+                continue
             op, length = unpack_rec(data, off)
             b = off + 9
-            if op == _OP_MESSAGE:
-                cid, _seq, lt, _pt = unpack_msg(data, b)
-                msgs.append((cid, lt, data[b + 22:b + length]))
-            elif op == _OP_CHANNEL or op == _OP_SCHEMA:
+            if op == _OP_CHANNEL or op == _OP_SCHEMA:
                 if msgs:
                     yield ("messages", msgs)
                     msgs = []
-                body = memoryview(data)[b:b + length]
+                    add = msgs.append
+                body = view[b:b + length]
                 yield ("channel", *_channel(body)) if op == _OP_CHANNEL else ("schema", *_schema(body))
             off = b + length
     except (_Cut, struct_error):
@@ -595,28 +609,36 @@ def _chunk_records(data: bytes, path, stats: ReadStats) -> Iterator[tuple]:
         yield ("messages", msgs)
 
 
-def _file_messages(path, topics: set[str] | None, decode: bool, stats: ReadStats) -> Iterator[tuple]:
-    """(log_time, seq, rig, topic, msg) of one file, sorted by log time within each chunk."""
-    channels: dict[int, tuple[str, str, str, Any, bool]] = {}   # id → key, rig, topic, decoder, wanted
+def _file_batches(path, topics: set[str] | None, decode: bool, stats: ReadStats, i: int = 0) -> Iterator[list]:
+    """Lists of (log_time, i, seq, rig, topic, msg) of one file, one per chunk, each sorted by log time."""
+    channels: dict[int, tuple[str, str, str, Any]] = {}   # wanted channel id → key, rig, topic, decoder
+    keep: set[int] = set()
     prefixes = tuple(t[:-1] for t in topics if t.endswith("*")) if topics else ()
     n = 0
     undec = stats.undecodable
     errors = (msgspec.DecodeError, msgspec.ValidationError, UnicodeDecodeError)
-    for item in _scan(Path(path), stats):
-        if item[0] == "schema":
+    for item in _scan(Path(path), stats, keep=keep):
+        kind = item[0]
+        if kind == "schema":
             continue
-        if item[0] == "channel":
+        if kind == "channel":
             _, cid, key, enc, _sid = item
             rig, topic = _split(key)
-            w = topics is None or key in topics or topic in topics or any(
-                key.startswith(p) or topic.startswith(p) for p in prefixes)
-            tp = topic_type(key) if enc == "json" else None
-            channels[cid] = (key, rig, topic, _decoder(tp) if tp is not None else _ANY, w)
+            if topics is None or key in topics or topic in topics or any(
+                    key.startswith(p) or topic.startswith(p) for p in prefixes):
+                tp = topic_type(key) if enc == "json" else None
+                channels[cid] = (key, rig, topic, _decoder(tp) if tp is not None else _ANY)
+                keep.add(cid)
+            else:
+                channels.pop(cid, None)
+                keep.discard(cid)
             continue
         batch = []
+        add = batch.append
+        get = channels.get
         for cid, lt, data in item[1]:
-            ch = channels.get(cid)
-            if ch is None or not ch[4]:
+            ch = get(cid)
+            if ch is None:
                 continue
             if decode:
                 try:
@@ -626,11 +648,19 @@ def _file_messages(path, topics: set[str] | None, decode: bool, stats: ReadStats
                     continue
             else:
                 obj = bytes(data)
-            batch.append((lt, n, ch[1], ch[2], obj))
+            add((lt, i, n, ch[1], ch[2], obj))
             n += 1
         if len(batch) > 1:
-            batch.sort(key=lambda x: (x[0], x[1]))
-        yield from batch
+            batch.sort(key=_SORT_KEY)
+        if batch:
+            yield batch
+
+
+def _sort_key(x):
+    return x[0], x[2]
+
+
+_SORT_KEY = _sort_key
 
 
 def read_messages(paths: str | os.PathLike | Iterable[str | os.PathLike], topics: Iterable[str] | None = None,
@@ -651,11 +681,23 @@ def read_messages(paths: str | os.PathLike | Iterable[str | os.PathLike], topics
         _open(p).close()
     st = stats if stats is not None else ReadStats()
     tset = set(topics) if topics is not None else None
-    gens = [((lt, i, s, rig, topic, msg) for (lt, s, rig, topic, msg) in _file_messages(p, tset, decode, st))
-            for i, p in enumerate(paths)]
-    for lt, _i, _s, rig, topic, msg in heapq.merge(*gens, key=lambda x: (x[0], x[1], x[2])):
+    if len(paths) == 1:
+        for batch in _file_batches(paths[0], tset, decode, st):
+            st.messages += len(batch)
+            for lt, _i, _n, rig, topic, msg in batch:
+                yield rig, topic, msg, lt
+        return
+    gens = [(x for batch in _file_batches(p, tset, decode, st, i) for x in batch) for i, p in enumerate(paths)]
+    for lt, _i, _n, rig, topic, msg in heapq.merge(*gens, key=_MERGE_KEY):
         st.messages += 1
         yield rig, topic, msg, lt
+
+
+def _merge_key(x):
+    return x[0], x[1], x[2]
+
+
+_MERGE_KEY = _merge_key
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:
