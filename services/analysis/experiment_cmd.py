@@ -62,15 +62,50 @@ def _overrides(cfg) -> dict:
     return {k: v for k, v in cfg.as_dict().items() if k in reg and v != reg[k].default}
 
 
-def _trial_worker(values: dict, minutes: float, out: str) -> dict:
-    """One trial in a worker process (spawned: a fresh interpreter, so pybullet state is never shared)."""
-    import logging
-
+def _config(values: dict):
     from services.common.config import Config, registry
 
+    reg = registry()   # a worker's registry may lack keys other commands add at import (lab.*)
+    return Config({k: v for k, v in values.items() if k in reg})
+
+
+def _trial_worker(values: dict, minutes: float, out: str, base_values: dict | None = None,
+                  estimate: bool = False) -> dict:
+    """One trial in a worker process (spawned: a fresh interpreter, so pybullet state is never shared).
+
+    With ``base_values`` the worker also loads the recording as an analysis Session, and with
+    ``estimate`` computes its estimation figures (the offline no-LIDAR EKF), so that this work runs in
+    parallel with the other trials instead of serially in the analysis stage.  Both are exactly what
+    the analysis would compute from the file.
+    """
+    import logging
+
     logging.getLogger("swingsafe").setLevel(logging.ERROR)
-    reg = registry()   # the worker's registry may lack keys other commands add at import (lab.*)
-    return _simulate(Config({k: v for k, v in values.items() if k in reg}), minutes, Path(out), False)
+    timing: dict[str, float] = {}
+    w0, c0 = time.perf_counter(), time.process_time()
+    summary = _simulate(_config(values), minutes, Path(out), False)
+    timing.update(simulate_wall_s=time.perf_counter() - w0, simulate_cpu_s=time.process_time() - c0)
+    res: dict[str, Any] = {"summary": summary, "session": None, "estimate": None, "estimate_error": ""}
+    if base_values is not None:
+        from services.analysis.session import Session
+
+        w0, c0 = time.perf_counter(), time.process_time()
+        res["session"] = Session.load(out)
+        timing.update(load_wall_s=time.perf_counter() - w0, load_cpu_s=time.process_time() - c0)
+        if estimate and res["session"].has_truth:
+            w0, c0 = time.perf_counter(), time.process_time()
+            try:
+                from services.analysis import estimation_adapter
+                from services.estimation import offline
+
+                base = _config(base_values)
+                res["estimate"] = estimation_adapter.session_estimation(
+                    offline, out, base, no_lidar=bool(base["analysis.reestimate"]), name=res["session"].name)
+            except Exception as e:  # noqa: BLE001 - the analysis stage tries again and reports the failure
+                res["estimate_error"] = f"{type(e).__name__}: {e}"[:300]
+            timing.update(estimate_wall_s=time.perf_counter() - w0, estimate_cpu_s=time.process_time() - c0)
+    res["timing"] = {k: round(v, 3) for k, v in timing.items()}
+    return res
 
 
 def _train_gp(cfg, recordings: list[Path], out: Path) -> dict:
@@ -84,6 +119,20 @@ def _train_gp(cfg, recordings: list[Path], out: Path) -> dict:
         return json.loads(buf.getvalue())
     except json.JSONDecodeError:
         return {"model": str(out), "output": buf.getvalue().strip()[-500:]}
+
+
+class _Clock(tuple):
+    """(wall s, CPU s) — CPU of this process plus its finished child processes (the trial workers)."""
+
+    @classmethod
+    def now(cls) -> "_Clock":
+        import resource
+
+        ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return cls((time.perf_counter(), time.process_time() + ch.ru_utime + ch.ru_stime))
+
+    def __sub__(self, other) -> "_Clock":
+        return _Clock((self[0] - other[0], self[1] - other[1]))
 
 
 def paper_block(doc: dict[str, Any]) -> dict[str, Any]:
@@ -123,103 +172,132 @@ def experiment(cfg, out_dir: str | Path, *, seed: int = 0, user_gait: str | None
         load_user_gait_csv(user_gait)   # refuse a bad file before anything runs
         base.set("gait.user_gait_csv", str(user_gait))
     n_trials = int(base["analysis.experiment.trials"])
-    timing: dict[str, float] = {}
+    timing: dict[str, _Clock] = {}
     runs: dict[str, Any] = {}
     stages = 4
-    t_all = time.perf_counter()
+    clock = _Clock.now
+    t_all = clock()
 
     # 1. training walk, minimum jerk
-    t = time.perf_counter()
+    t = clock()
     c = base.copy()
     c.update({"rig.controller": "minjerk", "trip.enabled": False, "rig.seed": seed})
     training = out / "training.mcap"
     say(f"[1/{stages}] training walk: {base['analysis.experiment.training_min']:g} min, minimum jerk (seed {seed})")
     runs["training"] = simulate(c, float(base["analysis.experiment.training_min"]), training, progress)
-    timing["training_s"] = time.perf_counter() - t
+    timing["training"] = clock() - t
 
     # 2. the GP for this user
-    t = time.perf_counter()
+    t = clock()
     model = out / "gp_model.json"
     say(f"[2/{stages}] training the hip predictor on {training.name}")
     runs["gp"] = train_gp(c, [training], model)
-    timing["train_gp_s"] = time.perf_counter() - t
+    timing["train_gp"] = clock() - t
 
     # 3. trip-elicitation trials, controller at random per swing
-    t = time.perf_counter()
+    t = clock()
     say(f"[3/{stages}] {n_trials} trials × {base['analysis.experiment.trial_min']:g} min, trip elicitation, "
         "controller at random per swing")
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=n_trials, unit="trial", file=sys.stderr, desc="trials", dynamic_ncols=True)
     jobs = []
     for i in range(1, n_trials + 1):
         c = base.copy()
         c.update({"rig.controller": "ab", "trip.enabled": True, "rig.seed": seed * 1000 + i,
                   "gp.model_path": str(model)})
-        jobs.append((c, out / f"trial_{i:02d}.mcap"))
-    trials = [p for _, p in jobs]
-    minutes = float(base["analysis.experiment.trial_min"])
-    workers = min(int(base["analysis.experiment.workers"]), n_trials)
-    if workers > 1 and simulate is _simulate:
-        # independent trials, each seeded: the same recordings whatever the number of workers
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
-            futs = [ex.submit(_trial_worker, _overrides(c), minutes, str(p)) for c, p in jobs]
-            results = []
-            for f in futs:
-                results.append(f.result())
-                if bar is not None:
-                    bar.update(1)
-        runs["trials"] = results
-    else:
-        runs["trials"] = []
-        for c, p in jobs:
-            runs["trials"].append(simulate(c, minutes, p, False))
-            if bar is not None:
-                bar.update(1)
-    if bar is not None:
-        bar.close()
-    extra_figs = []
+        jobs.append((c, out / f"trial_{i:02d}.mcap", float(base["analysis.experiment.trial_min"])))
+    trials = [p for _, p, _ in jobs]
+    normal = None
     if base["analysis.experiment.normal_min"] > 0:
         c = base.copy()
         c.update({"rig.controller": "ab", "trip.enabled": False, "rig.seed": seed * 1000 + 999,
                   "gp.model_path": str(model)})
-        p = out / "normal.mcap"
-        say(f"    normal walking: {base['analysis.experiment.normal_min']:g} min, controller at random (Fig. 5)")
-        runs["normal"] = simulate(c, float(base["analysis.experiment.normal_min"]), p, progress)
-        extra_figs.append(p)
-    timing["trials_s"] = time.perf_counter() - t
+        normal = out / "normal.mcap"
+        say(f"    and normal walking: {base['analysis.experiment.normal_min']:g} min, controller at random (Fig. 5)")
+        jobs.append((c, normal, float(base["analysis.experiment.normal_min"])))
+    # the analysis re-estimates (without LIDAR) the first `limit` trials: their workers do it
+    limit = int(base["analysis.reestimate_max_recordings"] or 0) or n_trials
+    workers = min(int(base["analysis.experiment.workers"]), len(jobs))
+    results: list[dict | None] = [None] * len(jobs)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), unit="trial", file=sys.stderr, desc="trials", dynamic_ncols=True)
+    if workers > 1 and simulate is _simulate:
+        # independent trials, each seeded: the same recordings whatever the number of workers; results
+        # are kept by trial index, so nothing downstream depends on the order they finish in
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        bv = _overrides(base)
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+            futs = {ex.submit(_trial_worker, _overrides(c), minutes, str(p), bv,
+                              j < limit and p != normal): j for j, (c, p, minutes) in enumerate(jobs)}
+            for f in as_completed(futs):
+                results[futs[f]] = f.result()
+                if bar is not None:
+                    bar.update(1)
+    else:
+        for j, (c, p, minutes) in enumerate(jobs):
+            results[j] = {"summary": simulate(c, minutes, p, False), "session": None, "estimate": None}
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    runs["trials"] = [r["summary"] for r in results[:n_trials]]
+    if normal is not None:
+        runs["normal"] = results[-1]["summary"]
+    trial_timing = [{"recording": p.name, **r.get("timing", {})} for (_, p, _), r in zip(jobs, results)]
+    timing["trials"] = clock() - t
 
     # 4. analysis of the trials
-    t = time.perf_counter()
+    t = clock()
     say(f"[4/{stages}] analysis of {len(trials)} trial recordings")
-    sessions = load_sessions(trials)
+    sub: dict[str, float] = {}
+    w0 = time.perf_counter()
+    sessions = [r["session"] if r.get("session") is not None else load_sessions([p])[0]
+                for (_, p, _), r in zip(jobs, results)]
+    from services.analysis import estimation_adapter
+
+    for (_, p, _), r in zip(jobs, results):
+        if r.get("estimate") is not None:
+            estimation_adapter.preload(str(p), base, r["estimate"], no_lidar=bool(base["analysis.reestimate"]))
+    sub["sessions_s"] = time.perf_counter() - w0
+    w0 = time.perf_counter()
     keep: dict = {}
-    doc = metrics.analyze(sessions, base, keep=keep)
-    fig_sessions = sessions + load_sessions(extra_figs)
+    try:
+        doc = metrics.analyze(sessions[:n_trials], base, keep=keep)
+    finally:
+        estimation_adapter.clear_preloaded()
+    sub["metrics_s"] = time.perf_counter() - w0
+    w0 = time.perf_counter()
+    fig_sessions = sessions
     ctx = plots.Context(fig_sessions, metrics.swing_records(fig_sessions, base), base, keep.get("no_lidar", {}),
                         keep.get("with_lidar", {}))
     drawn = plots.draw_all(ctx, out / "figures")
+    sub["figures_s"] = time.perf_counter() - w0
     doc["figures"] = {d.name: ("ok" if d.png else "skipped") + (f": {d.note}" if d.note else "") for d in drawn}
     doc["paper"] = paper_block(doc)
-    timing["analysis_s"] = time.perf_counter() - t
-    timing["total_s"] = time.perf_counter() - t_all
+    timing["analysis"] = clock() - t
+    timing["total"] = clock() - t_all
+    extra_figs = [normal] if normal is not None else []
     doc["experiment"] = {
         "seed": seed, "user_gait": str(user_gait) if user_gait else "default",
         "training_min": base["analysis.experiment.training_min"], "trials": n_trials,
         "trial_min": base["analysis.experiment.trial_min"],
         "recordings": [str(p.name) for p in [training, *trials, *extra_figs]], "gp_model": model.name,
-        "runs": runs, "timing_s": {k: round(v, 2) for k, v in timing.items()},
+        "runs": runs, "workers": workers,
+        # wall and CPU seconds per stage (CPU: this process and its finished worker processes)
+        "timing_s": {f"{k}_s": round(v[0], 2) for k, v in timing.items()},
+        "cpu_s": {f"{k}_s": round(v[1], 2) for k, v in timing.items()},
+        "analysis_timing_s": {k: round(v, 2) for k, v in sub.items()},
+        "trial_timing_s": trial_timing,
     }
     doc = clean(doc)
     (out / "summary.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     (out / "report.html").write_text(rep.render(doc, drawn, title=f"SwingSafe experiment (seed {seed})",
                                                 sources=[str(p) for p in trials]))
-    say(f"done in {timing['total_s']:.0f} s: {out / 'summary.json'}, {out / 'report.html'}")
+    say(f"done in {timing['total'][0]:.0f} s ({timing['total'][1]:.0f} s of CPU): {out / 'summary.json'}, "
+        f"{out / 'report.html'}")
     return doc
 
 

@@ -79,3 +79,32 @@ def test_recording_limit(tmp_path, monkeypatch):
     out = estimation_adapter.run(_fake_offline(calls), [Session.load(p)] * 3, cfg)
     assert len([c for c in calls if c[0] == "reestimate"]) == 2     # one recording, with and without LIDAR
     assert "first 1" in out["note"]
+
+
+def test_preloaded_result_is_used_until_the_file_or_settings_change(tmp_path, monkeypatch):
+    monkeypatch.setattr(estimation_adapter, "_table", lambda est: f"table:{est}")
+    p = tmp_path / "s.mcap"
+    with mcap_io.McapWriter(p) as w:
+        for rig, topic, msg, lt in build([SwingSpec("minjerk")]):
+            w.write(f"swingsafe/{rig}/{topic}", msg, lt)
+    cfg = Config()
+    calls = []
+    ahead = estimation_adapter.session_estimation(_fake_offline(calls), str(p), cfg)
+    assert (ahead.with_lidar, ahead.without_lidar) == (20.0, 40.0) and len(calls) == 4
+    ahead.without_lidar = 41.0      # marks the preloaded copy
+    estimation_adapter.preload(str(p), cfg, ahead)
+    try:
+        calls.clear()
+        keep = {}
+        out = estimation_adapter.run(_fake_offline(calls), [Session.load(p)], cfg, keep)
+        assert out["heel_toe_rmse_mm_no_lidar"] == 41.0 and calls == [] and keep["no_lidar"] == {0: "table:['no-lidar']"}
+        other = cfg.copy()
+        other.set("ekf.sigma_lidar_m", 0.01)        # other EKF settings: computed again
+        assert estimation_adapter.run(_fake_offline(calls), [Session.load(p)], other)["heel_toe_rmse_mm_no_lidar"] == 40.0
+        calls.clear()
+        with open(p, "ab") as fh:                    # the file changed: computed again
+            fh.write(b"\0")
+        assert estimation_adapter.run(_fake_offline(calls), [Session.load(p)], cfg)["heel_toe_rmse_mm_no_lidar"] == 40.0
+        assert calls
+    finally:
+        estimation_adapter.clear_preloaded()

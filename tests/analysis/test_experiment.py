@@ -50,11 +50,24 @@ def test_outputs_and_keys(short_run):
 
 
 def test_summary_is_the_analysis_of_the_trials(short_run):
+    """Sessions and the no-LIDAR re-estimation come from the trial workers; analysing the files here
+    gives the same document."""
     out, doc = short_run
-    again = clean(metrics.analyze(load_sessions([out / "trial_01.mcap", out / "trial_02.mcap"]), Config(),
-                                  estimation=False))
-    for k in ("minjerk", "reactive", "trip_reduction", "planner"):
-        assert again[k] == doc[k]
+    again = clean(metrics.analyze(load_sessions([out / "trial_01.mcap", out / "trial_02.mcap"]), Config()))
+    for k in ("minjerk", "reactive", "trip_reduction", "planner", "estimation"):
+        assert again[k] == doc[k], k
+    assert doc["estimation"]["heel_toe_rmse_mm_no_lidar"] > 0
+
+
+def test_stage_times_in_the_summary(short_run):
+    _, doc = short_run
+    e = doc["experiment"]
+    stages = ["training_s", "train_gp_s", "trials_s", "analysis_s", "total_s"]
+    assert list(e["timing_s"]) == stages and list(e["cpu_s"]) == stages
+    assert all(e["timing_s"][k] > 0 and e["cpu_s"][k] > 0 for k in stages)
+    assert e["timing_s"]["total_s"] >= e["timing_s"]["trials_s"] and e["workers"] == 2
+    assert [t["recording"] for t in e["trial_timing_s"]] == ["trial_01.mcap", "trial_02.mcap"]
+    assert all(t["simulate_cpu_s"] > 0 and "estimate_cpu_s" in t for t in e["trial_timing_s"])   # both re-estimated
 
 
 def test_deterministic_for_a_seed(short_run, tmp_path):
