@@ -6,14 +6,30 @@ sample's rig time (``t`` = ``sensor_t``).  Every ``ekf.*`` key with
 ``tunable=True`` is live-tunable (noises, gates, load thresholds, and
 ``ekf.use_lidar`` to switch the LIDAR update off and on).  The heartbeat
 carries the EKF's counters (rejections, gated innovations, divergences,
-re-initialisations) and the step time p50 / p99 in µs.
+re-initialisations), the step time p50 / p99 in µs, and the degraded episodes.
+
+Per message the work is one dictionary insert; a sample set is stepped as soon
+as it is complete.  When the bus already holds more input (the service fell
+behind), an incomplete set waits for it instead of being stepped without its
+missing topic, and the sets are then stepped as one batch, every sample in time
+order (``EstimationRunner`` ``hold``).
+
+A diverged EKF makes the state ``degraded`` until it re-initialises at the next
+stance: one *episode*.  Each episode is logged once, with the episode count,
+and at most once per ``DEGRADED_LOG_EVERY_S`` of rig time (a run that keeps
+diverging reports how many episodes were not logged); the counters
+``degraded_episodes``, ``degraded_samples`` and ``degraded_unlogged`` are in
+the status.
 """
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from services.common.runtime import Node
 from services.estimation.runner import EstimationRunner
+
+DEGRADED_LOG_EVERY_S = 10.0     # rig time between two logged degraded episodes
 
 
 class EstimationNode(Node):
@@ -24,19 +40,50 @@ class EstimationNode(Node):
         self.runner = EstimationRunner(self.cfg)
         self.pub = self.publisher("estimate/leg")
         self.published = 0
+        self.degraded_episodes = 0
+        self.degraded_samples = 0
+        self.degraded_unlogged = 0
+        self._degraded = False
+        self._episode_steps0 = 0
+        self._last_log_t = -math.inf
+        self._backlog = getattr(self.bus, "backlog", None)
         for name in ("sensors/imu", "sensors/lidar", "sensors/joints", "sensors/load"):
             self.subscribe(name, self.on_sensor)
         self.subscribe("gait/events", self.runner.on_event)
 
     def on_sensor(self, m) -> None:
-        for e in self.runner.on_message(m):
-            self.pub.put(e)
-            self.published += 1
+        backlog = self._backlog
+        out = self.runner.on_message(m, hold=backlog is not None and backlog() > 0)
+        if out:
+            put = self.pub.put
+            for e in out:
+                put(e)
+            self.published += len(out)
+        if self.runner.ekf.diverged != self._degraded:
+            self._episode(m.t)
+
+    def _episode(self, t: float) -> None:
+        """A degraded episode starts (the EKF diverged) or ends (it re-initialised)."""
         ekf = self.runner.ekf
+        steps = ekf.counters["steps"]
         if ekf.diverged:
-            self.set_state("degraded", f"EKF diverged ({ekf.why_diverged}); re-initialising at the next stance")
-        elif self.state != "ok":
-            self.set_state("ok")
+            self._degraded = True
+            self.degraded_episodes += 1
+            self._episode_steps0 = steps
+            why = f"EKF diverged ({ekf.why_diverged}); re-initialising at the next stance"
+            # Set directly, not with set_state (which logs every change): the report below is rate-limited.
+            self.state, self.state_why = "degraded", why
+            if not (t - self._last_log_t < DEGRADED_LOG_EVERY_S):
+                more = f", {self.degraded_unlogged} more since the last report" if self.degraded_unlogged else ""
+                self.log.warning("state degraded: %s (episode %d%s)", why, self.degraded_episodes, more)
+                self._last_log_t = t
+                self.degraded_unlogged = 0
+            else:
+                self.degraded_unlogged += 1
+        else:
+            self._degraded = False
+            self.degraded_samples += steps - self._episode_steps0
+            self.state, self.state_why = "ok", ""
 
     def on_params(self, changed: dict[str, Any]) -> None:
         self.runner.set_config(self.cfg)
@@ -44,4 +91,8 @@ class EstimationNode(Node):
     def counters(self) -> dict[str, float]:
         c = self.runner.counters()
         c["published.estimate/leg"] = float(self.published)
+        running = self.runner.ekf.counters["steps"] - self._episode_steps0 if self._degraded else 0
+        c["degraded_episodes"] = float(self.degraded_episodes)
+        c["degraded_samples"] = float(self.degraded_samples + running)
+        c["degraded_unlogged"] = float(self.degraded_unlogged)
         return c

@@ -12,12 +12,20 @@ the assembly window: a missing LIDAR skips that update, missing joints reuse
 the last encoder values, a missing load keeps the previous phase, and a set
 without its IMU sample is dropped (counted).
 
+While the caller says more input is already queued (``hold=True``: the service
+is behind, e.g. after a CPU stall), an incomplete set is not forced out by the
+window: the messages it misses are most likely in that queue (Zenoh delivers the
+four topics on its own threads, and a busy service lets their order drift by far
+more than the window), so the sets wait and are then stepped in one batch, in
+time order.  ``max_pending`` sets (1 s of rig time) bound that wait.
+
 Stance (eqs. 12, 15, 18) comes from the load cell, |F_z| with hysteresis, as a
 prosthesis controller would (``ekf.stance_source = "load"``), or from
 ``gait/events`` (``"events"``: heel/toe strike starts stance, toe-off ends it).
 """
 from __future__ import annotations
 
+import heapq
 import math
 import time
 from collections import deque
@@ -38,7 +46,7 @@ def to_message(e: Estimate, sensor_t: float) -> EstimateLeg:
     p = e.points
     return EstimateLeg(
         t=sensor_t, q=e.q.tolist(), p=e.p.tolist(), v=e.v.tolist(),
-        hip=list(p["hip"]), knee=list(p["knee"]), ankle=list(p["ankle"]), heel=list(p["heel"]), toe=list(p["toe"]),
+        hip=[*p["hip"]], knee=[*p["knee"]], ankle=[*p["ankle"]], heel=[*p["heel"]], toe=[*p["toe"]],
         thigh_angle_deg=e.thigh_angle * DEG, hip_height_m=e.hip_height, cov_diag=e.cov_diag.tolist(),
         phase="stance" if e.stance else "swing", knee_deg=e.knee * DEG, ankle_deg=e.ankle * DEG,
         lidar_used=e.lidar_used, sensor_t=sensor_t)
@@ -62,18 +70,23 @@ class EstimationRunner:
 
     Over Zenoh the four topics of one sample need not arrive in order, so sets are assembled by
     ``t`` in a short window (``window`` sets, 10 ms of rig time): a set is stepped as soon as it is
-    complete, or when it is the oldest and the window is full (then with what it has).  Sets are stepped in time order;
-    a message for a sample already stepped is counted in ``stale_dropped``.
+    complete, or when it is the oldest and the window is full (then with what it has) — unless the
+    message came with ``hold=True`` (more input already queued), when only ``max_pending`` forces it.
+    Sets are stepped in time order; a message for a sample already stepped is counted in ``stale_dropped``.
     """
 
-    def __init__(self, cfg: Mapping[str, object], window: int = 10):
+    def __init__(self, cfg: Mapping[str, object], window: int = 10, max_pending: int = 1000):
         self.model = LegModel(ekf_leg_params(cfg))
         self.ekf = LegEKF(self.model, EKFParams.from_config(cfg))
         self.detector = StanceDetector(float(cfg["ekf.load_on_n"]), float(cfg["ekf.load_off_n"]))
         self.stance_source = str(cfg["ekf.stance_source"])
         self.event_stance = False
         self.window = window
+        self.max_pending = max(window, max_pending)
         self.pending: dict[int, _Set] = {}
+        self._keys: list[int] = []      # heap of the pending sets' keys (oldest first)
+        self.hold_waits = 0             # times an incomplete set past the window waited for queued input
+        self.max_pending_seen = 0
         self.last_key = -(1 << 62)      # newest sample stepped (µs)
         self.stale_dropped = 0          # messages for a sample already stepped
         self.incomplete = 0             # sets stepped without their load sample
@@ -91,13 +104,16 @@ class EstimationRunner:
             self.detector.on_n, self.detector.off_n = on, off
 
     # -- inputs
-    def on_message(self, m) -> list[EstimateLeg]:
-        """Any input message; returns the estimates of the sample sets it completed (often one)."""
-        if isinstance(m, GaitEvent):
-            self.on_event(m)
-            return []
+    def on_message(self, m, hold: bool = False) -> list[EstimateLeg]:
+        """Any input message; returns the estimates of the sample sets it completed (often one).
+
+        ``hold``: more input is already queued behind this message, so an incomplete set waits for it
+        (up to ``max_pending`` sets) instead of being stepped without it when the window is full.
+        """
         slot = _SLOT.get(type(m))
         if slot is None:
+            if isinstance(m, GaitEvent):
+                self.on_event(m)
             return []
         k = int(round(m.t * 1e6))
         if k <= self.last_key:
@@ -106,8 +122,20 @@ class EstimationRunner:
         st = self.pending.get(k)
         if st is None:
             st = self.pending[k] = _Set(m.t)
+            heapq.heappush(self._keys, k)
         setattr(st, slot, m)
-        return self._drain()
+        if st.imu is None or st.lidar is None or st.joints is None or st.load is None:
+            # Still incomplete: the oldest pending set is incomplete too (complete ones are stepped at
+            # once), so only the window can force one out.
+            n = len(self.pending)
+            if n <= self.window:
+                return []
+            if hold and n <= self.max_pending:
+                self.hold_waits += 1
+                if n > self.max_pending_seen:
+                    self.max_pending_seen = n
+                return []
+        return self._drain(hold=hold)
 
     on_imu = on_lidar = on_joints = on_load = on_message
 
@@ -117,14 +145,24 @@ class EstimationRunner:
         elif m.kind == "toe_off":
             self.event_stance = False
 
-    def _drain(self, flush: bool = False) -> list[EstimateLeg]:
+    def _drain(self, flush: bool = False, hold: bool = False) -> list[EstimateLeg]:
         out = []
-        while self.pending:
-            k = min(self.pending)
-            st = self.pending[k]
-            if not (st.complete() or flush or len(self.pending) > self.window):
-                break
-            del self.pending[k]
+        pending, keys = self.pending, self._keys
+        n = len(pending)
+        if n > self.max_pending_seen:
+            self.max_pending_seen = n
+        while keys:
+            k = keys[0]
+            st = pending[k]
+            if not (flush or st.complete()):
+                n = len(pending)
+                if n <= self.window:
+                    break
+                if hold and n <= self.max_pending:
+                    self.hold_waits += 1
+                    break
+            heapq.heappop(keys)
+            del pending[k]
             self.last_key = k
             if st.imu is None:
                 self.missing_imu += 1
@@ -178,4 +216,6 @@ class EstimationRunner:
         c["missing_joints"] = float(self.missing_joints)
         c["missing_imu"] = float(self.missing_imu)
         c["pending_sets"] = float(len(self.pending))
+        c["pending_sets_max"] = float(self.max_pending_seen)
+        c["hold_waits"] = float(self.hold_waits)
         return c

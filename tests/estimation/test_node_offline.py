@@ -154,3 +154,128 @@ def test_stance_from_gait_events(walk):
     _, est = _run_node(msgs, cfg)
     assert all(e.phase == "stance" for e in est)
     assert est[-1].toe[2] == pytest.approx(0.0, abs=1e-6)        # the stance toe pseudo-measurement ran
+
+
+# ---------------------------------------------------------------- live behaviour: reordering, backlog, degraded episodes
+
+def _estimates_of(runner, msgs, hold):
+    out = []
+    for i, m in enumerate(msgs):
+        out.extend(runner.on_message(m, hold=hold(i)))
+    return out
+
+
+def test_reordered_input_while_backlogged_is_stepped_complete_and_in_order(walk):
+    """Zenoh delivers the four topics on its own threads; behind a backlog their order drifts by far more
+    than the 10-set window.  With hold (more input queued) every set waits for its messages: nothing is
+    stepped incomplete or dropped, and the estimates equal those of the in-order stream."""
+    from services.estimation.runner import EstimationRunner
+
+    msgs = sensor_messages(walk, stop=400)
+    ref = _estimates_of(EstimationRunner(Config()), msgs, lambda i: False)
+    # every LIDAR and load message 40 sets (160 messages) late
+    late = [m for m in msgs if isinstance(m, (Lidar, Load))]
+    early = [m for m in msgs if not isinstance(m, (Lidar, Load))]
+    shuffled = []
+    for i in range(len(early) // 2 + 40):
+        shuffled += early[2 * i:2 * i + 2]
+        if i >= 40:
+            shuffled += late[2 * (i - 40):2 * (i - 40) + 2]
+    assert len(shuffled) == len(msgs)
+    r = EstimationRunner(Config())
+    got = _estimates_of(r, shuffled, lambda i: i < len(shuffled) - 1)    # the queue is empty after the last
+    got += r.flush()
+    assert [e.t for e in got] == [e.t for e in ref]
+    assert got == ref
+    c = r.counters()
+    assert c["stale_dropped"] == 0 and c["incomplete_sets"] == 0 and c["missing_lidar"] == 0
+    assert c["hold_waits"] > 0 and c["pending_sets_max"] > 40
+    # without hold (the queue is empty each time) the window forces the sets out incomplete, as before
+    r2 = EstimationRunner(Config())
+    got2 = _estimates_of(r2, shuffled, lambda i: False) + r2.flush()
+    c2 = r2.counters()
+    assert c2["stale_dropped"] > 0 and c2["incomplete_sets"] > 0 and len(got2) == len(ref)
+
+
+def test_hold_is_bounded_by_max_pending(walk):
+    """A message that never comes cannot stall the service: past max_pending sets the oldest is stepped."""
+    from services.estimation.runner import EstimationRunner
+
+    msgs = [m for m in sensor_messages(walk, stop=300) if not (isinstance(m, Load) and abs(m.t - walk.t[5]) < 1e-9)]
+    r = EstimationRunner(Config(), max_pending=50)
+    got = _estimates_of(r, msgs, lambda i: True)
+    c = r.counters()
+    assert c["incomplete_sets"] == 1 and c["pending_sets_max"] == 51
+    assert len(got) == 300 - c["pending_sets"]
+    assert [e.t for e in got] == sorted(e.t for e in got)
+
+
+def test_node_batches_behind_a_backlog(walk):
+    """In the node: with the bus holding more input (backlog > 0) the late LIDAR samples are waited for."""
+    msgs = sensor_messages(walk, stop=200)
+    lid = [m for m in msgs if isinstance(m, Lidar)]
+    rest = [m for m in msgs if not isinstance(m, Lidar)]
+    out = []
+    bus = LocalBus(on_message=lambda k, m: out.append((k, m)))
+    node = EstimationNode(bus, Config(), strict=True)
+    node.setup()
+    pubs = {Imu: "sensors/imu", Lidar: "sensors/lidar", Joints: "sensors/joints", Load: "sensors/load"}
+    pub = {t: bus.publisher(n) for t, n in pubs.items()}
+    for m in rest + lid:                 # all queued at once: the LIDAR messages 200 sets late
+        pub[type(m)].put(m)
+    bus.drain()
+    est = [m for k, m in out if k.endswith("estimate/leg")]
+    assert len(est) == 200 and all(e.lidar_used for e in est[50:])
+    c = node.counters()
+    assert c["missing_lidar"] == 0 and c["stale_dropped"] == 0 and c["hold_waits"] > 0
+
+
+def test_degraded_episodes_are_logged_once_each_and_counted(caplog):
+    """A diverging EKF: one warning per episode (not one per changed reason), rate-limited in rig time,
+    counters in the status; the state is ok again after the re-initialisation."""
+    import logging
+
+    from services.estimation import node as node_mod
+
+    w = make_walk(8, seed=7)
+    n = w.t.size
+    msgs = []
+    bad = set()
+    for s0 in (1700, 4300):              # two wildly wrong sensor stretches of 0.2 s, 2.6 s apart
+        bad |= set(range(s0, s0 + 200))
+    for i in range(n):
+        t = float(w.t[i])
+        g = w.gyro[i] + ([0.0, 6.0, 0.0] if i in bad else 0.0)
+        a = w.accel[i] + ([30.0, 0.0, 0.0] if i in bad else 0.0)
+        msgs += [Imu(t=t, gyro=g.tolist(), accel=a.tolist()), Lidar(t=t, range_m=float(w.lidar[i]), valid=True),
+                 Joints(t=t, knee_deg=float(w.knee[i]) * DEG, knee_vel_dps=0.0, ankle_deg=float(w.ankle[i]) * DEG,
+                        ankle_vel_dps=0.0), Load(t=t, force_n=[0.0, 0.0, float(w.fz[i])])]
+    states = []
+    bus = LocalBus()
+    node = EstimationNode(bus, Config(), strict=True)
+    node.setup()
+    pubs = {Imu: "sensors/imu", Lidar: "sensors/lidar", Joints: "sensors/joints", Load: "sensors/load"}
+    pub = {t: bus.publisher(nm) for t, nm in pubs.items()}
+    with caplog.at_level(logging.INFO, logger="swingsafe.estimation"):
+        for k, m in enumerate(msgs):
+            pub[type(m)].put(m)
+            bus.drain()
+            if k % 4 == 3:
+                states.append(node.state)
+    c = node.counters()
+    ekf = node.runner.ekf
+    assert ekf.counters["divergences"] == c["degraded_episodes"] == 2 and ekf.counters["reinits"] == 2
+    warned = [r for r in caplog.records if "degraded" in r.getMessage()]
+    # the second episode starts < 10 s of rig time after the first: counted, not logged
+    assert len(warned) == 1 and "episode 1" in warned[0].getMessage()
+    assert c["degraded_unlogged"] == 1
+    assert c["degraded_samples"] == states.count("degraded") > 300
+    assert states[-1] == "ok" and node.state_why == ""
+    assert node.status(1000.0, 0.0).counters["degraded_episodes"] == 2
+    # a later episode, past the rate limit, is logged with the count of the unlogged ones
+    node._last_log_t -= node_mod.DEGRADED_LOG_EVERY_S
+    ekf._diverge("test")
+    with caplog.at_level(logging.INFO, logger="swingsafe.estimation"):
+        node._episode(float(w.t[-1]))
+    msg = [r.getMessage() for r in caplog.records if "degraded" in r.getMessage()][-1]
+    assert "episode 3, 1 more since the last report" in msg and node.state == "degraded"
