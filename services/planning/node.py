@@ -157,9 +157,8 @@ class PlanningNode(Node):
         actual landing time (r ≈ 0.0 over 100 swings), and a trip lengthens the next
         stance, so the rule plans the following swing too long and the knee is still
         flexed at landing (a toe strike).  Falls back to the rule until 3 swings are known.
-        Closed loop (seed 21, 2 min, elicitation) it helped the joint planner (14 → 8 tripped
-        swings of 56) but not the alternating one (11 → 21: the earlier knee extension scuffs),
-        so the default stays the thesis rule.
+        Default since the planner starts from the plan in force (closed loop, seed 1, truth
+        pose, 3 min, alternating: 9 → 6 tripped swings of 92).
         """
         if self.cfg["planner.swing_duration"] != "recent_swings" or len(self.swing_history) < 3:
             return stance_rule_s

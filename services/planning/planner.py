@@ -60,6 +60,7 @@ class PlannerParams:
     uncertainty_margin: str = "auto"     # auto = on in joint mode, off in alternating
     uncertainty_k: float = 1.0           # margin = k σ_z
     clearance_buffer_m: float = 0.01     # joint mode: required clearance (eq. 29's sine profile)
+    alternating_clearance_m: float = 0.01  # alternating: the same, on the IK bounds (0 = the paper)
     min_horizon_s: float = 0.04          # below this remaining time the last plan is held
     sqp_iters: int = 3
     sqp_tol_m: float = 0.002             # accept the SQP iterate once true clearance is within this
@@ -105,6 +106,7 @@ class PlannerParams:
             uncertainty_margin=str(g("uncertainty_margin", d.uncertainty_margin)),
             uncertainty_k=float(g("uncertainty_k", d.uncertainty_k)),
             clearance_buffer_m=float(g("clearance_buffer_m", d.clearance_buffer_m)),
+            alternating_clearance_m=float(g("alternating_clearance_m", d.alternating_clearance_m)),
             min_horizon_s=float(g("min_horizon_s", d.min_horizon_s)),
             sqp_iters=int(g("sqp_iters", d.sqp_iters)),
             trust_region=math.radians(float(g("trust_region_deg", 30.0))),
@@ -439,6 +441,9 @@ class SwingPlanner:
         knee_prev = self.knee.eval(ts)
         ankle_prev = self.ankle.eval(ts)
         margin = self._margin(thigh, zh, sth, szh, knee_prev, ankle_prev)
+        if self.p.alternating_clearance_m > 0:
+            span = max(tf - t0, 1e-9)
+            margin = margin + self.p.alternating_clearance_m * np.sin(np.pi * np.clip((ts - t0) / span, 0, 1))
         # one coefficient layout for both joints: the sample rows are built once per cycle
         var = JointVar("joint", knots)
         ankle, st_a, info_a, qa, na, why_a, ankle_vals = self._solve_joint(
