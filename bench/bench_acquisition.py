@@ -1,14 +1,19 @@
-"""Acquisition timings: the rig's 1 kHz step, the whole acquisition tick, and `simulate`.
+"""Acquisition timings: the rig's 1 kHz step, and the "rig + minimum jerk" pipeline with and without MCAP.
 
-``run(quick)`` returns medians and p99s in µs per simulated millisecond and
-realtime factors (simulated time / wall time, and / CPU time — the CPU figure
-is the one to compare across runs on a shared machine).
+``run(quick)`` returns, per variant, the median and p99 of the per-step cost (µs of wall and of CPU
+per simulated millisecond) and the speed in simulated seconds per wall second and per CPU second
+(``x_wall``, ``x_cpu``; the CPU figure is the one to compare on a shared machine):
 
-* ``rig_step``: RigSimulator.step with a minimum-jerk command (pybullet swing
-  dynamics, stance chain, contact checks);
-* ``tick``: the acquisition node's tick (rig + sensors + messages) with the
-  planning node in lockstep (the "rig + minimum jerk alone" pipeline), no recording;
-* ``simulate``: the same with every message written to an MCAP file.
+* ``rig_step``: RigSimulator.step with a minimum-jerk command (pybullet swing dynamics, stance
+  chain, contact checks), alone;
+* ``pipeline``: the acquisition node (rig + sensors + messages) and the planning node in lockstep
+  (:func:`~services.common.lockstep.run_batch`), nothing recorded;
+* ``simulate``: the same through ``simulate`` (every message written to an MCAP file), i.e.
+  ``swingsafe simulate --controller minjerk --trip-elicitation``.
+
+The two pipeline variants run interleaved (``reps`` rounds of each, same seed, so the same
+simulated walk) so that load on the machine hits both alike.  ``mcap_cpu_us_per_sim_ms`` is the
+difference of their mean CPU cost; ``recording_mb_per_sim_min`` the file size.
 """
 from __future__ import annotations
 
@@ -20,22 +25,47 @@ import time
 import numpy as np
 
 
-def _stats(prefix: str, per_step_s: list[float], sim_s: float, wall_s: float, cpu_s: float) -> dict:
-    us = np.asarray(per_step_s) * 1e6
-    return {f"{prefix}_median_us": round(float(np.median(us)), 1), f"{prefix}_p99_us": round(float(np.percentile(us, 99)), 1),
-            f"{prefix}_realtime_factor": round(sim_s / wall_s, 2), f"{prefix}_realtime_factor_cpu": round(sim_s / cpu_s, 2)}
+def _stats(prefix: str, wall: list[float], cpu: list[float], sim_s: float) -> dict:
+    w, c = np.asarray(wall) * 1e6, np.asarray(cpu) * 1e6
+    return {f"{prefix}_median_us": round(float(np.median(w)), 1), f"{prefix}_p99_us": round(float(np.percentile(w, 99)), 1),
+            f"{prefix}_cpu_median_us": round(float(np.median(c)), 1),
+            f"{prefix}_cpu_p99_us": round(float(np.percentile(c, 99)), 1),
+            f"{prefix}_x_wall": round(sim_s / float(np.sum(wall)), 2), f"{prefix}_x_cpu": round(sim_s / float(np.sum(cpu)), 2)}
 
 
-def run(quick: bool = False) -> dict:
-    from services.acquisition.node import build_rig
+class _Steps:
+    """Wall and CPU time of each lockstep step (from one on_step call to the next; set-up excluded)."""
+
+    def __init__(self):
+        self.wall, self.cpu = [], []
+        self.last = None
+
+    def __call__(self, _nodes) -> None:
+        now = (time.perf_counter(), time.process_time())
+        if self.last is not None:
+            self.wall.append(now[0] - self.last[0])
+            self.cpu.append(now[1] - self.last[1])
+        self.last = now
+
+    def fresh(self) -> "_Steps":
+        """A new run: its first step (node set-up, file creation) only starts the clock."""
+        self.last = None
+        return self
+
+
+def _cfg():
     from services.common.config import Config
+
+    cfg = Config()
+    cfg.update({"rig.seed": 1, "rig.controller": "minjerk", "trip.enabled": True})
+    return cfg
+
+
+def _rig_step(sim_s: float) -> dict:
+    from services.acquisition.node import build_rig
     from services.planning.minjerk import MinJerkPlanner
 
-    sim_s = 5.0 if quick else 30.0
-    out: dict = {}
-    cfg = Config()
-    cfg.update({"rig.seed": 1})
-    rig = build_rig(cfg)
+    rig = build_rig(_cfg())
     mj = MinJerkPlanner()
     plan = {"swing": -1}
 
@@ -48,40 +78,38 @@ def run(quick: bool = False) -> dict:
         a = plan["a"]
         return a[0][i], a[1][i], a[2][i], a[3][i]
 
-    n = int(sim_s * 1000)
-    per = []
-    w0, c0 = time.perf_counter(), time.process_time()
-    for _ in range(n):
-        t = time.perf_counter()
+    wall, cpu = [], []
+    for _ in range(int(sim_s * 1000)):
+        w, c = time.perf_counter(), time.process_time()
         rig.step(command)
-        per.append(time.perf_counter() - t)
-    out.update(_stats("rig_step", per, sim_s, time.perf_counter() - w0, time.process_time() - c0))
+        wall.append(time.perf_counter() - w)
+        cpu.append(time.process_time() - c)
     rig.close()
+    return _stats("rig_step", wall, cpu, sim_s)
 
+
+def run(quick: bool = False) -> dict:
     from services.acquisition.simulate_cmd import _node_classes, simulate
     from services.common.lockstep import run_batch
 
+    sim_s, reps = (4.0, 2) if quick else (20.0, 3)
+    out: dict = {"sim_s_per_variant": sim_s * reps}
+    out.update(_rig_step(sim_s))
     classes, _ = _node_classes("minjerk")
-    per, last = [], [time.perf_counter()]
-
-    def until(nodes):
-        now = time.perf_counter()
-        per.append(now - last[0])
-        last[0] = now
-        return nodes[0].sim.t >= sim_s - 1e-9
-
-    w0, c0 = time.perf_counter(), time.process_time()
-    run_batch(classes, cfg, until=until)
-    out.update(_stats("tick", per[1:], sim_s, time.perf_counter() - w0, time.process_time() - c0))
-
+    plain, rec = _Steps(), _Steps()
+    size = msgs = 0
     with tempfile.TemporaryDirectory() as d:
-        w0, c0 = time.perf_counter(), time.process_time()
-        s = simulate(cfg, sim_s / 60.0, os.path.join(d, "b.mcap"), progress=False)
-        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
-    out["simulate_realtime_factor"] = round(sim_s / wall, 2)
-    out["simulate_realtime_factor_cpu"] = round(sim_s / cpu, 2)
-    out["simulate_messages_per_sim_s"] = round(sum(s["published"].values()) / sim_s, 1)
-    out["sim_s"] = sim_s
+        for r in range(reps):
+            run_batch(classes, _cfg(), until=lambda ns: ns[0].sim.t >= sim_s - 1e-9, on_step=plain.fresh())
+            path = os.path.join(d, f"b{r}.mcap")
+            s = simulate(_cfg(), sim_s / 60.0, path, progress=False, on_step=rec.fresh())
+            size, msgs = os.path.getsize(path), sum(s["published"].values())
+    total = sim_s * reps
+    out.update(_stats("pipeline", plain.wall, plain.cpu, total))
+    out.update(_stats("simulate", rec.wall, rec.cpu, total))
+    out["mcap_cpu_us_per_sim_ms"] = round((sum(rec.cpu) - sum(plain.cpu)) / (total * 1000) * 1e6, 1)
+    out["rig_messages_per_sim_s"] = round(msgs / sim_s, 1)
+    out["recording_mb_per_sim_min"] = round(size / 1e6 * 60.0 / sim_s, 2)
     out["load_average_1min"] = round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else math.nan
     return out
 

@@ -36,6 +36,7 @@ from services.common.leg_model import LegModel
 G = 9.81
 BLOCK = 1024
 INVALID_RANGE = 0.0   # range_m of a reading with valid = False
+_R2D = 180.0 / math.pi
 
 
 @dataclass(frozen=True)
@@ -178,9 +179,18 @@ class SensorSuite:
         return lid0, [c * bx - s * bz, by, s * bx + c * bz]
 
     def sample(self, rig) -> Reading:
+        # true_imu() and lidar_ray() inlined (this runs every millisecond); same arithmetic, same order.
         p, dt = self.p, self.dt
         n, u = self.noise.next()
-        w_true, f_true = self.true_imu(rig.thigh, rig.thigh_vel, rig.thigh_acc, rig.hip_acc)
+        thigh, wy, ay, hip_acc = rig.thigh, -rig.thigh_vel, -rig.thigh_acc, rig.hip_acc
+        c, s = math.cos(thigh), math.sin(thigh)
+        rx0, ry0, rz0 = self._rI
+        rx, rz = c * rx0 - s * rz0, s * rx0 + c * rz0          # R_y(−θ) r_I
+        ax = hip_acc[0] + ay * rz - wy * wy * rx
+        az = hip_acc[2] - ay * rx - wy * wy * rz
+        fz = az + G
+        tx, ty, tz = c * ax + s * fz, hip_acc[1], -s * ax + c * fz
+        M = self._RTIt
         gb, ab = self.gyro_bias, self.accel_bias
         sg, sa = self._gyro_rw, self._accel_rw
         gb[0] += n[6] * sg
@@ -191,15 +201,20 @@ class SensorSuite:
         ab[2] += n[11] * sa
         gn, an = self._gyro_n, p.accel_noise_m_s2
         g_lim, a_lim = self._g_lim, self._a_lim
-        gyro = [w_true[0] + gb[0] + n[0] * gn, w_true[1] + gb[1] + n[1] * gn, w_true[2] + gb[2] + n[2] * gn]
-        accel = [f_true[0] + ab[0] + n[3] * an, f_true[1] + ab[1] + n[4] * an, f_true[2] + ab[2] + n[5] * an]
+        gyro = [M[1] * wy + gb[0] + n[0] * gn, M[4] * wy + gb[1] + n[1] * gn, M[7] * wy + gb[2] + n[2] * gn]
+        accel = [M[0] * tx + M[1] * ty + M[2] * tz + ab[0] + n[3] * an,
+                 M[3] * tx + M[4] * ty + M[5] * tz + ab[1] + n[4] * an,
+                 M[6] * tx + M[7] * ty + M[8] * tz + ab[2] + n[5] * an]
         sat = (max(abs(gyro[0]), abs(gyro[1]), abs(gyro[2])) >= g_lim
                or max(abs(accel[0]), abs(accel[1]), abs(accel[2])) >= a_lim)
         if sat:
             gyro = [min(max(v, -g_lim), g_lim) for v in gyro]
             accel = [min(max(v, -a_lim), a_lim) for v in accel]
-        lid0, beam = self.lidar_ray(rig.hip, rig.thigh)
-        true_range = rig.ray_cast(lid0, beam, p.lidar_max_m)
+        hip = rig.hip
+        lx, ly, lz = self._rL
+        bx, by, bz = self._beam
+        lid0 = [hip[0] + c * lx - s * lz, hip[1] + ly, hip[2] + s * lx + c * lz]
+        true_range = rig.ray_cast(lid0, [c * bx - s * bz, by, s * bx + c * bz], p.lidar_max_m)
         rng_m = true_range + n[12] * p.lidar_noise_m
         valid = bool(p.lidar_min_m <= rng_m <= p.lidar_max_m and u[0] >= p.lidar_dropout)
         if not valid:
@@ -207,22 +222,26 @@ class SensorSuite:
             # and a dropout is normal operation that a recording must keep.
             rng_m = INVALID_RANGE
 
-        knee = round(rig.knee / self.q_knee) * self.q_knee
-        ankle = round(rig.ankle / self.q_ankle) * self.q_ankle
+        qk, qa = self.q_knee, self.q_ankle
+        knee = round(rig.knee / qk) * qk
+        ankle = round(rig.ankle / qa) * qa
+        vel = self._vel
         if self._prev is None:
             self._prev = (knee, ankle)
-            self._vel = [rig.knee_vel, rig.ankle_vel]
+            vel = self._vel = [rig.knee_vel, rig.ankle_vel]
         a = self._alpha
-        self._vel[0] += a * ((knee - self._prev[0]) / dt - self._vel[0])
-        self._vel[1] += a * ((ankle - self._prev[1]) / dt - self._vel[1])
+        prev = self._prev
+        vel[0] += a * ((knee - prev[0]) / dt - vel[0])
+        vel[1] += a * ((ankle - prev[1]) / dt - vel[1])
         self._prev = (knee, ankle)
 
         L, ln, grf = p.load_range_n, p.load_noise_n, rig.grf
-        force_l = [min(max(float(grf[j]) + n[13 + j] * ln, -L), L) for j in range(3)]
+        f0, f1, f2 = float(grf[0]) + n[13] * ln, float(grf[1]) + n[14] * ln, float(grf[2]) + n[15] * ln
+        force_l = [min(max(f0, -L), L), min(max(f1, -L), L), min(max(f2, -L), L)]
         gyro_l, accel_l = gyro, accel
-        r2d = 180.0 / math.pi
+        r2d = _R2D
         knee_deg, ankle_deg = knee * r2d, ankle * r2d
-        kv, av = self._vel[0] * r2d, self._vel[1] * r2d
+        kv, av = vel[0] * r2d, vel[1] * r2d
         if p.nan_rate > 0.0:
             # Fault injection: each stream independently loses a sample to NaN.
             if u[1] < p.nan_rate:

@@ -51,8 +51,10 @@ def _node_classes(controller: str) -> list[type]:
     return classes, missing
 
 
-def simulate(cfg, minutes: float, out: str | Path, progress: bool = True) -> dict:
-    """Run one session; returns a summary (also written into the recording's metadata)."""
+def simulate(cfg, minutes: float, out: str | Path, progress: bool = True, on_step=None) -> dict:
+    """Run one session; returns a summary (also written into the recording's metadata).
+
+    ``on_step(nodes)`` is called after each step, once its messages are written (the bench times steps)."""
     from services.common import mcap_io
     from services.common.lockstep import run_batch
 
@@ -90,7 +92,7 @@ def simulate(cfg, minutes: float, out: str | Path, progress: bool = True) -> dic
 
     wall0, cpu0 = time.perf_counter(), time.process_time()
     try:
-        nodes = run_batch(classes, cfg, until=until, on_messages=on_messages)
+        nodes = run_batch(classes, cfg, until=until, on_messages=on_messages, on_step=on_step)
     except BaseException:
         writer.close()     # what was simulated stays a complete recording
         raise

@@ -156,7 +156,12 @@ class McapWriter:
     def write(self, key_expr: str, msg: Any, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Write one message: a msgspec Struct (or anything msgspec encodes) or JSON bytes as received."""
         lt = int(log_time_ns)
-        self._write(((key_expr, msg, lt, lt if publish_time_ns is None else int(publish_time_ns)),))
+        with self._lock:
+            if self._closed:
+                raise ValueError(f"{self.path}: writer is closed")
+            self._add(key_expr, msg, lt, lt if publish_time_ns is None else int(publish_time_ns))
+            if self.flush_interval_s is not None and time.monotonic() - self._last_flush >= self.flush_interval_s:
+                self._flush_locked()
 
     def write_many(self, items: Iterable[tuple[str, Any, int]]) -> None:
         """Write ``(key_expr, msg, log_time_ns)`` items in order (publish time = log time)."""
@@ -164,20 +169,41 @@ class McapWriter:
 
     def write_rig_time(self, items: Iterable[tuple[str, Any]], fallback_ns: int) -> None:
         """Batch sessions: write ``(key_expr, msg)`` items logged at their rig time ``msg.t`` (ns; at
-        ``fallback_ns`` when the message has no finite ``t``).  One call per simulated step."""
+        ``fallback_ns`` when the message has no finite ``t``).  One call per simulated step: this is
+        :meth:`_add` inlined, the hot loop of ``simulate``."""
         fallback_ns = int(fallback_ns)
         with self._lock:
             if self._closed:
                 raise ValueError(f"{self.path}: writer is closed")
-            add = self._add
+            channels, seqs, idx_extend = self._channels, self._seq, self._idx.extend
+            buf, limit = self._buf, self.chunk_size
             for key_expr, msg in items:
                 t = getattr(msg, "t", None)
                 if t.__class__ is float and -_INF < t < _INF:
                     ns = round(t * 1e9)
-                    ns = ns if ns > 0 else 0
+                    if ns < 0:
+                        ns = 0
                 else:
                     ns = fallback_ns
-                add(key_expr, msg, ns, ns)
+                cid = channels.get(key_expr)
+                if cid is None or isinstance(msg, (bytes, bytearray, memoryview)):
+                    self._add(key_expr, msg, ns, ns)
+                    buf, idx_extend = self._buf, self._idx.extend
+                    continue
+                o = len(buf)
+                buf += _MSG_PAD
+                try:
+                    _ENCODE_INTO(msg, buf, o + _MSG_HEAD)
+                except BaseException:
+                    del buf[o:]
+                    raise
+                seq = seqs[cid]
+                seqs[cid] = seq + 1
+                _MSG_HDR.pack_into(buf, o, 0x05, len(buf) - o - 9, cid, seq & 0xFFFFFFFF, ns, ns)
+                idx_extend((cid, ns, o))
+                if o >= limit:
+                    self._close_chunk()
+                    buf, idx_extend = self._buf, self._idx.extend
             self._after_write()
 
     def _write(self, items) -> None:
