@@ -164,9 +164,9 @@ class Projector:
         self._solvers: dict[tuple[int, int, int], piqp.DenseSolver] = {}
         self.stats = ProjectionStats()
 
-    def _piqp(self, x_hat, Sigma, A, b, G, h):
-        """min ‖y‖² s.t. A(x̂ + L y) = b, G(x̂ + L y) ≤ h, x = x̂ + L y; returns x or None."""
-        n = x_hat.size
+    @staticmethod
+    def piqp_problem(x_hat, Sigma, A, b, G, h):
+        """The whitened QP of :meth:`_piqp`: (L, A L, b − A x̂, G L, h − G x̂), rows equilibrated."""
         L = np.linalg.cholesky(Sigma)
         Aw, bw = A @ L, b - A @ x_hat
         Gw, hw = G @ L, h - G @ x_hat
@@ -174,9 +174,11 @@ class Projector:
         # whitened rows differ in scale by 1e6 and piqp reports them infeasible unless scaled.
         sa = 1.0 / np.linalg.norm(Aw, axis=1)
         sg = 1.0 / np.linalg.norm(Gw, axis=1)
-        Af, ba = np.asfortranarray(Aw * sa[:, None]), bw * sa
-        Gf, hg = np.asfortranarray(Gw * sg[:, None]), hw * sg
-        dims = (n, A.shape[0], G.shape[0])
+        return L, np.asfortranarray(Aw * sa[:, None]), bw * sa, np.asfortranarray(Gw * sg[:, None]), hw * sg
+
+    def piqp_solver(self, n: int, Af, ba, Gf, hg):
+        """The piqp solver for these dimensions, set up (first use) or updated with this problem."""
+        dims = (n, Af.shape[0], Gf.shape[0])
         solver = self._solvers.get(dims)
         # h_u by keyword: the sixth positional argument is the lower bound (NOTES.md).
         if solver is None:
@@ -188,6 +190,12 @@ class Projector:
         else:
             # same dimensions: update() skips the allocation of setup() (piqp has no warm start)
             solver.update(A=Af, b=ba, G=Gf, h_u=hg)
+        return solver
+
+    def _piqp(self, x_hat, Sigma, A, b, G, h):
+        """min ‖y‖² s.t. A(x̂ + L y) = b, G(x̂ + L y) ≤ h, x = x̂ + L y; returns x or None."""
+        L, Af, ba, Gf, hg = self.piqp_problem(x_hat, Sigma, A, b, G, h)
+        solver = self.piqp_solver(x_hat.size, Af, ba, Gf, hg)
         status = solver.solve()
         self.stats.qp_calls += 1
         if status != piqp.PIQP_SOLVED:

@@ -137,3 +137,52 @@ def test_ekf_with_either_solver_gives_the_same_estimates():
     assert a.counters["projection_qp_calls"] <= 2
     np.testing.assert_allclose(ea["toe"], eb["toe"], atol=1e-6)
     np.testing.assert_allclose(ea["heel"], eb["heel"], atol=1e-6)
+
+
+def test_closed_form_small_spd_solve_equals_lapack():
+    from services.estimation.projection import chol_solve
+
+    rng = np.random.default_rng(16)
+    for n in range(1, 7):
+        for _ in range(20):
+            A = rng.normal(size=(n, n))
+            M = A @ A.T + 1e-3 * np.eye(n)
+            b = rng.normal(size=n)
+            ref = np.linalg.solve(M, b)
+            np.testing.assert_allclose(chol_solve(M.tolist(), b.tolist()), ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+        with pytest.raises(np.linalg.LinAlgError):                 # not positive definite, as dposv says
+            chol_solve((-np.eye(n)).tolist(), [1.0] * n)
+    with pytest.raises(np.linalg.LinAlgError):
+        chol_solve([[1.0, 2.0], [2.0, 1.0]], [1.0, 1.0])            # indefinite 2×2
+    with pytest.raises(np.linalg.LinAlgError):
+        chol_solve([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 1.0]], [1.0, 1.0, 1.0])   # singular (dependent rows)
+
+
+def test_feasible_state_skips_the_qp_and_lazy_jacobians_are_not_evaluated():
+    """An already-feasible state costs one evaluation of g: no QP, no Jacobian (cons returns it lazily)."""
+    rng = np.random.default_rng(17)
+    ekf = LegEKF()
+    x = _state(ekf, rng, 10.0, 0.5, 0.0, toe_z=0.03)
+    c = ekf.model.imu_frame_points_fast(0.5, 0.0)
+    calls = {"g": 0, "J": 0}
+    full = ekf.constraints(c["toe"], c["heel"], False)
+
+    def cons(xx):
+        calls["g"] += 1
+        g, J, n_eq = full(xx)
+
+        def jac():
+            calls["J"] += 1
+            return J
+        return g, jac, n_eq
+
+    p = Projector()
+    assert p.project(x, _sigma(rng, x[:4]), cons) is x
+    assert calls == {"g": 1, "J": 0} and p.stats.skipped == 1
+    # one with a yaw: the QP runs, the Jacobian is evaluated at x̂ (phase 1) and the Newton check needs g only
+    x2 = x.copy()
+    x2[:4] += np.array([0.0, 0.0, 0.0, 1.0]) * 1e-4
+    x2[:4] /= np.linalg.norm(x2[:4])
+    xp = p.project(x2, _sigma(rng, x2[:4]), cons)
+    assert p.stats.skipped == 1 and calls["J"] >= 1 and calls["g"] - 1 >= calls["J"] + 1
+    assert _max_violation(full, xp) <= 1e-9
