@@ -87,13 +87,13 @@ def run(quick: bool = False) -> dict:
         # ---- the projection alone, on the states and covariances of a re-run
         ekf2 = LegEKF()
         samples = []
-        orig = ekf2.project
+        orig = ekf2._project_unit
 
         def capture(x, S, ct, ch, txy):
             samples.append((x.copy(), S.copy(), ct, ch, txy))
             return orig(x, S, ct, ch, txy)
 
-        ekf2.project = capture
+        ekf2._project_unit = capture
         for a in args[: min(n, 3000)]:
             ekf2.step(*a)
         proj = LegEKF()

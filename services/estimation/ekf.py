@@ -448,14 +448,18 @@ class LegEKF:
         """
         xl = x.tolist()
         w, a, b, c = xl[0:4]
-        s = 1.0 / math.sqrt(w * w + a * a + b * b + c * c)
+        s = _inv_norm(w * w + a * a + b * b + c * c)
         xl[0], xl[1], xl[2], xl[3] = w * s, a * s, b * s, c * s
+        return self._project_unit(np.array(xl, float), Sigma, c_toe, c_heel, toe_xy)
+
+    def _project_unit(self, x: np.ndarray, Sigma: np.ndarray, c_toe, c_heel, toe_xy: bool) -> np.ndarray:
+        """:meth:`project` of an x whose quaternion is already normalised (what :meth:`step` passes)."""
         cv = self._cons_values
 
         def cons(xx):              # ∂g/∂x lazily, as a function returning a flat list (see Projector.project)
             return cv(xx.tolist(), c_toe, c_heel, toe_xy)
 
-        return self.projector.project(np.array(xl, float), Sigma, cons)
+        return self.projector.project(x, Sigma, cons)
 
     # -- one 1 kHz sample
     def step(self, t: float, gyro, accel, knee: float, ankle: float, lidar_range: float | None,
@@ -608,13 +612,12 @@ class LegEKF:
         # up correlations with the radial direction, whose variance is ~0; the Σ⁻¹-metric projection of
         # eq. 16 would then "fix" |q| = 1 by moving p, v and the tilt.  With Σ q = ε q it is the plain
         # radial normalisation.  P is folded into the Joseph form: P(I − KH) Σ (·)ᵀ + PK R (PK)ᵀ.
-        x = None
         Kt = None
         if blocks:
             m = len(ys)
             Hm = np.array(H, float).reshape(m, N)       # (lists convert 2× faster with the dtype given)
-            PHt = Sigma @ Hm.T
-            S = Hm @ PHt
+            PHt = _dot(Sigma, Hm.T)                     # (np.dot: less call overhead than @ on tiny arrays)
+            S = _dot(Hm, PHt)
             r_a = np.array(rs, float)
             S.reshape(-1)[_DIAG[m]] += r_a
             if not self._gate_all(S.tolist(), ys, blocks):
@@ -631,24 +634,25 @@ class LegEKF:
                 except (np.linalg.LinAlgError, ValueError):
                     self._diverge("innovation covariance not positive definite")
         if Kt is not None:
-            x = np.array(xl, float)
-            x += np.array(ys, float) @ Kt                  # eq. 6
-            xl = x.tolist()
+            dx = _dot(np.array(ys, float), Kt).tolist()   # eq. 6
+            xl = [u + d for u, d in zip(xl, dx)]
+        # |q| = 1 (eq. 16) by the radial move, the Σ⁻¹-nearest one with Σ q = ε q: the projection's first step
         w, a, b, cq = xl[0:4]
-        s = 1.0 / math.sqrt(w * w + a * a + b * b + cq * cq)
+        s = _inv_norm(w * w + a * a + b * b + cq * cq)
         w, a, b, cq = w * s, a * s, b * s, cq * s
+        xl[0:4] = w, a, b, cq
+        x = np.array(xl, float)
         qq = (w * w, w * a, w * b, w * cq, a * w, a * a, a * b, a * cq,
               b * w, b * a, b * b, b * cq, cq * w, cq * a, cq * b, cq * cq)
         P = self._P
         P.reshape(-1)[_QQ_IDX] = (1.0 - qq[0], -qq[1], -qq[2], -qq[3], -qq[4], 1.0 - qq[5], -qq[6], -qq[7],
                                  -qq[8], -qq[9], 1.0 - qq[10], -qq[11], -qq[12], -qq[13], -qq[14], 1.0 - qq[15])
         if Kt is not None:
-            PK = P @ Kt.T
-            A = P - PK @ Hm
-            Sigma = A @ Sigma @ A.T + (PK * r_a) @ PK.T    # eq. 7, Joseph form (with P)
+            PK = _dot(P, Kt.T)
+            A = P - _dot(PK, Hm)
+            Sigma = _dot(_dot(A, Sigma), A.T) + _dot(PK * r_a, PK.T)   # eq. 7, Joseph form (with P)
         else:
-            x = np.array(xl, float)
-            Sigma = P @ Sigma @ P
+            Sigma = _dot(_dot(P, Sigma), P)
         Sigma += (_EYE10 - P) * _EPS_RADIAL                # ε q qᵀ in the q block (I − P is q qᵀ there, 0 elsewhere)
         Sigma = 0.5 * (Sigma + Sigma.T)
         lidar_used = False
@@ -662,11 +666,9 @@ class LegEKF:
 
         # ---- constraint projection (eqs. 16–23)
         try:
-            x = self.project(x, Sigma, c_toe, c["heel"], toe_active)
+            x = self._project_unit(x, Sigma, c_toe, c["heel"], toe_active)
         except (np.linalg.LinAlgError, ValueError):
-            self._diverge("singular covariance in the projection")
-            x = x.copy()
-            x[IQ] /= np.linalg.norm(x[IQ])
+            self._diverge("singular covariance in the projection")   # x keeps its unit q
 
         ps = self.projector.stats
         C["projection_qp_calls"] = ps.qp_calls
@@ -761,7 +763,7 @@ class LegEKF:
             self._Saug_sig = (sg, sa)
         Sa[0:N, 0:N] = self.Sigma
         M = self._M
-        return M @ Sa @ M.T
+        return _dot(_dot(M, Sa), M.T)
 
     def _anchor(self, c_toe) -> None:
         """Re-anchor the step frame: the stance toe becomes the origin (x, y only; the ground stays z = 0)."""
@@ -795,6 +797,12 @@ class LegEKF:
 
 _SAUG_DIAG = (np.arange(N, N + 6), np.arange(N, N + 6))
 _add_reduce = np.add.reduce
+_dot = np.dot
+
+
+def _inv_norm(n2: float) -> float:
+    """1/√n2, NaN (not an exception) for a zero or non-finite n2: the divergence checks then reset."""
+    return 1.0 / math.sqrt(n2) if 0.0 < n2 < math.inf else math.nan
 _EYE10 = np.eye(N)
 
 

@@ -53,6 +53,7 @@ Constraints = Callable[[np.ndarray], tuple[list, np.ndarray, int]]
 
 
 _EYE = {n: np.asfortranarray(np.eye(n)) for n in range(1, 21)}
+_dot = np.dot
 
 
 @dataclass
@@ -237,13 +238,13 @@ class Projector:
                     break
             if ok:
                 self.stats.active_set_solves += 1
-                return x_hat - SJt[:, rows] @ np.array(lam, float), [i in act for i in range(n_in)]
+                return x_hat - _dot(SJt[:, rows], np.array(lam, float)), [i in act for i in range(n_in)]
         return None
 
     def _kkt(self, x_hat, Sigma, A, r):
         """x̂ − Σ Aᵀ (A Σ Aᵀ)⁻¹ r: the Σ⁻¹-nearest point to x̂ with A (x − x̂) = −r."""
-        SAt = Sigma @ A.T
-        return x_hat - SAt @ np.array(chol_solve((A @ SAt).tolist(), list(r)), float)
+        SAt = _dot(Sigma, A.T)
+        return x_hat - _dot(SAt, np.array(chol_solve(_dot(A, SAt).tolist(), list(r)), float))
 
     def project(self, x_hat: np.ndarray, Sigma: np.ndarray, cons: Constraints) -> np.ndarray:
         """Feasible point nearest to x̂ in the Σ⁻¹ metric (eq. 21).
@@ -268,10 +269,10 @@ class Projector:
         # ---- phase 1: the QP of eqs. 21–23 with the constraints linearised at x̂ (the paper's single solve).
         # One Σ Jᵀ and J Σ Jᵀ over all rows serve the equality-only KKT solution and every active set.
         J = _matrix(J, n)
-        SJt = Sigma @ J.T
-        JSJ = (J @ SJt).tolist()
+        SJt = _dot(Sigma, J.T)                   # (np.dot: less call overhead than @ on tiny arrays)
+        JSJ = _dot(J, SJt).tolist()
         lam = chol_solve([r[:n_eq] for r in JSJ[:n_eq]], g[:n_eq])
-        x = x_hat - SJt @ np.array(lam + [0.0] * n_in, float)
+        x = x_hat - _dot(SJt, np.array(lam + [0.0] * n_in, float))
         lin = []
         for i in range(n_eq, n):                 # the inequalities at x, linearised: g + J (x − x̂)
             r = JSJ[i]
@@ -298,7 +299,7 @@ class Projector:
                 active = [v < 0 for v in lin]
                 rows = list(range(n_eq)) + [n_eq + i for i in range(n_in) if active[i]]
                 lam = chol_solve([[JSJ[i][j] for j in rows] for i in rows], [g[i] for i in rows])
-                x = x_hat - SJt[:, rows] @ np.array(lam, float)
+                x = x_hat - _dot(SJt[:, rows], np.array(lam, float))
 
         # ---- phase 2: Newton steps onto the nonlinear constraints (active inequalities held at 0), each
         # the Σ⁻¹-smallest correction from the current point; quadratic, and second order in size.
@@ -310,7 +311,8 @@ class Projector:
         while True:
             if ub is not None:
                 xl = x.tolist()
-                s = 1.0 / math.sqrt(sum(v * v for v in xl[u0:u1]))
+                n2 = sum(v * v for v in xl[u0:u1])
+                s = 1.0 / math.sqrt(n2) if 0.0 < n2 < math.inf else math.nan
                 xl[u0:u1] = [v * s for v in xl[u0:u1]]
                 x = np.array(xl, float)
             g, J, n_eq = cons(x)
