@@ -51,10 +51,11 @@ def _node_classes(controller: str) -> list[type]:
     return classes, missing
 
 
-def simulate(cfg, minutes: float, out: str | Path, progress: bool = True, on_step=None) -> dict:
+def simulate(cfg, minutes: float, out: str | Path, progress: bool = True, on_step=None, on_second=None) -> dict:
     """Run one session; returns a summary (also written into the recording's metadata).
 
-    ``on_step(nodes)`` is called after each step, once its messages are written (the bench times steps)."""
+    ``on_step(nodes)`` is called after each step, once its messages are written (the bench times steps);
+    ``on_second()`` once per simulated second (progress from worker processes)."""
     from services.common import mcap_io
     from services.common.lockstep import run_batch
 
@@ -86,8 +87,11 @@ def simulate(cfg, minutes: float, out: str | Path, progress: bool = True, on_ste
 
     def until(nodes):
         sim = nodes[0].sim
-        if bar is not None and sim.step_index % 1000 == 0 and sim.step_index:
-            bar.update(1)
+        if sim.step_index % 1000 == 0 and sim.step_index:
+            if bar is not None:
+                bar.update(1)
+            if on_second is not None:
+                on_second()
         return sim.t >= t_end - 1e-9
 
     wall0, cpu0 = time.perf_counter(), time.process_time()

@@ -12,6 +12,14 @@ Batch mode, deterministic for a seed:
 Seeds: the training walk uses ``seed``, trial *i* (1-based) uses ``seed · 1000 + i``.
 An optional normal-walking session (``analysis.experiment.normal_min`` > 0; ``ab``, no elicitation)
 feeds the "normal" column of Fig. 5; it is not part of the metrics.
+
+Speed: the trials (and the normal session) run in ``analysis.experiment.workers`` processes; each
+worker also loads its recording for the analysis and, for the trials the analysis re-estimates
+(``analysis.reestimate_max_recordings``), runs the no-LIDAR EKF, so that the costliest part of the
+analysis overlaps the other trials.  Results are kept by trial index: the summary does not depend on
+which worker finished first, and equals ``analyze`` of the trial files.  ``summary.json`` carries
+``experiment.timing_s`` and ``experiment.cpu_s`` (wall and CPU seconds per stage, CPU including the
+workers), ``experiment.analysis_timing_s`` and ``experiment.trial_timing_s`` (per worker job).
 """
 from __future__ import annotations
 
@@ -69,6 +77,18 @@ def _config(values: dict):
     return Config({k: v for k, v in values.items() if k in reg})
 
 
+_PROGRESS = None   # a worker's queue to the parent's progress bar (one item per simulated second)
+
+
+def _init_worker(q) -> None:
+    global _PROGRESS
+    _PROGRESS = q
+
+
+def _tick() -> None:
+    _PROGRESS.put(1)
+
+
 def _trial_worker(values: dict, minutes: float, out: str, base_values: dict | None = None,
                   estimate: bool = False) -> dict:
     """One trial in a worker process (spawned: a fresh interpreter, so pybullet state is never shared).
@@ -83,7 +103,10 @@ def _trial_worker(values: dict, minutes: float, out: str, base_values: dict | No
     logging.getLogger("swingsafe").setLevel(logging.ERROR)
     timing: dict[str, float] = {}
     w0, c0 = time.perf_counter(), time.process_time()
-    summary = _simulate(_config(values), minutes, Path(out), False)
+    from services.acquisition.simulate_cmd import simulate
+
+    summary = simulate(_config(values), minutes, Path(out), progress=False,
+                       on_second=_tick if _PROGRESS is not None else None)
     timing.update(simulate_wall_s=time.perf_counter() - w0, simulate_cpu_s=time.process_time() - c0)
     res: dict[str, Any] = {"summary": summary, "session": None, "estimate": None, "estimate_error": ""}
     if base_values is not None:
@@ -221,26 +244,45 @@ def experiment(cfg, out_dir: str | Path, *, seed: int = 0, user_gait: str | None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(jobs), unit="trial", file=sys.stderr, desc="trials", dynamic_ncols=True)
+        bar = tqdm(total=sum(int(60.0 * m + 1e-6) for *_, m in jobs), unit="sim s", file=sys.stderr, desc="trials",
+                   dynamic_ncols=True, postfix={"done": f"0/{len(jobs)}"})
     if workers > 1 and simulate is _simulate:
         # independent trials, each seeded: the same recordings whatever the number of workers; results
         # are kept by trial index, so nothing downstream depends on the order they finish in
         import multiprocessing as mp
+        import threading
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        bv = _overrides(base)
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
-            futs = {ex.submit(_trial_worker, _overrides(c), minutes, str(p), bv,
-                              j < limit and p != normal): j for j, (c, p, minutes) in enumerate(jobs)}
-            for f in as_completed(futs):
-                results[futs[f]] = f.result()
-                if bar is not None:
+        ctx = mp.get_context("spawn")
+        q = ctx.SimpleQueue() if bar is not None else None
+        pump = None
+        if q is not None:
+            def _pump():   # simulated seconds from the workers → the bar
+                while q.get() is not None:
                     bar.update(1)
+
+            pump = threading.Thread(target=_pump, daemon=True)
+            pump.start()
+        bv = _overrides(base)
+        try:
+            with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker if q is not None else None,
+                                     initargs=(q,) if q is not None else ()) as ex:
+                futs = {ex.submit(_trial_worker, _overrides(c), minutes, str(p), bv,
+                                  j < limit and p != normal): j for j, (c, p, minutes) in enumerate(jobs)}
+                for k, f in enumerate(as_completed(futs), 1):
+                    results[futs[f]] = f.result()
+                    if bar is not None:
+                        bar.set_postfix(done=f"{k}/{len(jobs)}")
+        finally:
+            if pump is not None:
+                q.put(None)
+                pump.join(timeout=5.0)
     else:
         for j, (c, p, minutes) in enumerate(jobs):
             results[j] = {"summary": simulate(c, minutes, p, False), "session": None, "estimate": None}
             if bar is not None:
-                bar.update(1)
+                bar.update(int(60.0 * minutes + 1e-6))
+                bar.set_postfix(done=f"{j + 1}/{len(jobs)}")
     if bar is not None:
         bar.close()
     runs["trials"] = [r["summary"] for r in results[:n_trials]]

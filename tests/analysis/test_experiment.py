@@ -20,11 +20,21 @@ def short_run(tmp_path_factory):
     import contextlib
     import io
 
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        rc = main(["experiment", "--out", str(out), "--seed", "3", "--json", "--no-progress", *SHORT])
+    buf, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(err):
+        rc = main(["experiment", "--out", str(out), "--seed", "3", "--json", *SHORT])
     assert rc == 0
+    (out / "stderr.txt").write_text(err.getvalue())
     return out, json.loads(buf.getvalue())
+
+
+def test_progress_per_stage(short_run):
+    """Stage lines, the training walk's bar and the trials' bar, fed in simulated seconds by the workers."""
+    err = (short_run[0] / "stderr.txt").read_text()
+    for stage in ("[1/4] training walk", "[2/4] training the hip predictor", "[3/4] 2 trials", "[4/4] analysis"):
+        assert stage in err, stage
+    assert "trials:" in err and "done=2/2" in err
+    assert "6/6 [" in err, "2 trials × 3.6 s: 3 whole simulated seconds each, counted by the workers"
 
 
 def test_outputs_and_keys(short_run):
