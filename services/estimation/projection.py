@@ -108,6 +108,41 @@ def chol_solve(M: list, b: list) -> list:
         if not (a > 0.0 and det > 0.0):
             raise np.linalg.LinAlgError("matrix not positive definite")
         return [(c * b[0] - bb * b[1]) / det, (a * b[1] - bb * b[0]) / det]
+    if n == 3 or n == 4:               # unrolled: the stance case (4 equalities) runs at every toe step
+        r0, r1, r2 = M[0], M[1], M[2]
+        d = r0[0]
+        if not d > 0.0:
+            raise np.linalg.LinAlgError("matrix not positive definite")
+        l00 = math.sqrt(d)
+        l10, l20 = r1[0] / l00, r2[0] / l00
+        d = r1[1] - l10 * l10
+        if not d > 0.0:
+            raise np.linalg.LinAlgError("matrix not positive definite")
+        l11 = math.sqrt(d)
+        l21 = (r2[1] - l20 * l10) / l11
+        d = r2[2] - l20 * l20 - l21 * l21
+        if not d > 0.0:
+            raise np.linalg.LinAlgError("matrix not positive definite")
+        l22 = math.sqrt(d)
+        y0 = b[0] / l00
+        y1 = (b[1] - l10 * y0) / l11
+        y2 = (b[2] - l20 * y0 - l21 * y1) / l22
+        if n == 3:
+            x2 = y2 / l22
+        else:
+            r3 = M[3]
+            l30 = r3[0] / l00
+            l31 = (r3[1] - l30 * l10) / l11
+            l32 = (r3[2] - l30 * l20 - l31 * l21) / l22
+            d = r3[3] - l30 * l30 - l31 * l31 - l32 * l32
+            if not d > 0.0:
+                raise np.linalg.LinAlgError("matrix not positive definite")
+            l33 = math.sqrt(d)
+            x3 = (b[3] - l30 * y0 - l31 * y1 - l32 * y2) / l33 / l33
+            x2 = (y2 - l32 * x3) / l22
+        x1 = (y1 - l21 * x2 - (l31 * x3 if n == 4 else 0.0)) / l11
+        x0 = (y0 - l10 * x1 - l20 * x2 - (l30 * x3 if n == 4 else 0.0)) / l00
+        return [x0, x1, x2] if n == 3 else [x0, x1, x2, x3]
     L = [[0.0] * n for _ in range(n)]
     for j in range(n):
         Lj = L[j]
