@@ -95,18 +95,19 @@ def test_predict_fast_path_equals_eqs_1_2_4():
     (eqs. 2, 4) with F and ∂f/∂u from finite differences, not from the code under test."""
     rng = np.random.default_rng(3)
     ekf = LegEKF()
-    for sg, sa in ((0.054, 0.15), (5.4, 15.0), (0.054, 0.15)):     # the saturated noise, and back
+    for sg, sa, dt in ((0.054, 0.15, 1e-3), (5.4, 15.0, 1e-3), (0.054, 0.15, 2e-3), (0.054, 0.15, 1e-3)):
+        # (the saturated noise, a changed Δt, and back: the buffers follow)
         x = np.concatenate((_rand_q(rng), rng.normal(size=3), rng.normal(size=3)))
         ekf.x = x
         A = rng.normal(size=(10, 10))
         ekf.Sigma = A @ A.T
         gyro, accel = list(rng.normal(size=3) * 3), list(rng.normal(size=3) + [0, 0, 9.81])
-        xn = ekf._predict(gyro, accel, 1e-3, 9.81)
-        xr, _, _ = dynamics(x, gyro, accel, 1e-3)
+        xn = ekf._predict(gyro, accel, dt, 9.81)
+        xr, _, _ = dynamics(x, gyro, accel, dt)
         np.testing.assert_allclose(xn, xr, atol=1e-15)
-        F = _fd(lambda xx: dynamics(xx, gyro, accel, 1e-3)[0], x)
+        F = _fd(lambda xx: dynamics(xx, gyro, accel, dt)[0], x)
         u = np.concatenate((gyro, accel))
-        B = _fd(lambda uu: dynamics(x, uu[:3], uu[3:], 1e-3)[0], u, 1e-5)
+        B = _fd(lambda uu: dynamics(x, uu[:3], uu[3:], dt)[0], u, 1e-5)
         ref = F @ ekf.Sigma @ F.T + B @ np.diag([sg ** 2] * 3 + [sa ** 2] * 3) @ B.T
         np.testing.assert_allclose(ekf._predict_cov(sg, sa), ref, rtol=1e-6, atol=1e-12)
 
