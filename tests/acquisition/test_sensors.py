@@ -155,3 +155,31 @@ def test_lidar_agrees_with_beam_geometry(walking):
     assert on_ground.mean() > 0.9
     assert np.std(res[on_ground]) == pytest.approx(SensorParams().lidar_noise_m, rel=0.15)
     assert np.all(res > -5 * SensorParams().lidar_noise_m)
+
+
+class _MovingRig(_StillRig):
+    """A pose with rates and accelerations; records the ray the LIDAR casts."""
+
+    def __init__(self):
+        super().__init__(thigh=0.35)
+        self.thigh_vel, self.thigh_acc = -2.1, 17.0
+        self.hip, self.hip_acc = [0.31, 0.02, 0.87], [1.3, -0.2, -4.1]
+        self.rays = []
+
+    def ray_cast(self, origin, direction, max_range):
+        self.rays.append((origin, direction))
+        return self._r
+
+
+def test_sample_is_exactly_the_reference_geometry_without_noise():
+    """sample() inlines true_imu() and lidar_ray() for speed: noise-free, it must equal them bit for bit."""
+    p = SensorParams(gyro_noise_dps=0.0, gyro_bias_init_dps=0.0, gyro_bias_rw_dps_sqrt_s=0.0, accel_noise_m_s2=0.0,
+                     accel_bias_init_m_s2=0.0, accel_bias_rw_m_s2_sqrt_s=0.0, lidar_noise_m=0.0, lidar_dropout=0.0,
+                     load_noise_n=0.0)
+    rig = _MovingRig()
+    s = SensorSuite(LegModel(), p, rng=np.random.default_rng(3))
+    r = s.sample(rig)
+    w, f = s.true_imu(rig.thigh, rig.thigh_vel, rig.thigh_acc, rig.hip_acc)
+    assert r.gyro == w and r.accel == f
+    assert rig.rays == [s.lidar_ray(rig.hip, rig.thigh)]
+    assert r.force_n == [10.0, 0.0, 700.0] and r.range_m == 0.8 and r.lidar_valid
