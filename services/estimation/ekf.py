@@ -190,12 +190,11 @@ def _quat_step(q, phi):
     else:  # series: sin θ/θ ≈ 1 − θ²/6, (cos θ − sin θ/θ)/θ² ≈ −1/3 + θ²/30
         sj = 1.0 - th2 / 6.0
         c2 = -1.0 / 3.0 + th2 / 30.0
+    # column j of ∂exp/∂φ is (−s_j φ_j, c₂ φ φ_j + s_j e_j); the columns of ∂(q ⊗ exp φ)/∂φ are q ⊗ that
     cols = []
-    for j, pj in ((0, p0), (1, p1), (2, p2)):
-        e0 = -sj * pj
-        e1 = c2 * p0 * pj + (sj if j == 0 else 0.0)
-        e2 = c2 * p1 * pj + (sj if j == 1 else 0.0)
-        e3 = c2 * p2 * pj + (sj if j == 2 else 0.0)
+    for e0, e1, e2, e3 in ((-sj * p0, c2 * p0 * p0 + sj, c2 * p1 * p0, c2 * p2 * p0),
+                           (-sj * p1, c2 * p0 * p1, c2 * p1 * p1 + sj, c2 * p2 * p1),
+                           (-sj * p2, c2 * p0 * p2, c2 * p1 * p2, c2 * p2 * p2 + sj)):
         cols.append((w * e0 - a * e1 - b * e2 - c * e3, a * e0 + w * e1 - c * e2 + b * e3,
                      b * e0 + c * e1 + w * e2 - a * e3, c * e0 - b * e1 + a * e2 + w * e3))
     return qn, MR, cols
@@ -778,15 +777,15 @@ class LegEKF:
             xl = self.x.tolist()
         if cov is None:
             cov = self.Sigma.diagonal().copy()
-        q = xl[0:4]
         p0, p1, p2 = xl[4:7]
-        R = quat_to_rot9(q)
+        R = quat_to_rot9(xl[0:4])
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = R
         m = self.model
         pts = {}
-        for k, ck in (("knee", c["knee"]), ("ankle", c["ankle"]), ("heel", c["heel"]), ("toe", c["toe"]),
-                      ("hip", m.hip_in_imu3), ("lidar", m.lidar_in_imu3)):
-            w0, w1, w2 = rot9_apply(R, ck)
-            pts[k] = (p0 + w0, p1 + w1, p2 + w2)
+        for k, (c0, c1, c2) in (("knee", c["knee"]), ("ankle", c["ankle"]), ("heel", c["heel"]), ("toe", c["toe"]),
+                                ("hip", m.hip_in_imu3), ("lidar", m.lidar_in_imu3)):
+            pts[k] = (p0 + r0 * c0 + r1 * c1 + r2 * c2, p1 + r3 * c0 + r4 * c1 + r5 * c2,
+                      p2 + r6 * c0 + r7 * c1 + r8 * c2)
         pts["imu"] = (p0, p1, p2)
         x = self.x.copy()                                  # one copy; q, p, v are views of it
         return Estimate(t=t, q=x[0:4], p=x[4:7], v=x[7:10], points=pts,
@@ -803,6 +802,8 @@ _dot = np.dot
 def _inv_norm(n2: float) -> float:
     """1/√n2, NaN (not an exception) for a zero or non-finite n2: the divergence checks then reset."""
     return 1.0 / math.sqrt(n2) if 0.0 < n2 < math.inf else math.nan
+
+
 _EYE10 = np.eye(N)
 
 
