@@ -83,15 +83,31 @@ class PiecewiseQuintic:
                              f"segments, got {self.coeffs.shape[0]}")
         if not (np.isfinite(self.knots).all() and np.isfinite(self.coeffs).all()):
             raise ValueError("PiecewiseQuintic: knots and coefficients must be finite")
-        self._dT = np.diff(self.knots)
-        if (self._dT <= 0).any():
+        dT = np.diff(self.knots)
+        if (dT <= 0).any():
             raise ValueError(f"PiecewiseQuintic: knots must be strictly increasing, got {self.knots.tolist()}")
+        self._init_cache(dT)
+
+    def _init_cache(self, dT: np.ndarray) -> None:
+        self._dT = dT
         # Derivative coefficients in τ per order, built on first use, with plain-Python copies:
         # evaluation runs thousands of times per swing and numpy's per-call overhead dominates.
         self._dcs: dict[int, np.ndarray] = {}
         self._dcls: dict[int, list] = {}
         self._kl = self.knots.tolist()
-        self._dTl = self._dT.tolist()
+        self._dTl = dT.tolist()
+        self._inner = self.knots[1:-1]
+
+    @classmethod
+    def trusted(cls, knots: np.ndarray, coeffs: np.ndarray, dT: np.ndarray | None = None) -> "PiecewiseQuintic":
+        """Wrap arrays already known valid (float64, finite, (n+1,) increasing knots, (n, 6) coefficients,
+        ``dT = np.diff(knots)``) without re-checking them: the planner's own QP solutions, whose knots
+        :class:`~services.planning.spline_qp.JointVar` checked.  The arrays are kept, not copied."""
+        self = cls.__new__(cls)
+        self.knots = knots
+        self.coeffs = coeffs
+        self._init_cache(np.diff(knots) if dT is None else dT)
+        return self
 
     def _dc(self, d: int) -> np.ndarray:
         c = self._dcs.get(d)
@@ -139,23 +155,55 @@ class PiecewiseQuintic:
         t = np.asarray(t, dtype=float)
         if np.isnan(t).any():
             raise ValueError("PiecewiseQuintic.eval: t is NaN")
-        tc = np.minimum(np.maximum(t, self.knots[0]), self.knots[-1])
-        seg = np.searchsorted(self.knots, tc, side="right") - 1
-        seg = np.minimum(np.maximum(seg, 0), len(self.coeffs) - 1)
+        return self.eval_array(t, deriv)
+
+    def eval_array(self, t: np.ndarray, deriv: int = 0) -> np.ndarray:
+        """:meth:`eval` for a float64 array ``t`` known free of NaN (the planner's sample times):
+        the same arithmetic, without the argument checks."""
+        kl = self._kl
+        tc = np.minimum(np.maximum(t, kl[0]), kl[-1])
+        # the segment: the number of interior knots ≤ t (t is clamped into the knot span)
+        seg = np.searchsorted(self._inner, tc, side="right")
         dT = self._dT[seg]
-        tau = (tc - self.knots[seg]) / dT
+        tau = tc - self.knots[seg]
+        tau /= dT
         c = self._dc(deriv)[seg]
-        val = c[..., -1]
-        for j in range(c.shape[-1] - 2, -1, -1):
-            val = val * tau + c[..., j]
+        # Horner, in place: the same multiply-then-add sequence as c₅τ + c₄, (…)τ + c₃, …
+        m = c.shape[-1]
+        if m == 1:
+            val = c[..., 0].copy()
+        else:
+            val = c[..., m - 1] * tau
+            for j in range(m - 2, 0, -1):
+                val += c[..., j]
+                val *= tau
+            val += c[..., 0]
         if deriv:
-            val = val / dT ** deriv
-            val = np.where(t > self.knots[-1], 0.0, val)
+            val /= dT ** deriv
+            val[t > kl[-1]] = 0.0
         return val
 
     def state(self, t: float) -> tuple[float, float, float]:
-        """(θ, θ̇, θ̈) at t."""
-        return self.eval(t, 0), self.eval(t, 1), self.eval(t, 2)
+        """(θ, θ̇, θ̈) at t: :meth:`eval` for orders 0–2 with one segment look-up."""
+        t = float(t)
+        if t != t:
+            raise ValueError("PiecewiseQuintic.eval: t is NaN")
+        kl = self._kl
+        past = t > kl[-1]
+        tt = min(max(t, kl[0]), kl[-1])
+        seg = min(max(bisect_right(kl, tt) - 1, 0), len(kl) - 2)
+        dT = self._dTl[seg]
+        tau = (tt - kl[seg]) / dT
+        out = []
+        for d in (0, 1, 2):
+            if d and past:
+                out.append(0.0)
+                continue
+            v = 0.0
+            for a in reversed(self._dcl(d)[seg]):
+                v = v * tau + a
+            out.append(v / dT ** d)
+        return out[0], out[1], out[2]
 
     # ------------------------------------------------------------ conversion
     def to_msg(self) -> Spline:

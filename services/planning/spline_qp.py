@@ -21,9 +21,17 @@ An inequality marked ``soft`` gets one slack s ≥ 0 per row (lo − s ≤ Gx �
 with a heavy quadratic + L1 penalty when :meth:`SplineQP.solve` is asked for a
 soft solve: the fallback that moves the plan towards safety when the hard
 problem is infeasible.
+
+Speed (the planner solves two to four of these every 10 ms): each piece writes its
+rows straight into the problem arrays (``add_to`` / ``write``), the unit-span blocks
+of a knot and sample pattern are cached (:class:`_Unit`), and a :class:`SolverPool`
+keeps one piqp solver per problem shape.  The data handed to piqp are the same,
+bit for bit, as stacking the pieces' ``terms`` / ``equality`` / ``inequality``
+(tests/planning/test_spline_qp_fast.py).
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Callable, Sequence
@@ -75,6 +83,8 @@ class _Unit:
         for seg in range(3):
             for e in (0, 1):
                 self.end[seg, e, :, 6 * seg:6 * seg + 6] = _END[e] / self.dT[seg] ** np.arange(3)[:, None]
+        # the C² joins at T1 and T2 (eqs. 45–47): end rows of one segment minus start rows of the next
+        self.joins = np.vstack([self.end[0, 1] - self.end[1, 0], self.end[1, 1] - self.end[2, 0]])
         self.rows: dict = {}
 
     def sample_rows(self, u: np.ndarray, deriv: int) -> np.ndarray:
@@ -103,15 +113,20 @@ class JointVar:
     SIZE = 18
 
     def __post_init__(self) -> None:
-        self.knots = np.asarray(self.knots, float)
-        if self.knots.shape != (4,) or np.any(np.diff(self.knots) <= 0) or not np.all(np.isfinite(self.knots)):
+        k = np.asarray(self.knots, float)
+        self.knots = k
+        kl = k.tolist() if k.shape == (4,) else None
+        if kl is None or not all(math.isfinite(v) for v in kl) or not kl[0] < kl[1] < kl[2] < kl[3]:
             raise ValueError(f"JointVar {self.name}: need 4 increasing finite knots, got {self.knots}")
-        self.dT = np.diff(self.knots)
-        self.t0 = float(self.knots[0])
-        self.span = float(self.knots[3] - self.knots[0])
+        self.dT = np.diff(k)
+        self.t0 = kl[0]
+        self.span = kl[3] - kl[0]
         # rounding makes equal patterns (e.g. uniform knots) share one cache entry
-        self.unit = _Unit.get(np.round((self.knots - self.t0) / self.span, 12))
+        self.unit = _Unit.get(np.round((k - self.t0) / self.span, 12))
         self._cache: dict = {}
+        self._end_scale: np.ndarray | None = None
+        self._join_scale: np.ndarray | None = None
+        self._gl_times: np.ndarray | None = None
 
     @property
     def cols(self) -> slice:
@@ -124,9 +139,9 @@ class JointVar:
         out[:, self.cols] = block
         return out
 
-    def rows(self, t, deriv: int, nx: int) -> np.ndarray:
-        """Rows r with r·x = θ^(deriv)(t) (physical-time derivative), (len(t), nx)."""
-        key = (id(t), deriv, nx)
+    def unit_rows(self, t, deriv: int) -> np.ndarray:
+        """Rows r (len(t), 18) with r·x[cols] = θ^(deriv)(t) (physical time); cached per ``t`` object."""
+        key = (id(t), deriv)
         hit = self._cache.get(key)
         if hit is not None and hit[0] is t:
             return hit[1]
@@ -134,39 +149,96 @@ class JointVar:
         r = self.unit.sample_rows(u, deriv)
         if deriv:
             r = r * self.span ** -deriv
-        out = self._place(r, nx)
+        self._cache[key] = (t, r)
+        return r
+
+    def rows(self, t, deriv: int, nx: int) -> np.ndarray:
+        """Rows r with r·x = θ^(deriv)(t) (physical-time derivative), (len(t), nx)."""
+        key = (id(t), deriv, nx)
+        hit = self._cache.get(key)
+        if hit is not None and hit[0] is t:
+            return hit[1]
+        out = self._place(self.unit_rows(t, deriv), nx)
         self._cache[key] = (t, out)
         return out
 
+    def end_scale(self) -> np.ndarray:
+        """(1, S⁻¹, S⁻²): the span powers of the θ, θ̇, θ̈ end rows."""
+        if self._end_scale is None:
+            self._end_scale = (self.span ** -np.arange(3.0))[:, None]
+        return self._end_scale
+
+    def join_scale(self) -> np.ndarray:
+        """:meth:`end_scale` for the two C² joins, (6, 1)."""
+        if self._join_scale is None:
+            self._join_scale = np.vstack([self.end_scale(), self.end_scale()])
+        return self._join_scale
+
     def end_rows(self, seg: int, end: int, nx: int) -> np.ndarray:
         """Rows for θ, θ̇, θ̈ at τ = end (0 or 1) of segment ``seg``, (3, nx)."""
-        r = self.unit.end[seg, end] * (self.span ** -np.arange(3.0))[:, None]
+        r = self.unit.end[seg, end] * self.end_scale()
         return self._place(r, nx)
 
+    def gl_times(self) -> np.ndarray:
+        """The 3 × 8 Gauss–Legendre nodes of the cost integrals, in swing time (flat, segment-major)."""
+        if self._gl_times is None:
+            self._gl_times = self.t0 + self.span * self.unit.gl_t
+        return self._gl_times
+
     def spline(self, x: np.ndarray) -> PiecewiseQuintic:
-        return PiecewiseQuintic(self.knots.copy(), np.asarray(x[self.cols], float).reshape(3, 6).copy())
+        c = np.asarray(x[self.cols], float).reshape(3, 6).copy()
+        if not np.isfinite(c).all():
+            return PiecewiseQuintic(self.knots.copy(), c)      # refuses it, with the usual message
+        return PiecewiseQuintic.trusted(self.knots.copy(), c, self.dT.copy())
 
 
 # ------------------------------------------------------------------ costs
+# Each piece has the stacking form (``terms`` / ``equality`` / ``inequality``: full-width
+# blocks) and the fast form SplineQP.solve uses (``add_to`` / ``write``: into the problem's
+# arrays), which produce the same numbers.
 @dataclass
 class AngleCost:
-    """weight · (1/D) ∫ (θ − θ_ref)² dt over the plan (eq. 34's H_θ); ``ref`` maps t → rad."""
+    """weight · (1/D) ∫ (θ − θ_ref)² dt over the plan (eq. 34's H_θ); ``ref`` maps t → rad.
+
+    ``ref_gl``: θ_ref already evaluated at ``var.gl_times()`` (then ``ref`` is not called)."""
 
     var: JointVar
     duration: float
     ref: Callable[[np.ndarray], np.ndarray] | None = None
     weight: float = 1.0
+    ref_gl: np.ndarray | None = None
+
+    def _scale(self) -> float:
+        return 2 * self.weight * self.var.span / self.duration
+
+    def _linear(self, s: float) -> np.ndarray | None:
+        v = self.var
+        if self.ref_gl is not None:
+            r = np.asarray(self.ref_gl, float).reshape(3, -1)
+        elif self.ref is not None:
+            r = np.asarray(self.ref(v.gl_times()), float).reshape(3, -1)   # (3, 8)
+        else:
+            return None
+        return (-s * ((r * v.unit.gl_w) @ _B0)).reshape(-1)
 
     def terms(self, nx: int) -> tuple[np.ndarray, np.ndarray]:
         v = self.var
-        s = 2 * self.weight * v.span / self.duration
+        s = self._scale()
         P = np.zeros((nx, nx))
         P[v.cols, v.cols] = s * v.unit.K0
         c = np.zeros(nx)
-        if self.ref is not None:
-            r = np.asarray(self.ref(v.t0 + v.span * v.unit.gl_t), float).reshape(3, -1)   # (3, 8)
-            c[v.cols] = (-s * ((r * v.unit.gl_w) @ _B0)).reshape(-1)
+        q = self._linear(s)
+        if q is not None:
+            c[v.cols] = q
         return P, c
+
+    def add_to(self, P: np.ndarray, c: np.ndarray) -> None:
+        v = self.var
+        s = self._scale()
+        P[v.cols, v.cols] += s * v.unit.K0
+        q = self._linear(s)
+        if q is not None:
+            c[v.cols] += q
 
 
 @dataclass
@@ -177,12 +249,20 @@ class JerkCost:
     duration: float
     weight: float
 
-    def terms(self, nx: int) -> tuple[np.ndarray, np.ndarray]:
+    def _block(self) -> np.ndarray:
         v = self.var
         D = self.duration
+        return (2 * self.weight * D ** 5 / v.span ** 5) * v.unit.K3
+
+    def terms(self, nx: int) -> tuple[np.ndarray, np.ndarray]:
+        v = self.var
         P = np.zeros((nx, nx))
-        P[v.cols, v.cols] = (2 * self.weight * D ** 5 / v.span ** 5) * v.unit.K3
+        P[v.cols, v.cols] = self._block()
         return P, np.zeros(nx)
+
+    def add_to(self, P: np.ndarray, c: np.ndarray) -> None:
+        v = self.var
+        P[v.cols, v.cols] += self._block()
 
 
 # ------------------------------------------------------------------ equalities
@@ -193,8 +273,15 @@ class InitialState:
     var: JointVar
     state: Sequence[float]
 
+    n_rows = 3
+
     def equality(self, nx: int):
         return self.var.end_rows(0, 0, nx), np.asarray(self.state[:3], float)
+
+    def write(self, A: np.ndarray, b: np.ndarray) -> None:
+        v = self.var
+        A[:, v.cols] = v.unit.end[0, 0] * v.end_scale()
+        b[:] = self.state[:3]
 
 
 @dataclass
@@ -204,8 +291,16 @@ class FinalState:
     var: JointVar
     theta: float
 
+    n_rows = 3
+
     def equality(self, nx: int):
         return self.var.end_rows(2, 1, nx), np.array([self.theta, 0.0, 0.0])
+
+    def write(self, A: np.ndarray, b: np.ndarray) -> None:
+        v = self.var
+        A[:, v.cols] = v.unit.end[2, 1] * v.end_scale()
+        b[0] = self.theta
+        b[1:] = 0.0
 
 
 @dataclass
@@ -214,11 +309,20 @@ class Continuity:
 
     var: JointVar
 
+    n_rows = 6
+
     def equality(self, nx: int):
         v = self.var
         rows = np.vstack([v.end_rows(0, 1, nx) - v.end_rows(1, 0, nx),
                           v.end_rows(1, 1, nx) - v.end_rows(2, 0, nx)])
         return rows, np.zeros(6)
+
+    def write(self, A: np.ndarray, b: np.ndarray) -> None:
+        # the two end-row blocks of each join sit in different segments' columns, so
+        # (E_end − E_start)·scale is the difference of the scaled rows, bit for bit
+        v = self.var
+        A[:, v.cols] = v.unit.joins * v.join_scale()
+        b[:] = 0.0
 
 
 # ------------------------------------------------------------------ inequalities
@@ -237,6 +341,13 @@ class AngleBounds:
     def inequality(self, nx: int):
         return self.var.rows(self.ts, 0, nx), np.asarray(self.lo, float), np.asarray(self.hi, float)
 
+    def bounds(self):
+        return np.asarray(self.lo, float), np.asarray(self.hi, float)
+
+    def write(self, G: np.ndarray) -> None:
+        v = self.var
+        G[:, v.cols] = v.unit_rows(self.ts, 0)
+
 
 @dataclass
 class VelocityLimits:
@@ -252,6 +363,14 @@ class VelocityLimits:
     def inequality(self, nx: int):
         n = np.size(self.ts)
         return self.var.rows(self.ts, 1, nx), np.full(n, -self.vmax), np.full(n, self.vmax)
+
+    def bounds(self):
+        n = np.size(self.ts)
+        return np.full(n, -self.vmax), np.full(n, self.vmax)
+
+    def write(self, G: np.ndarray) -> None:
+        v = self.var
+        G[:, v.cols] = v.unit_rows(self.ts, 1)
 
 
 @dataclass
@@ -275,6 +394,14 @@ class LinearClearance:
         G = self.gk[:, None] * self.knee.rows(self.ts, 0, nx) + self.ga[:, None] * self.ankle.rows(self.ts, 0, nx)
         return G, np.asarray(self.rhs, float), np.full(len(self.rhs), np.inf)
 
+    def bounds(self):
+        return np.asarray(self.rhs, float), np.full(len(self.rhs), np.inf)
+
+    def write(self, G: np.ndarray) -> None:
+        k, a = self.knee, self.ankle
+        G[:, k.cols] = np.asarray(self.gk, float)[:, None] * k.unit_rows(self.ts, 0)
+        G[:, a.cols] += np.asarray(self.ga, float)[:, None] * a.unit_rows(self.ts, 0)
+
 
 # ------------------------------------------------------------------ the problem
 @dataclass
@@ -291,19 +418,59 @@ class QPSolution:
         return self.x is not None
 
 
+class SolverPool:
+    """Persistent piqp dense solvers, one per problem shape (n, equalities, inequalities, box bounds).
+
+    A solver is set up afresh on every solve: ``setup`` on a reused solver gives piqp's answer
+    bit for bit as on a new one, at half the set-up cost and with warm caches.  ``update`` is
+    not used: piqp's dense ``update`` un-scales and re-scales the stored problem (including its
+    box-bound scaling), which is not exact, and its solutions then differ from a fresh setup's
+    by up to ~1e-6 on the soft problems (measured on the planner's QPs, issue 6).
+    """
+
+    def __init__(self, eps: float = 1e-8, max_iter: int = 60):
+        self.eps = eps
+        self.max_iter = max_iter
+        self._solvers: dict = {}
+
+    def get(self, key) -> "piqp.DenseSolver":
+        s = self._solvers.get(key)
+        if s is None:
+            if len(self._solvers) > 64:
+                self._solvers.clear()
+            s = self._solvers[key] = _new_solver(self.eps, self.max_iter)
+        return s
+
+
+def _new_solver(eps: float, max_iter: int) -> "piqp.DenseSolver":
+    solver = piqp.DenseSolver()
+    solver.settings.eps_abs = eps
+    solver.settings.eps_rel = eps
+    solver.settings.max_iter = max_iter
+    # τ-normalised rows are already well scaled: a light equilibration is enough (≈ 10% faster)
+    solver.settings.preconditioner_iter = 2
+    return solver
+
+
 class SplineQP:
-    """Stack costs and constraints into one dense QP and solve it with piqp."""
+    """Stack costs and constraints into one dense QP and solve it with piqp.
+
+    ``pool``: a :class:`SolverPool` to reuse solvers across solves (the planner keeps one);
+    without it every solve sets up a new solver.
+    """
 
     def __init__(self, nx: int, costs: Sequence, equalities: Sequence, inequalities: Sequence,
-                 eps: float = 1e-8, max_iter: int = 60):
+                 eps: float = 1e-8, max_iter: int = 60, pool: SolverPool | None = None):
         self.nx = nx
         self.costs = list(costs)
         self.equalities = list(equalities)
         self.inequalities = list(inequalities)
         self.eps = eps
         self.max_iter = max_iter
+        self.pool = pool
 
     def matrices(self):
+        """The stacked problem (P, c, A, b, [((G, lo, hi), piece)]) from the pieces' full-width blocks."""
         nx = self.nx
         P = np.zeros((nx, nx))
         c = np.zeros(nx)
@@ -317,75 +484,118 @@ class SplineQP:
         ineqs = [(g.inequality(nx), g) for g in self.inequalities]
         return P, c, A, b, ineqs
 
+    def problem(self, soft: bool = False):
+        """The arrays handed to piqp: (P, c, A, b, G, h_l, h_u, x_l or None, A for the projection).
+
+        Hard inequality rows first, in order; then each soft one as lo − s ≤ G x (and, where
+        hi is finite, G x − s ≤ hi) with its own slacks s ≥ 0, penalised in P and c.
+        P, A and G are Fortran-ordered (piqp's layout); the projection's A is C-ordered.
+        """
+        nx = self.nx
+        ineq = []
+        n_slack = 0
+        m = 0
+        for g in self.inequalities:
+            lo, hi = g.bounds() if hasattr(g, "bounds") else g.inequality(nx)[1:]
+            is_soft = soft and g.soft
+            k = len(lo)
+            has_hi = np.isfinite(hi) if is_soft else None
+            n_hi = int(has_hi.sum()) if is_soft else 0
+            ineq.append((g, is_soft, lo, hi, k, has_hi, n_hi))
+            if is_soft:
+                n_slack += k
+            m += k + n_hi
+        n = nx + n_slack
+        P = np.zeros((n, n), order="F")
+        c = np.zeros(n)
+        Pv, cv = P[:nx, :nx], c[:nx]
+        for term in self.costs:
+            if hasattr(term, "add_to"):
+                term.add_to(Pv, cv)
+            else:
+                p, q = term.terms(nx)
+                Pv += p
+                cv += q
+        p_eq = sum(e.n_rows if hasattr(e, "write") else e.equality(nx)[0].shape[0] for e in self.equalities)
+        A = np.zeros((p_eq, nx))
+        b = np.zeros(p_eq)
+        r = 0
+        for e in self.equalities:
+            if hasattr(e, "write"):
+                k = e.n_rows
+                e.write(A[r:r + k], b[r:r + k])
+            else:
+                a_, b_ = e.equality(nx)
+                k = a_.shape[0]
+                A[r:r + k] = a_
+                b[r:r + k] = b_
+            r += k
+        G = np.zeros((m, n), order="F")
+        hl = np.empty(m)
+        hu = np.empty(m)
+        r = 0
+        for g, is_soft, lo, hi, k, _, _ in ineq:
+            if is_soft:
+                continue
+            _write_rows(g, G[r:r + k, :nx], nx)
+            hl[r:r + k] = lo
+            hu[r:r + k] = hi
+            r += k
+        si = nx
+        for g, is_soft, lo, hi, k, has_hi, n_hi in ineq:
+            if not is_soft:
+                continue
+            # θ + s ≥ lo and θ − s ≤ hi: one slack relaxes whichever side is violated
+            _write_rows(g, G[r:r + k, :nx], nx)
+            idx = np.arange(k)
+            G[r + idx, si + idx] = 1.0
+            hl[r:r + k] = lo
+            hu[r:r + k] = np.inf
+            if n_hi:
+                G[r + k:r + k + n_hi, :nx] = G[r:r + k, :nx][has_hi]
+                G[r + k + np.arange(n_hi), si + idx[has_hi]] = -1.0
+                hl[r + k:r + k + n_hi] = -np.inf
+                hu[r + k:r + k + n_hi] = hi[has_hi]
+            sl = np.arange(si, si + k)
+            P[sl, sl] = 2 * g.penalty
+            c[si:si + k] = g.penalty_l1
+            r += k + n_hi
+            si += k
+        if n_slack:
+            Af = np.zeros((p_eq, n), order="F")
+            Af[:, :nx] = A
+            x_l = np.full(n, -np.inf)
+            x_l[nx:] = 0.0
+        else:
+            Af = np.asfortranarray(A)
+            x_l = None
+        return P, c, Af, b, G, hl, hu, x_l, A
+
     def solve(self, soft: bool = False) -> QPSolution:
         """Solve; with ``soft`` the soft inequalities get penalised slacks."""
-        P, c, A, b, ineqs = self.matrices()
-        nx = self.nx
-        soft_rows = [(G, lo, hi, con) for (G, lo, hi), con in ineqs if soft and con.soft]
-        hard_rows = [(G, lo, hi) for (G, lo, hi), con in ineqs if not (soft and con.soft)]
-        n_slack = sum(G.shape[0] for G, _, _, _ in soft_rows)
-        n = nx + n_slack
-        if n_slack:
-            Pf = np.zeros((n, n))
-            Pf[:nx, :nx] = P
-            cf = np.zeros(n)
-            cf[:nx] = c
-        else:
-            Pf, cf = P, c
-        rows, lo_all, hi_all = [], [], []
-        for G, lo, hi in hard_rows:
-            rows.append(np.hstack([G, np.zeros((G.shape[0], n_slack))]) if n_slack else G)
-            lo_all.append(lo)
-            hi_all.append(hi)
-        si = nx
-        for G, lo, hi, con in soft_rows:
-            m = G.shape[0]
-            E = np.zeros((m, n_slack))
-            E[np.arange(m), si - nx + np.arange(m)] = 1.0
-            # θ + s ≥ lo and θ − s ≤ hi: one slack relaxes whichever side is violated
-            rows.append(np.hstack([G, E]))
-            lo_all.append(lo)
-            hi_all.append(np.full(m, np.inf))
-            has_hi = np.isfinite(hi)
-            if has_hi.any():
-                rows.append(np.hstack([G[has_hi], -E[has_hi]]))
-                lo_all.append(np.full(int(has_hi.sum()), -np.inf))
-                hi_all.append(hi[has_hi])
-            idx = np.arange(si, si + m)
-            Pf[idx, idx] = 2 * con.penalty
-            cf[si:si + m] = con.penalty_l1
-            si += m
-        Af = np.hstack([A, np.zeros((A.shape[0], n_slack))]) if n_slack else A
-        G_all = np.vstack(rows) if rows else np.zeros((0, n))
-        hl = np.concatenate(lo_all) if lo_all else np.zeros(0)
-        hu = np.concatenate(hi_all) if hi_all else np.zeros(0)
+        P, c, Af, b, G, hl, hu, x_l, A = self.problem(soft)
         # P, A and G are finite constants times finite powers of the span; what can carry a
         # NaN in from outside is the state (b), the reference (c) and the bounds (h_l, h_u)
-        finite = (np.isfinite(cf).all() and np.isfinite(b).all()
-                  and not np.isnan(hl).any() and not np.isnan(hu).any())
-        if not finite:
+        if not (np.isfinite(c).all() and np.isfinite(b).all() and not np.isnan(hl).any()
+                and not np.isnan(hu).any()):
             return QPSolution(None, "non-finite problem data", 0.0, soft)
         if (hl > hu).any():
             return QPSolution(None, "crossed bounds", 0.0, soft)
-        solver = piqp.DenseSolver()
-        solver.settings.eps_abs = self.eps
-        solver.settings.eps_rel = self.eps
-        solver.settings.max_iter = self.max_iter
-        # τ-normalised rows are already well scaled: a light equilibration is enough (≈ 10% faster)
-        solver.settings.preconditioner_iter = 2
-        t = time.perf_counter()
-        if n_slack:
-            x_l = np.full(n, -np.inf)
-            x_l[nx:] = 0.0
-            solver.setup(np.asfortranarray(Pf), cf, np.asfortranarray(Af), b, np.asfortranarray(G_all),
-                         h_l=hl, h_u=hu, x_l=x_l)
+        n = P.shape[0]
+        if self.pool is not None and self.pool.eps == self.eps and self.pool.max_iter == self.max_iter:
+            solver = self.pool.get((n, A.shape[0], G.shape[0], x_l is not None))
         else:
-            solver.setup(np.asfortranarray(Pf), cf, np.asfortranarray(Af), b, np.asfortranarray(G_all),
-                         h_l=hl, h_u=hu)
+            solver = _new_solver(self.eps, self.max_iter)
+        t = time.perf_counter()
+        if x_l is not None:
+            solver.setup(P, c, Af, b, G, h_l=hl, h_u=hu, x_l=x_l)
+        else:
+            solver.setup(P, c, Af, b, G, h_l=hl, h_u=hu)
         status = solver.solve()
         qp_ms = (time.perf_counter() - t) * 1e3
         if status != piqp.PIQP_SOLVED:
             return QPSolution(None, getattr(status, "name", str(status)), qp_ms, soft)
+        nx = self.nx
         x = np.array(solver.result.x, dtype=float)
         xa = x[:nx]
         # Project onto the equalities: the start and landing states and the C² joins
@@ -396,8 +606,16 @@ class SplineQP:
             if np.abs(r).max() > 1e-12:
                 # minimum-norm correction; A has full row rank by construction
                 xa = xa - A.T @ np.linalg.solve(A @ A.T, r)
-            eq_res = float(np.abs(A @ xa - b).max())
+                r = A @ xa - b
+            eq_res = float(np.abs(r).max())
         if not np.isfinite(xa).all():
             return QPSolution(None, "non-finite solution", qp_ms, soft)
-        slack = float(x[nx:].max()) if n_slack else 0.0
+        slack = float(x[nx:].max()) if n > nx else 0.0
         return QPSolution(xa, "solved", qp_ms, soft, slack, eq_res)
+
+
+def _write_rows(g, out: np.ndarray, nx: int) -> None:
+    if hasattr(g, "write"):
+        g.write(out)
+    else:
+        out[:] = g.inequality(nx)[0]
