@@ -91,41 +91,62 @@ def _feet(p: LegParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return F, np.hypot(F, p.ankle_height_m), np.arctan2(p.ankle_height_m, F)
 
 
-def _roots_both(p: LegParams, joint: str, thigh, hip_eff, other, centre: float):
+def _roots_both(p: LegParams, joint: str, thigh, hip_eff, other, centre: float, parts: dict | None = None):
     """Roots for toe and heel at once: (lower, upper, exists), each (N, 2), columns toe, heel.
 
     ``hip_eff`` is the hip height less the required clearance.  One root rises through
     z = 0 (a lower bound) and the other falls (an upper bound); the sign of ∂z/∂θ at
-    the first root tells which is which.
+    the first root tells which is which.  ``parts``, if given, receives the terms the
+    interval test of :func:`joint_bounds` shares (L_t cos θh, and cos s for the ankle).
     """
     F, R, beta = _feet(p)
     th = thigh[:, None]
     ah = p.ankle_height_m
+    lt_cos = p.thigh_length_m * np.cos(th)
+    # r[:, :2] = first roots (toe, heel), r[:, 2:] = second roots, wrapped in place below
+    r = np.empty((thigh.shape[0], 4))
     if joint == "knee":
         a = other[:, None]
         ca, sa = np.cos(a), np.sin(a)
         A = (F * sa - ah * ca) - p.shank_length_m
         B = F * ca + ah * sa
-        ratio = (p.thigh_length_m * np.cos(th) - hip_eff[:, None]) / np.hypot(A, B)
+        ratio = (lt_cos - hip_eff[:, None]) / np.hypot(A, B)
         d = np.arccos(np.minimum(np.maximum(ratio, -1.0), 1.0))
         base = th - np.arctan2(B, A)
-        r0 = _wrap(base - d, centre)
-        r1 = _wrap(base + d, centre)
+        np.subtract(base, d, out=r[:, :2])
+        np.add(base, d, out=r[:, 2:])
+    else:
+        s = th - other[:, None]
+        ls_cos = p.shank_length_m * np.cos(s)
+        if parts is not None:
+            parts["ls_cos"] = ls_cos
+        ratio = (lt_cos + ls_cos - hip_eff[:, None]) / R
+        asn = np.arcsin(np.minimum(np.maximum(ratio, -1.0), 1.0))
+        phi0 = beta + asn
+        np.subtract(phi0, s, out=r[:, :2])
+        np.subtract((beta + np.pi) - asn, s, out=r[:, 2:])
+    # _wrap(x, centre) = (x − centre + π) mod 2π − π + centre, the same steps in place
+    r -= centre
+    r += np.pi
+    np.remainder(r, 2 * np.pi, out=r)
+    r -= np.pi
+    r += centre
+    r0, r1 = r[:, :2], r[:, 2:]
+    if joint == "knee":
         s0 = th - r0
         phi0 = s0 + a
         slope0 = -(p.shank_length_m * np.sin(s0) + F * np.cos(phi0) + ah * np.sin(phi0))
     else:
-        s = th - other[:, None]
-        ratio = (p.thigh_length_m * np.cos(th) + p.shank_length_m * np.cos(s) - hip_eff[:, None]) / R
-        asn = np.arcsin(np.minimum(np.maximum(ratio, -1.0), 1.0))
-        phi0 = beta + asn
-        r0 = _wrap(phi0 - s, centre)
-        r1 = _wrap((beta + np.pi) - asn - s, centre)
         slope0 = F * np.cos(phi0) + ah * np.sin(phi0)
     exists = np.abs(ratio) <= 1.0
     rising = slope0 > 0
-    lower = np.where(exists, np.where(rising, r0, r1), np.nan)
-    upper = np.where(exists, np.where(rising, r1, r0), np.nan)
+    lower = np.where(rising, r0, r1)
+    upper = np.where(rising, r1, r0)
+    gone = ~exists
+    lower[gone] = np.nan
+    upper[gone] = np.nan
+    if parts is not None:
+        parts["lt_cos"] = lt_cos
     return lower, upper, exists
 
 
@@ -184,12 +205,17 @@ def joint_bounds(p: LegParams, joint: str, thigh, hip_h, other, lo: float, hi: f
         raise ValueError(f"joint must be 'knee' or 'ankle', got {joint!r}")
     thigh = np.asarray(thigh, float).reshape(-1)
     n = thigh.size
-    zeros = np.zeros(n)
-    zeff = np.asarray(hip_h, float) - margin + zeros
-    other = np.asarray(other, float) + zeros
-    ground = np.asarray(ground, bool) | np.zeros(n, bool)
+    zeff = np.asarray(hip_h, float) - margin
+    if zeff.shape != (n,):
+        zeff = zeff + np.zeros(n)
+    other = np.asarray(other, float)
+    if other.shape != (n,):
+        other = other + np.zeros(n)
+    ground = np.asarray(ground, bool)
+    ground = ground.copy() if ground.shape == (n,) else ground | np.zeros(n, bool)
     centre = 0.5 * (lo + hi)
-    lower, upper, _ = _roots_both(p, joint, thigh, zeff, other, centre)
+    parts: dict = {}
+    lower, upper, _ = _roots_both(p, joint, thigh, zeff, other, centre, parts)
     # no-root samples are all-clear or all-blocked; the midpoint test below tells which
     nan_c = np.full(n, False)
     toe = ContactRoots(lower[:, 0], upper[:, 0], nan_c, nan_c)
@@ -199,50 +225,61 @@ def joint_bounds(p: LegParams, joint: str, thigh, hip_h, other, lo: float, hi: f
     # this is the "sort the bounds and take regions between successive bounds" step.
     pts = np.empty((n, 6))
     pts[:, 0] = lo
-    pts[:, 1:3] = lower
-    pts[:, 3:5] = upper
-    pts[:, 5] = hi
+    inner = pts[:, 1:5]
+    inner[:, :2] = lower
+    inner[:, 2:] = upper
+    # candidates outside (lo, hi), NaN (no root) or at samples without ground rows collapse onto hi
     with np.errstate(invalid="ignore"):
-        out = ~ground[:, None] | ~((pts[:, 1:5] > lo) & (pts[:, 1:5] < hi))
-    pts[:, 1:5][out] = hi
+        keep = (inner > lo) & (inner < hi)
+    keep &= ground[:, None]
+    np.copyto(inner, hi, where=~keep)
+    pts[:, 5] = hi
     pts.sort(axis=1)
     a, b = pts[:, :-1], pts[:, 1:]
-    mid = 0.5 * (a + b)
+    mid = a + b
+    mid *= 0.5
     th = thigh[:, None]
-    oth = other[:, None]
     # toe and heel heights at the midpoints, sharing the trigonometry
     if joint == "knee":
         s = th - mid
-        phi = s + oth
+        phi = s + other[:, None]
+        ls_cos = p.shank_length_m * np.cos(s)
     else:
-        s = th - oth
+        s = th - other[:, None]
         phi = s + mid
+        ls_cos = parts["ls_cos"]
     sp = np.sin(phi)
-    base = (zeff[:, None] - p.thigh_length_m * np.cos(th)) - p.shank_length_m * np.cos(s) - p.ankle_height_m * np.cos(phi)
-    ok = (b > a) & (~ground[:, None] | ((base + p.toe_forward_m * sp >= 0) & (base - p.heel_back_m * sp >= 0)))
+    base = ((zeff[:, None] - parts["lt_cos"]) - ls_cos) - p.ankle_height_m * np.cos(phi)
+    clear = base + p.toe_forward_m * sp >= 0
+    base -= p.heel_back_m * sp
+    clear &= base >= 0
+    clear |= ~ground[:, None]
+    ok = b > a
+    ok &= clear
     # merge runs of valid elementary intervals, then compact them to the left (vectorised)
-    prev = np.zeros_like(ok)
-    prev[:, 1:] = ok[:, :-1]
-    nxt = np.zeros_like(ok)
-    nxt[:, :-1] = ok[:, 1:]
-    starts = ok & ~prev
-    ends = ok & ~nxt
+    starts = ok.copy()
+    starts[:, 1:] &= ~ok[:, :-1]
+    ends = ok.copy()
+    ends[:, :-1] &= ~ok[:, 1:]
     cnt = starts.sum(axis=1)
     width = max(1, int(cnt.max()))
     if width == 1:
         # the common case: one interval per sample; argmax finds its ends
-        ilo = a[np.arange(n), starts.argmax(axis=1)]
-        ihi = b[np.arange(n), ends.argmax(axis=1)]
+        rows = np.arange(n)
+        ilo = a[rows, starts.argmax(axis=1)]
+        ihi = b[rows, ends.argmax(axis=1)]
         empty = cnt == 0
-        ilo = np.where(empty, np.nan, ilo)[:, None]
-        ihi = np.where(empty, np.nan, ihi)[:, None]
+        ilo[empty] = np.nan
+        ihi[empty] = np.nan
+        ilo = ilo[:, None]
+        ihi = ihi[:, None]
     else:
         order_s = np.argsort(~starts, axis=1, kind="stable")[:, :width]
         order_e = np.argsort(~ends, axis=1, kind="stable")[:, :width]
         valid = np.arange(width)[None, :] < cnt[:, None]
         ilo = np.where(valid, np.take_along_axis(a, order_s, axis=1), np.nan)
         ihi = np.where(valid, np.take_along_axis(b, order_e, axis=1), np.nan)
-    return JointBoundSet(joint, ground.copy(), toe, heel, ilo, ihi)
+    return JointBoundSet(joint, ground, toe, heel, ilo, ihi)
 
 
 def clip_intervals(lo: np.ndarray, hi: np.ndarray, floor: np.ndarray, ceil: np.ndarray):
