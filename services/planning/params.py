@@ -51,9 +51,12 @@ PARAMS = [
     Param("planner.uncertainty_k", 1.0, "", "k of the uncertainty margin", 0.0, 5.0, tunable=True, service="planning"),
     Param("planner.clearance_buffer_m", 0.01, "m", "joint mode: required toe/heel clearance (eq. 29 sine profile)",
           0.0, 0.08, tunable=True, service="planning"),
-    Param("planner.alternating_clearance_m", 0.01, "m",
+    Param("planner.alternating_clearance_m", 0.015, "m",
           "alternating mode: required toe/heel clearance on the IK bounds (eq. 29 sine profile; 0 = the paper)",
           0.0, 0.08, tunable=True, service="planning"),
+    Param("planner.clearance_ramp_s", 0.03, "s",
+          "profile of the required clearance: 0 = eq. 29's half sine over the remaining swing; > 0 = full "
+          "clearance this soon after now, held", 0.0, 0.2, tunable=True, service="planning"),
     Param("planner.min_horizon_s", 0.04, "s", "below this remaining swing time the last plan is held", 0.01, 0.2,
           service="planning"),
     Param("planner.sqp_iters", 3, "", "joint mode: SQP iterations at most", 1, 10, service="planning"),

@@ -60,7 +60,8 @@ class PlannerParams:
     uncertainty_margin: str = "auto"     # auto = on in joint mode, off in alternating
     uncertainty_k: float = 1.0           # margin = k σ_z
     clearance_buffer_m: float = 0.01     # joint mode: required clearance (eq. 29's sine profile)
-    alternating_clearance_m: float = 0.01  # alternating: the same, on the IK bounds (0 = the paper)
+    alternating_clearance_m: float = 0.015  # alternating: the same, on the IK bounds (0 = the paper)
+    clearance_ramp_s: float = 0.03       # clearance profile: 0 = eq. 29 sine, else ramp over this then hold
     min_horizon_s: float = 0.04          # below this remaining time the last plan is held
     sqp_iters: int = 3
     sqp_tol_m: float = 0.002             # accept the SQP iterate once true clearance is within this
@@ -107,6 +108,7 @@ class PlannerParams:
             uncertainty_k=float(g("uncertainty_k", d.uncertainty_k)),
             clearance_buffer_m=float(g("clearance_buffer_m", d.clearance_buffer_m)),
             alternating_clearance_m=float(g("alternating_clearance_m", d.alternating_clearance_m)),
+            clearance_ramp_s=float(g("clearance_ramp_s", d.clearance_ramp_s)),
             min_horizon_s=float(g("min_horizon_s", d.min_horizon_s)),
             sqp_iters=int(g("sqp_iters", d.sqp_iters)),
             trust_region=math.radians(float(g("trust_region_deg", 30.0))),
@@ -351,6 +353,19 @@ class SwingPlanner:
             out = np.maximum(out, np.hypot(dth * sth, szh))
         return out
 
+    def _clearance_profile(self, ts, t0: float, tf: float) -> np.ndarray:
+        """Shape (0…1) of the required clearance over the samples.
+
+        Eq. 29's half sine (``clearance_ramp_s = 0``) is zero now and at landing and
+        small for the next few tens of ms, which is when a fast hip drop has to be met
+        (the joints cannot react sooner).  A ramp reaches full clearance within
+        ``clearance_ramp_s`` and holds it (the ground rows end at half the remaining swing).
+        """
+        if self.p.clearance_ramp_s <= 0:
+            span = max(tf - t0, 1e-9)
+            return np.sin(np.pi * np.clip((ts - t0) / span, 0, 1))
+        return np.clip((ts - t0) / self.p.clearance_ramp_s, 0.0, 1.0)
+
     def _margin(self, thigh, zh, sth, szh, knee, ankle) -> np.ndarray:
         if not self.p.use_uncertainty:
             return np.zeros_like(thigh)
@@ -442,8 +457,7 @@ class SwingPlanner:
         ankle_prev = self.ankle.eval(ts)
         margin = self._margin(thigh, zh, sth, szh, knee_prev, ankle_prev)
         if self.p.alternating_clearance_m > 0:
-            span = max(tf - t0, 1e-9)
-            margin = margin + self.p.alternating_clearance_m * np.sin(np.pi * np.clip((ts - t0) / span, 0, 1))
+            margin = margin + self.p.alternating_clearance_m * self._clearance_profile(ts, t0, tf)
         # one coefficient layout for both joints: the sample rows are built once per cycle
         var = JointVar("joint", knots)
         ankle, st_a, info_a, qa, na, why_a, ankle_vals = self._solve_joint(
@@ -481,7 +495,7 @@ class SwingPlanner:
             one = np.ones(int(hf.sum()))
             vel.append(LinearClearance(kv, av, ts[hf], -one, one, self.p.heel_first_pitch - thigh[hf]))
         span = max(tf - t0, 1e-9)
-        shape = np.sin(np.pi * np.clip((ts - t0) / span, 0, 1))
+        shape = self._clearance_profile(ts, t0, tf)
         tg = ts[ground]
         knee_lin, ankle_lin = self.knee.eval(ts), self.ankle.eval(ts)
         qp_ms, n_qp, soft_used, best = 0.0, 0, False, None

@@ -83,9 +83,13 @@ CASES["alt_bench_seed11"] = ({}, [_bench_like(_rng) for _ in range(2)], {})
 CASES["joint_bench_seed11"] = ({"mode": "joint"}, [_bench_like(_rng) for _ in range(2)], {})
 
 
+# Parameters added after the recording, at the value that reproduces the recorded planner.
+_NEUTRAL = {"clearance_ramp_s": 0.0}
+
+
 def _planner(pp: dict, leg: dict, mj: dict, lim: list) -> SwingPlanner:
     return SwingPlanner(LegParams(**{k: tuple(v) if isinstance(v, list) else v for k, v in leg.items()}),
-                        PlannerParams(**pp), MinJerkPlanner(MinJerkParams(**mj)),
+                        PlannerParams(**{**_NEUTRAL, **pp}), MinJerkPlanner(MinJerkParams(**mj)),
                         (JointLimits(*lim[0]), JointLimits(*lim[1])))
 
 
