@@ -293,9 +293,14 @@ def clip_intervals(lo: np.ndarray, hi: np.ndarray, floor: np.ndarray, ceil: np.n
     L = np.maximum(lo, np.asarray(floor, float)[:, None])
     H = np.minimum(hi, np.asarray(ceil, float)[:, None])
     with np.errstate(invalid="ignore"):
-        valid = ~np.isnan(lo) & (H > L)
-    order = np.argsort(~valid, axis=1, kind="stable")
-    L = np.take_along_axis(np.where(valid, L, np.nan), order, axis=1)
-    H = np.take_along_axis(np.where(valid, H, np.nan), order, axis=1)
+        valid = H > L
+    valid &= ~np.isnan(lo)
+    gone = ~valid
+    L[gone] = np.nan
+    H[gone] = np.nan
+    if lo.shape[1] == 1:
+        return L, H          # one column: nothing to compact
+    order = np.argsort(gone, axis=1, kind="stable")
+    rows = np.arange(lo.shape[0])[:, None]
     width = max(1, int(valid.sum(axis=1).max()))
-    return L[:, :width], H[:, :width]
+    return L[rows, order][:, :width], H[rows, order][:, :width]

@@ -146,6 +146,12 @@ def choose_path(ts: np.ndarray, lo: np.ndarray, hi: np.ndarray, theta0: float, t
     nan = np.full(n, np.nan)
     if n == 0:
         return RegionPath([], [], nan, nan, nan, nan, False, "no samples")
+    lo = np.asarray(lo, float)
+    hi = np.asarray(hi, float)
+    if lo.ndim == 2 and lo.shape == hi.shape == (n, 1) and not force_dijkstra:
+        one = _single_band(ts, lo[:, 0], hi[:, 0], theta0, thetaF, t0, tf, buffer0, buffer_cap, nan)
+        if one is not None:
+            return one
     ref = np.zeros(n) if ref is None else np.asarray(ref, float)
     regions = build_regions(lo, hi)
     counts = (~np.isnan(np.asarray(lo, float))).sum(axis=1)
@@ -222,10 +228,33 @@ def choose_path(ts: np.ndarray, lo: np.ndarray, hi: np.ndarray, theta0: float, t
     return RegionPath(regions, path, lower, upper, raw_lo, raw_hi, start_inside, weights=weights)
 
 
+def _single_band(ts, lo, hi, theta0, thetaF, t0, tf, buffer0, cap, nan) -> RegionPath | None:
+    """:func:`choose_path` when every sample has one valid interval and no interval jumps.
+
+    That is one stage with one region, the common case: the path is that region (what
+    steps 1–4 return, without building the graph).  ``None`` when the case does not apply
+    (an empty sample, a jump, a crossed interval): the general steps handle it.
+    """
+    lk, hk = lo[1:], hi[1:]
+    with np.errstate(invalid="ignore"):
+        if not ((lo <= hi).all() and not ((lk > hi[:-1]) | (hk < lo[:-1])).any()):
+            return None
+    region = Region(0, 0, ts.size, lo.copy(), hi.copy(), 0)
+    start_inside = bool(region.lo[0] <= theta0 <= region.hi[0])
+    n = ts.size
+    if not region.lo[n - 1] <= thetaF <= region.hi[n - 1]:
+        return RegionPath([region], [], nan, nan, nan, nan, start_inside, "landing angle outside every final region")
+    raw_lo, raw_hi = lo.copy(), hi.copy()
+    lower, upper = apply_buffer(ts, raw_lo, raw_hi, buffer0, ts[0] if t0 is None else t0,
+                                ts[-1] if tf is None else tf, cap)
+    return RegionPath([region], [0], lower, upper, raw_lo, raw_hi, start_inside)
+
+
 def apply_buffer(ts, lower, upper, buffer0: float, t0: float, tf: float, cap: float = 0.4):
     """Eq. 29: lower + θ⁰ sin(π (t − t0)/(tf − t0)), upper − the same; at most ``cap`` of the width each."""
     ts = np.asarray(ts, float)
     span = max(tf - t0, 1e-9)
-    b = buffer0 * np.sin(np.pi * np.clip((ts - t0) / span, 0.0, 1.0))
+    # np.clip(x, 0, 1) as maximum-then-minimum: the same values, a third of the call cost
+    b = buffer0 * np.sin(np.pi * np.minimum(np.maximum((ts - t0) / span, 0.0), 1.0))
     b = np.minimum(b, cap * np.maximum(upper - lower, 0.0))
     return lower + b, upper - b
