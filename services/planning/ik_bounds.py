@@ -304,3 +304,31 @@ def clip_intervals(lo: np.ndarray, hi: np.ndarray, floor: np.ndarray, ceil: np.n
     rows = np.arange(lo.shape[0])[:, None]
     width = max(1, int(valid.sum(axis=1).max()))
     return L[rows, order][:, :width], H[rows, order][:, :width]
+
+
+def foot_heights(p: LegParams, thigh, hip_h, knee, ankle) -> tuple[np.ndarray, np.ndarray]:
+    """(z_toe, z_heel): :func:`point_height` of both points, the shared terms computed once (same values)."""
+    s = thigh - knee
+    phi = s + ankle
+    pre = (hip_h - p.thigh_length_m * np.cos(thigh)) - p.shank_length_m * np.cos(s)
+    sp = np.sin(phi)
+    ac = p.ankle_height_m * np.cos(phi)
+    return (pre + p.toe_forward_m * sp) - ac, (pre + (-p.heel_back_m) * sp) - ac
+
+
+def foot_heights_grads(p: LegParams, thigh, hip_h, knee, ankle):
+    """Toe and heel heights with their ∂z/∂θk, ∂z/∂θa (:func:`point_height`, :func:`point_height_grad`
+    for both points, same values): ((z, gk, ga) toe, (z, gk, ga) heel)."""
+    s = thigh - knee
+    phi = s + ankle
+    pre = (hip_h - p.thigh_length_m * np.cos(thigh)) - p.shank_length_m * np.cos(s)
+    sp = np.sin(phi)
+    cp = np.cos(phi)
+    ac = p.ankle_height_m * cp
+    ahs = p.ankle_height_m * sp
+    lss = p.shank_length_m * np.sin(s)
+    out = []
+    for f in (p.toe_forward_m, -p.heel_back_m):
+        dphi = f * cp + ahs
+        out.append(((pre + f * sp) - ac, -(lss + dphi), dphi))
+    return out[0], out[1]

@@ -25,7 +25,6 @@ through the kinematics, σ_z = √((∂z/∂θh σθh)² + σ_zh²) (``uncertain
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -35,14 +34,15 @@ import numpy as np
 
 from schemas.messages import JointBounds, PlanBounds
 from services.common.leg_model import LegParams
-from services.planning.ik_bounds import (JointBoundSet, clip_intervals, joint_bounds, point_height,
-                                         point_height_grad)
+from services.planning.ik_bounds import (JointBoundSet, clip_intervals, foot_heights, foot_heights_grads,
+                                         joint_bounds, point_height, point_height_grad)
 from services.planning.minjerk import MinJerkParams, MinJerkPlanner, SwingPlan
 from services.planning.regions import RegionPath, apply_buffer, choose_path
 from services.planning.safety import JointLimits, limits_from_config
 from services.planning.spline import PiecewiseQuintic
 from services.planning.spline_qp import (AngleBounds, AngleCost, Continuity, FinalState, InitialState,
-                                         JerkCost, JointVar, LinearClearance, SplineQP, VelocityLimits)
+                                         JerkCost, JointVar, LinearClearance, SolverPool, SplineQP,
+                                         VelocityLimits)
 
 MODES = ("alternating", "joint")
 
@@ -206,6 +206,7 @@ class SwingPlanner:
         self.qp_failures = 0
         self.soft_count = 0
         self.cycles = 0
+        self._pool = SolverPool()        # piqp solvers reused across cycles, one per QP shape
         self.reset()
 
     @classmethod
@@ -262,7 +263,7 @@ class SwingPlanner:
               (forecast_times, thigh_mean, thigh_std, height_mean, height_std)]
         if fc[0].size == 0 or any(a.shape != fc[0].shape for a in fc):
             raise ValueError("SwingPlanner.plan: forecast arrays must be non-empty and of one length")
-        if not all(np.all(np.isfinite(a)) for a in fc):
+        if not np.isfinite(np.concatenate(fc, axis=None)).all():
             raise ValueError("SwingPlanner.plan: forecast contains NaN or inf")
         if np.any(np.diff(fc[0]) <= 0):
             raise ValueError("SwingPlanner.plan: forecast times must increase")
@@ -287,19 +288,29 @@ class SwingPlanner:
         ground = ts <= t0 + self.p.ground_fraction * (tf - t0) + 1e-12
         ft, th_m, th_s, zh_m, zh_s = fc
         thigh = np.interp(ts, ft, th_m)
-        zh = np.interp(ts, ft, zh_m)
         if height_prior is not None and self.p.hip_persistence:
             prior = np.asarray(height_prior, float).ravel()
-            if prior.shape != ft.shape or not np.all(np.isfinite(prior)):
+            if prior.shape != ft.shape or not np.isfinite(prior).all():
                 raise ValueError("SwingPlanner.plan: height_prior must be finite and match the forecast times")
-            d = float(np.interp(t0, ft, zh_m) - np.interp(t0, ft, prior))
-            dev = np.full(ts.size, d)
+            # the samples, then t0 and t0 + h, in one interpolation per curve
+            h = 1e-3
+            tq = np.empty(n + 2)
+            tq[:n] = ts
+            tq[n] = t0
+            tq[n + 1] = t0 + h
+            zq = np.interp(tq[:n + 1], ft, zh_m)
+            pq = np.interp(tq, ft, prior)
+            zh = zq[:n]
+            d = float(zq[n] - pq[n])
             if height_rate is not None and math.isfinite(height_rate) and self.p.drop_extrapolation_s > 0:
-                h = 1e-3
-                prior_rate = (np.interp(t0 + h, ft, prior) - np.interp(t0, ft, prior)) / h
+                prior_rate = (pq[n + 1] - pq[n]) / h
                 rate = min(float(height_rate) - float(prior_rate), 0.0)
-                dev = dev + rate * np.minimum(ts - t0, self.p.drop_extrapolation_s)
-            zh = np.minimum(zh, np.interp(ts, ft, prior) + dev)
+                dev = d + rate * np.minimum(ts - t0, self.p.drop_extrapolation_s)
+            else:
+                dev = d
+            zh = np.minimum(zh, pq[:n] + dev)
+        else:
+            zh = np.interp(ts, ft, zh_m)
         sth = np.interp(ts, ft, th_s)
         szh = np.interp(ts, ft, zh_s)
         knots = np.linspace(t0, tf, 4)
@@ -315,8 +326,7 @@ class SwingPlanner:
         else:
             kv, av = res.knee.eval(ts[ground]), res.ankle.eval(ts[ground])
         if kv.size:
-            z = np.minimum(point_height(self.leg, thigh[ground], zh[ground], kv, av, "toe"),
-                           point_height(self.leg, thigh[ground], zh[ground], kv, av, "heel"))
+            z = np.minimum(*foot_heights(self.leg, thigh[ground], zh[ground], kv, av))
             res.clearance_min_m = float(z.min())
         return self._finish(res, tic)
 
@@ -373,7 +383,11 @@ class SwingPlanner:
 
     # ------------------------------------------------------------ one joint (alternating)
     def _solve_joint(self, joint: str, t0, tf, ts, ground, var: JointVar, thigh, zh, other_vals, margin,
-                     state, final, ref: PiecewiseQuintic, last: PiecewiseQuintic, hf=None):
+                     state, final, ref: PiecewiseQuintic, last: PiecewiseQuintic, hf=None, tq=None):
+        """One joint's IK bounds (eqs. 27–28), regions and path (eq. 29) and spline QP (eqs. 30–47).
+
+        ``tq``: the samples followed by ``var.gl_times()``, where the reference is evaluated in one go.
+        """
         lim = self.knee_lim if joint == "knee" else self.ankle_lim
         bset = joint_bounds(self.leg, joint, thigh, zh, other_vals, lim.lo, lim.hi, ground, margin)
         if hf is not None and hf.any():
@@ -384,11 +398,19 @@ class SwingPlanner:
             else:
                 floor, ceil = -free, np.where(hf, thigh + other_vals - self.p.heel_first_pitch, np.inf)
             lo_, hi_ = clip_intervals(bset.intervals_lo, bset.intervals_hi, floor, ceil)
-            bset = dataclasses.replace(bset, intervals_lo=lo_, intervals_hi=hi_)
-        ref_vals = ref.eval(ts) if self.p.angle_reference == "minjerk" else np.zeros_like(ts)
+            bset = JointBoundSet(bset.joint, bset.ground, bset.toe, bset.heel, lo_, hi_)
+        n = ts.size
+        ref_gl = None
+        if self.p.angle_reference == "minjerk":
+            if tq is None:
+                tq = np.concatenate([ts, var.gl_times()])
+            rv = ref.eval_array(tq)
+            ref_vals, ref_gl = rv[:n], rv[n:]
+        else:
+            ref_vals = np.zeros_like(ts)
         path = choose_path(ts, bset.intervals_lo, bset.intervals_hi, state[0], final, ref_vals, t0, tf,
                            self.p.buffer, self.p.region_volume_weight)
-        costs = [AngleCost(var, tf, ref.eval if self.p.angle_reference == "minjerk" else None),
+        costs = [AngleCost(var, tf, ref.eval if ref_gl is not None else None, ref_gl=ref_gl),
                  JerkCost(var, tf, self.p.jerk_weight)]
         eqs = [InitialState(var, state), FinalState(var, final), Continuity(var)]
         vel = VelocityLimits(var, ts, lim.vel)
@@ -396,7 +418,7 @@ class SwingPlanner:
         lower, upper = path.lower, path.upper
         sol = None
         if path.ok:
-            qp = SplineQP(18, costs, eqs, [AngleBounds(var, ts, lower, upper), vel])
+            qp = SplineQP(18, costs, eqs, [AngleBounds(var, ts, lower, upper), vel], pool=self._pool)
             sol = qp.solve()
             qp_ms += sol.qp_ms
             n_qp += 1
@@ -406,7 +428,7 @@ class SwingPlanner:
                                                   t0, tf)
             qp = SplineQP(18, costs, eqs, [AngleBounds(var, ts, lower, upper, soft=True),
                                            AngleBounds(var, ts, np.full(ts.size, lim.lo), np.full(ts.size, lim.hi)),
-                                           vel])
+                                           vel], pool=self._pool)
             sol = qp.solve(soft=True)
             qp_ms += sol.qp_ms
             n_qp += 1
@@ -414,7 +436,7 @@ class SwingPlanner:
         if sol is None or not sol.ok:
             self.qp_failures += 1
             spline, status = last, "reused"
-            vals = last.eval(ts)
+            vals = last.eval_array(ts)
         else:
             spline = var.spline(sol.x)
             vals = var.rows(ts, 0, 18) @ sol.x      # θ at the samples, from the cached rows
@@ -453,17 +475,18 @@ class SwingPlanner:
     def _alternating(self, t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds, hf) -> PlanResult:
         kF, aF = self.p_final
         ref = self.reference
-        knee_prev = self.knee.eval(ts)
-        ankle_prev = self.ankle.eval(ts)
+        knee_prev = self.knee.eval_array(ts)
+        ankle_prev = self.ankle.eval_array(ts)
         margin = self._margin(thigh, zh, sth, szh, knee_prev, ankle_prev)
         if self.p.alternating_clearance_m > 0:
             margin = margin + self.p.alternating_clearance_m * self._clearance_profile(ts, t0, tf)
         # one coefficient layout for both joints: the sample rows are built once per cycle
         var = JointVar("joint", knots)
+        tq = np.concatenate([ts, var.gl_times()])   # where both references are evaluated
         ankle, st_a, info_a, qa, na, why_a, ankle_vals = self._solve_joint(
-            "ankle", t0, tf, ts, ground, var, thigh, zh, knee_prev, margin, as_, aF, ref.ankle, self.ankle, hf)
+            "ankle", t0, tf, ts, ground, var, thigh, zh, knee_prev, margin, as_, aF, ref.ankle, self.ankle, hf, tq)
         knee, st_k, info_k, qk, nk, why_k, knee_vals = self._solve_joint(
-            "knee", t0, tf, ts, ground, var, thigh, zh, ankle_vals, margin, ks, kF, ref.knee, self.knee, hf)
+            "knee", t0, tf, ts, ground, var, thigh, zh, ankle_vals, margin, ks, kF, ref.knee, self.knee, hf, tq)
         statuses = (st_a, st_k)
         status = "reused" if "reused" in statuses else ("soft" if "soft" in statuses else "ok")
         if st_a != "reused":
@@ -484,8 +507,11 @@ class SwingPlanner:
         av = JointVar("ankle", knots, 18)
         nx = 36
         use_ref = p.angle_reference == "minjerk"
-        costs = [AngleCost(kv, tf, ref.knee.eval if use_ref else None),
-                 AngleCost(av, tf, ref.ankle.eval if use_ref else None),
+        gl = kv.gl_times()               # the same nodes for both joints (one knot vector)
+        costs = [AngleCost(kv, tf, ref.knee.eval if use_ref else None,
+                           ref_gl=ref.knee.eval_array(gl) if use_ref else None),
+                 AngleCost(av, tf, ref.ankle.eval if use_ref else None,
+                           ref_gl=ref.ankle.eval_array(gl) if use_ref else None),
                  JerkCost(kv, tf, p.jerk_weight), JerkCost(av, tf, p.jerk_weight)]
         eqs = [InitialState(kv, ks), FinalState(kv, kF), Continuity(kv),
                InitialState(av, as_), FinalState(av, aF), Continuity(av)]
@@ -497,8 +523,10 @@ class SwingPlanner:
         span = max(tf - t0, 1e-9)
         shape = self._clearance_profile(ts, t0, tf)
         tg = ts[ground]
-        knee_lin, ankle_lin = self.knee.eval(ts), self.ankle.eval(ts)
+        thg, zhg = thigh[ground], zh[ground]
+        knee_lin, ankle_lin = self.knee.eval_array(ts), self.ankle.eval_array(ts)
         qp_ms, n_qp, soft_used, best = 0.0, 0, False, None
+        best_splines = None
         violation = float("inf")
         for _ in range(max(1, p.sqp_iters)):
             # the fixed buffer follows eq. 29's sine (zero now and at landing); the uncertainty
@@ -511,11 +539,9 @@ class SwingPlanner:
                                          np.clip(lin + p.trust_region, lim.lo, lim.hi)))
             if tg.size:
                 kg, ag = knee_lin[ground], ankle_lin[ground]
-                for pt in ("toe", "heel"):
-                    z = point_height(self.leg, thigh[ground], zh[ground], kg, ag, pt)
-                    gk, ga, _ = point_height_grad(self.leg, thigh[ground], zh[ground], kg, ag, pt)
+                for z, gk, ga in foot_heights_grads(self.leg, thg, zhg, kg, ag):      # toe, heel
                     ineqs.append(LinearClearance(kv, av, tg, gk, ga, mg - z + gk * kg + ga * ag))
-            qp = SplineQP(nx, costs, eqs, ineqs)
+            qp = SplineQP(nx, costs, eqs, ineqs, pool=self._pool)
             # once the hard problem was infeasible, later iterations go straight to the soft one
             sol = qp.solve(soft=True) if soft_used else qp.solve()
             qp_ms += sol.qp_ms
@@ -528,11 +554,11 @@ class SwingPlanner:
             if not sol.ok:
                 break
             best = sol
-            knee_lin, ankle_lin = kv.spline(sol.x).eval(ts), av.spline(sol.x).eval(ts)
+            best_splines = kv.spline(sol.x), av.spline(sol.x)
+            knee_lin, ankle_lin = best_splines[0].eval_array(ts), best_splines[1].eval_array(ts)
             if tg.size:
                 kg, ag = knee_lin[ground], ankle_lin[ground]
-                z = np.minimum(point_height(self.leg, thigh[ground], zh[ground], kg, ag, "toe"),
-                               point_height(self.leg, thigh[ground], zh[ground], kg, ag, "heel"))
+                z = np.minimum(*foot_heights(self.leg, thg, zhg, kg, ag))
                 violation = float(np.max(mg - z))
             else:
                 violation = 0.0
@@ -542,13 +568,15 @@ class SwingPlanner:
             self.qp_failures += 1
             status = "reused"
         else:
-            self.knee, self.ankle = kv.spline(best.x), av.spline(best.x)
+            self.knee, self.ankle = best_splines
             status = "soft" if soft_used else "ok"
+        # knee_lin / ankle_lin are the returned plan at the samples (the last accepted iterate,
+        # or the plan in force when none was): plan() and the bounds below reuse them
         res = PlanResult(self.knee, self.ankle, status, t0, tf, ts, qp_ms=qp_ms, n_qp=n_qp, reference=ref,
-                         detail={"sqp_violation_m": violation})
+                         detail={"sqp_violation_m": violation, "knee_vals": knee_lin, "ankle_vals": ankle_lin})
         if with_bounds:
             # IK bounds of each joint given the other's new plan: for the dashboard, not the QP
-            kvals, avals = self.knee.eval(ts), self.ankle.eval(ts)
+            kvals, avals = knee_lin, ankle_lin
             m0 = np.zeros_like(ts)
             bk = joint_bounds(self.leg, "knee", thigh, zh, avals, self.knee_lim.lo, self.knee_lim.hi, ground, m0)
             ba = joint_bounds(self.leg, "ankle", thigh, zh, kvals, self.ankle_lim.lo, self.ankle_lim.hi, ground, m0)
