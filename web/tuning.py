@@ -8,9 +8,23 @@ a refused change shows the service's reason and the widget goes back to the valu
 
 The GUI callbacks run on viser's threads; they only queue.  :meth:`Tuning.process` (the node's
 thread) does the checks, the publishing and the widget updates.
+
+Two rules keep a clinician's typing intact:
+
+* numbers are typed into plain text fields and parsed here (``float``/``int``; anything else
+  goes to the service as typed, which refuses it with its reason).  viser's number field
+  (Mantine NumberInput on react-number-format) keeps the caret of the last key that changed
+  nothing (Enter, Tab); after the server set the field (a refusal putting back the value in
+  force) the next edit without its own keydown (a paste from the menu, a drop, autofill,
+  Playwright's ``fill``) was measured against that stale caret and silently reverted, so it
+  was never sent;
+* the value in force is never written into a field its browser is still editing (a typed
+  value waiting out the debounce): only the "in force" line under it changes, and the field
+  follows once that browser's last change has been answered.
 """
 from __future__ import annotations
 
+import html
 import math
 import queue
 import time
@@ -35,19 +49,17 @@ def tunable_groups(reg: dict[str, Param] | None = None) -> dict[str, list[Param]
     return {s: sorted(ps, key=lambda p: p.key) for s, ps in sorted(groups.items())}
 
 
-def _step(p: Param) -> float:
-    if p.kind is int:
-        return 1
-    d = abs(float(p.default)) or 1.0
-    return 10.0 ** (math.floor(math.log10(d)) - 2)
-
-
 def fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.6g}"
     if isinstance(v, bool):
         return "on" if v else "off"
     return str(v)
+
+
+def _md(text: Any) -> str:
+    """Text from a browser or a service, put into markdown that viser renders with raw HTML: escaped."""
+    return html.escape(str(text), quote=False)
 
 
 def describe(p: Param) -> str:
@@ -112,11 +124,16 @@ class Tuning:
             return gui.add_checkbox(label, bool(v), hint=hint)
         if p.choices is not None:
             return gui.add_dropdown(label, [str(c) for c in p.choices], initial_value=str(v), hint=hint)
-        if p.kind in (int, float):
-            return gui.add_number(label, v, step=_step(p), hint=hint)
+        return gui.add_text(label, self._text(p, v), hint=hint)   # numbers too: see the module docstring
+
+    @staticmethod
+    def _text(p: Param, v: Any) -> str:
+        """How a value reads in its field (the same as on the "in force" line)."""
         if p.kind is list:
-            return gui.add_text(label, ", ".join(fmt(x) for x in v), hint=hint)
-        return gui.add_text(label, str(v), hint=hint)
+            return ", ".join(fmt(x) for x in v)
+        if p.kind in (int, float) and not isinstance(v, bool):
+            return fmt(v)
+        return str(v)
 
     def _callback(self, key: str):
         def cb(event) -> None:
@@ -137,6 +154,8 @@ class Tuning:
                 break
             if op == "forget":
                 self.clients.pop(cid, None)
+                for k in [k for k in self.typed if k[0] == cid]:
+                    del self.typed[k]
             elif op == "set":
                 self.typed[(cid, key)] = (value, self.clock())
         now = self.clock()
@@ -170,13 +189,15 @@ class Tuning:
             self._show(key, only=client_id)
             return "refused: no secret"
         value = self._parse(p, typed)
-        if self.in_force.get(key, object()) == value:
+        if key in self.in_force and self.in_force[key] == value:
+            self._tell(client_id, f"**{key}** = {_md(fmt(value))} is already in force")
+            self._show(key, only=client_id)
             return "unchanged"
         req = lab_auth.make_request(key, value, self.secret, session=str(client_id))
         self.pending[req.request_id] = _Pending(client_id, key, value, self.clock())
         self.publish(p.owner, req)
         self.sent += 1
-        self._tell(client_id, f"**{key}** = {fmt(value)}: sent to {p.owner}, waiting for its answer…")
+        self._tell(client_id, f"**{key}** = {_md(fmt(value))}: sent to {p.owner}, waiting for its answer…")
         return "sent"
 
     @staticmethod
@@ -188,6 +209,13 @@ class Tuning:
             return typed
         if p.kind is list and isinstance(typed, str):
             return "[" + typed + "]"   # the service parses and validates it like --set
+        if p.kind in (int, float) and isinstance(typed, str):
+            text = typed.strip()
+            try:
+                v = int(text) if p.kind is int else float(text)
+            except ValueError:
+                return text            # the service refuses it and says why
+            return v if math.isfinite(v) else text
         return typed
 
     def on_state(self, st: ParamState) -> None:
@@ -201,11 +229,11 @@ class Tuning:
             if ack.ok:
                 self.note[ack.key] = f"applied by {st.service}"
             else:
-                self.note[ack.key] = f"refused by {st.service}: {ack.reason}"
+                self.note[ack.key] = f"refused by {st.service}: {_md(ack.reason)}"
             if pnd is not None:
                 self._tell(pnd.client_id, f"**{ack.key}**: " + (
-                    f"applied by {st.service}, in force {fmt(ack.value)}" if ack.ok
-                    else f"refused by {st.service}: {ack.reason}"))
+                    f"applied by {st.service}, in force {_md(fmt(ack.value))}" if ack.ok
+                    else f"refused by {st.service}: {_md(ack.reason)}"))
             if ack.key not in changed:
                 changed.append(ack.key)
         for k in changed:
@@ -239,12 +267,10 @@ class Tuning:
             h = cw.inputs.get(key)
             if h is None:
                 continue
-            if key in self.in_force or only is not None:
+            editing = (cid, key) in self.typed        # that browser is still typing: leave its field alone
+            if (key in self.in_force or only is not None) and not editing:
                 v = self.in_force.get(key, p.default)
-                if p.choices is not None:
-                    v = str(v)
-                elif p.kind is list:
-                    v = ", ".join(fmt(x) for x in v)
+                v = str(v) if p.choices is not None else (bool(v) if p.kind is bool else self._text(p, v))
                 try:
                     h.value = v          # fires our callback with client=None: ignored
                 except Exception:  # noqa: BLE001 - a GUI type mismatch must not kill the dashboard
