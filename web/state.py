@@ -22,6 +22,7 @@ from schemas.messages import (EstimateLeg, GaitEvent, PlanBounds, PlanTrajectory
 # columns of a pose history row
 H_T, H_HEEL, H_TOE, H_KNEE, H_ANKLE, H_THIGH, H_HIPH = 0, slice(1, 4), slice(4, 7), 7, 8, 9, 10
 ROW = 11
+ANCHORED_TOE_M = 0.15    # an estimated stance toe this close to the origin: the estimator has anchored on it
 
 
 @dataclass
@@ -31,6 +32,7 @@ class Swing:
     controller: str = "none"
     t_end: float | None = None
     rows: list = field(default_factory=list)      # pose history rows (see H_*), rig time order
+    from_phase: bool = False                      # begun by the estimator's phase, before any gait event
 
     def array(self) -> np.ndarray:
         return np.asarray(self.rows, dtype=float).reshape(-1, ROW)
@@ -98,9 +100,27 @@ class LabView:
         self.phase = "stance"
         self.panel_version += 1
 
+    def _relabel(self, sw: Swing, index: int, controller: str) -> None:
+        """A swing begun from the estimator's phase learns its index and controller from the bus."""
+        self.swings_by_controller[sw.controller] -= 1
+        if self.swings_by_controller[sw.controller] <= 0:
+            del self.swings_by_controller[sw.controller]
+        sw.index, sw.controller, sw.from_phase = index, controller, False
+        self.swings_by_controller[controller] += 1
+        self.panel_version += 1
+
     def on_event(self, ev: GaitEvent) -> None:
+        first = not self.events_seen
         self.events_seen = True
-        if ev.kind == "toe_off":
+        cur = self.current
+        # the page opened mid-walk and the estimator's phase began this swing: the first event is
+        # about it (not a second swing, nor one of controller "none")
+        adopt = first and cur is not None and cur.from_phase and (
+            (ev.kind == "toe_off" and cur.t_end is None and abs(cur.t0 - ev.t) < 0.3)
+            or (ev.kind in ("heel_strike", "toe_strike") and ev.t >= cur.t0))
+        if adopt:
+            self._relabel(cur, ev.swing, ev.controller)
+        if ev.kind == "toe_off" and not adopt:
             self._start_swing(ev.t, ev.swing, ev.controller)
         elif ev.kind in ("heel_strike", "toe_strike"):
             self._end_swing(ev.t)
@@ -115,6 +135,7 @@ class LabView:
         if not self.events_seen:
             if m.phase == "swing" and self.phase != "swing":
                 self._start_swing(m.t, None, self.truth.controller if self.truth else "none")
+                self.current.from_phase = True
             elif m.phase == "stance" and self.phase == "swing":
                 self._end_swing(m.t)
         sw = self.current
@@ -127,9 +148,23 @@ class LabView:
 
     def on_truth(self, m: TruthLeg) -> None:
         self.truth = m
-        if m.phase == "stance":
+        cur = self.current
+        if cur is not None and cur.from_phase and cur.controller == "none" and m.phase == "swing":
+            self._relabel(cur, m.swing, m.controller)
+        if m.phase == "stance" and self._estimate_anchored():
             self.truth_anchor = np.asarray(m.toe[:2], float)
         self.version += 1
+
+    def _estimate_anchored(self) -> bool:
+        """Has the estimator re-anchored its step frame on this stance?  It does so some time into the
+        stance (``ekf.toe_delay_s`` after its load-on), after which its stance toe sits at the origin;
+        before that it still draws in the previous step's frame, and so must the truth ghost, or the
+        ghost jumps a step ahead of the estimate at every heel strike.  Without estimates (a truth-only
+        replay) the truth's stance toe anchors at once."""
+        e = self.estimate
+        if e is None:
+            return True
+        return e.phase == "stance" and math.hypot(e.toe[0], e.toe[1]) < ANCHORED_TOE_M
 
     def truth_in_step_frame(self, p) -> np.ndarray:
         """A truth (world-frame) point in the step frame of the last stance: toe of that stance at x=y=0."""
