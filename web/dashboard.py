@@ -8,9 +8,11 @@ Lean by construction:
 
 * zenoh callbacks only queue bytes; 1 kHz pose topics keep their newest payload and queue samples
   at ``dashboard.history_hz`` (wall clock) for traces and angle histories;
-* :meth:`DashboardNode.tick` (``dashboard.scene_hz``, 30 Hz) decodes, updates the scene only when
+* :meth:`DashboardNode.tick` (``dashboard.scene_hz``, 40 Hz) decodes, updates the scene only when
   something changed, the panels at most at ``dashboard.panel_hz``, the status text at
-  ``dashboard.status_hz``, and batches each round in ``server.atomic()``.
+  ``dashboard.status_hz``, batches each round in ``server.atomic()`` and flushes it at once.
+  After a stall the runtime runs missed ticks back to back; those do not redraw (one scene update
+  per half period at most), so a page that was starved is not flooded when it wakes up.
 
 Latency: the header carries ``<span id="ss-est" data-t=… data-recv=… data-sent=…>`` with the rig
 time of the estimate on screen, its receive wall time and the wall time it was sent to the page;
@@ -83,6 +85,28 @@ def decode(name: str, payload: bytes):
         return msgspec.convert(_nan_for_null(_status_dict.decode(payload)), DECODERS[name].type)
 
 
+# viser draws the 3-D view in a div (position relative, z-index 0) that an IntersectionObserver watches:
+# hidden, it is not drawn at all, while every message is still applied (GUI, panels, status stay live)
+HIDE_SCENE_CSS = ('<style>div[style*="z-index: 0"]:has(> div > div > canvas) { display: none !important; }'
+                  '</style>')
+
+
+def masked_field_css(handle) -> str:
+    """A ``<style>`` that shows one viser text field's characters as discs, like a password field.
+
+    viser 1.1.1 has no password input (``add_text`` takes label, initial value, multiline,
+    disabled, visible, hint; its client renders a plain Mantine ``TextInput`` with no ``type``).
+    The CSS property ``-webkit-text-security`` obscures a text field in Chromium, Safari and
+    Firefox (since 114).  The typed value still goes to the server (it must: the passcode is
+    checked there) and is cleared from the field after each attempt; it is never echoed.  The
+    field is found by its label, whose ``for`` is the element's uuid (the input has no id): the
+    row that holds that label, and only that row.
+    """
+    uuid = handle._impl.uuid
+    sel = f'.mantine-Flex-root:has(> * > * > label[for="{uuid}"]) input'
+    return f"<style>{sel} {{ -webkit-text-security: disc; text-security: disc; }}</style>"
+
+
 class _Latest:
     """Newest payload of a 1 kHz topic, written by zenoh's thread, read by the node's."""
     __slots__ = ("seq", "payload", "wall", "kept")
@@ -134,6 +158,8 @@ class DashboardNode(Node):
         self._next = {"panel": 0.0, "status": 0.0, "query": 0.0}
         self.est_rate = 0.0
         self._rate_n, self._rate_t = 0, time.monotonic()
+        self._scene_gap = 0.5 / float(cfg["dashboard.scene_hz"])
+        self._scene_at = -math.inf
 
         self.server = viser.ViserServer(host=cfg["dashboard.host"], port=int(cfg["dashboard.port"]),
                                         label="SwingSafe", verbose=False)
@@ -143,8 +169,11 @@ class DashboardNode(Node):
         print(f"dashboard: serving on {self.url}", flush=True)
         gui = self.server.gui
         gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
-        self.server.initial_camera.position = (0.35, -2.4, 0.75)
-        self.server.initial_camera.look_at = (0.1, 0.0, 0.45)
+        # a side view (toe clearance is vertical) of the step frame, which spans about x = -0.8 (hip
+        # before re-anchoring) to +1.2 m (toe at landing); the camera looks right of its middle so that
+        # range sits left of the control panel, which covers the right third of the window
+        self.server.initial_camera.position = (0.9, -1.85, 0.8)
+        self.server.initial_camera.look_at = (0.9, 0.0, 0.42)
         self.header = gui.add_html(self._header_html(), order=0)
         self.rig_select = gui.add_dropdown("rig", self.rigs, initial_value=self.rig, order=0.5,
                                            hint="which rig to watch (clinician only)")
@@ -246,6 +275,7 @@ class DashboardNode(Node):
                 self.tuning.on_state(msg)
             elif name == "recorder":
                 self.rec_state, self.rec_state_wall = msg, wall
+                self._show_recorder(msg)
             else:
                 feed(v, name, msg)
             self.handled += 1
@@ -269,9 +299,16 @@ class DashboardNode(Node):
     def _on_connect(self, client) -> None:
         gui = client.gui
         cid = client.client_id
+        view3d = gui.add_checkbox("3-D view", True, order=0.6,
+                                  hint="off: this browser stops drawing the 3-D scene (a machine without "
+                                       "graphics acceleration, or one that also runs the rig); panels and "
+                                       "status stay live")
+        view_css = gui.add_html("", order=0.61)
+        view3d.on_update(lambda e: e.client and self.inbox.put(("view3d", cid, bool(e.target.value))))
         with gui.add_folder("Clinician", order=1, expand_by_default=True):
             role = gui.add_markdown("role: **viewer** (watch only)")
             code = gui.add_text("passcode", "", hint="the clinician passcode (printed by `swingsafe up`)")
+            gui.add_html(masked_field_css(code))
             unlock = gui.add_button("Unlock clinician role")
             lock = gui.add_button("Lock", visible=False)
         unlock.on_click(lambda e: self.inbox.put(("login", cid, code.value)))
@@ -285,7 +322,29 @@ class DashboardNode(Node):
         start.on_click(lambda e: self.inbox.put(("rec", cid, ("start", sess.value, notes.value))))
         stop.on_click(lambda e: self.inbox.put(("rec", cid, ("stop", "", ""))))
         self.inbox.put(("hello", cid, {"client": client, "role": role, "code": code, "unlock": unlock,
-                                       "lock": lock, "rec_msg": rec_msg}))
+                                       "lock": lock, "rec_msg": rec_msg, "view_css": view_css}))
+
+    @staticmethod
+    def _recorder_text(rs: RecorderState) -> str:
+        """What the Recording folder says under its buttons: the recorder's own state."""
+        esc = html.escape
+        if rs.error:
+            txt = f"recorder error: {esc(rs.error)}"
+        elif rs.recording:
+            txt = f"● recording **{esc(rs.session)}**: {rs.messages} messages, {rs.bytes / 1e6:.1f} MB"
+        else:
+            txt = f"not recording; last saved {esc(rs.path)}" if rs.path else "not recording"
+        if not rs.last_ok and rs.last_reason:
+            txt += f" · last command refused: {esc(rs.last_reason)}"
+        return txt
+
+    def _show_recorder(self, rs: RecorderState) -> None:
+        txt = self._recorder_text(rs)
+        if txt == getattr(self, "_rec_text", None):
+            return
+        self._rec_text = txt
+        for c in self._clients.values():
+            c["rec_msg"].content = txt
 
     def _build_replay_gui(self, gui) -> None:
         with gui.add_folder("Replay a recording", order=60, expand_by_default=False):
@@ -324,6 +383,8 @@ class DashboardNode(Node):
         if op == "hello":
             clients[cid] = arg
             self.tuning.build(arg["client"], order=100)
+            if self.rec_state is not None:
+                arg["rec_msg"].content = self._recorder_text(self.rec_state)
             return
         if op == "gone":
             clients.pop(cid, None)
@@ -332,15 +393,17 @@ class DashboardNode(Node):
             return
         c = clients.get(cid)
         clinician = self.roles.is_clinician(cid)   # THE check: on the server, per browser
-        if op == "login" and c is not None:
+        if op == "view3d" and c is not None:        # this browser only; anyone may (it steers nothing)
+            c["view_css"].content = "" if arg else HIDE_SCENE_CSS
+        elif op == "login" and c is not None:
             ok, why = self.roles.login(cid, arg or "")
             c["code"].value = ""
-            c["role"].content = "role: **clinician** (may steer)" if ok else f"role: **viewer** — {why}"
-            c["unlock"].visible, c["lock"].visible = not ok, ok
+            c["role"].content = "role: **clinician** (may steer)" if ok else f"role: **viewer** — {html.escape(why)}"
+            c["unlock"].visible, c["lock"].visible, c["code"].visible = not ok, ok, not ok
         elif op == "logout" and c is not None:
             self.roles.logout(cid)
             c["role"].content = "role: **viewer** (watch only)"
-            c["unlock"].visible, c["lock"].visible = True, False
+            c["unlock"].visible, c["lock"].visible, c["code"].visible = True, False, True
         elif op == "rec":
             cmd, sess, notes = arg
             if not clinician or self.secret is None:
@@ -424,7 +487,7 @@ class DashboardNode(Node):
         except Exception as e:  # noqa: BLE001 - run_live does not guard tick(): a drawing bug must not stop the page
             self.errors += 1
             why = f"tick: {type(e).__name__}: {e}"[:300]
-            if why != self.last_error:        # log each distinct failure once, not at 30 Hz
+            if why != self.last_error:        # log each distinct failure once, not at the tick rate
                 self.log.exception("dashboard tick failed")
             self.last_error = why
             self.set_state("degraded", why)
@@ -436,7 +499,11 @@ class DashboardNode(Node):
         now = time.monotonic()
         shown = self.replay_view if self.replay_view is not None else self.view
         with self.server.atomic():
-            changed = self.scene.update(shown)
+            changed = False
+            if now - self._scene_at >= self._scene_gap:      # not in a catch-up burst
+                changed = self.scene.update(shown)
+                if changed:
+                    self._scene_at = now
             if now >= self._next["panel"]:
                 if self.panels.update(shown):
                     self._next["panel"] = now + 1.0 / float(self.cfg["dashboard.panel_hz"])
@@ -446,6 +513,8 @@ class DashboardNode(Node):
                 self._next["status"] = now + 1.0 / float(self.cfg["dashboard.status_hz"])
                 self._rate_tick(now)
                 self.status_html.content = self._status_html(shown)
+        if changed:
+            self.server.flush()      # send this window now rather than after viser's 1/60 s windowing pause
         if now >= self._next["query"]:
             self._next["query"] = now + 2.0
             missing = [s for s, h in self.view.services.items() if h.alive and s not in self.tuning.known_services
@@ -467,9 +536,11 @@ class DashboardNode(Node):
         mode = "replay" if getattr(self, "replay_view", None) is not None else "live"
         t = e.t if e is not None else math.nan
         recv = v.estimate_wall if v is not None else math.nan
+        sw = v.current if v is not None else None
+        swing_s = t - sw.t0 if sw is not None and sw.t_end is None and v.phase == "swing" else math.nan
         return (f"<div style='font-size:0.9em'><b>SwingSafe</b> · rig <b>{html.escape(self.rig)}</b> · {mode} · "
                 f"estimate t = <span id='ss-est' data-t='{t:.6f}' data-recv='{recv:.6f}' "
-                f"data-sent='{time.time():.6f}'>{t:.3f}</span> s</div>")
+                f"data-sent='{time.time():.6f}' data-swing-s='{swing_s:.3f}'>{t:.3f}</span> s</div>")
 
     def _status_html(self, v: LabView) -> str:
         wall = time.time()
@@ -490,10 +561,10 @@ class DashboardNode(Node):
         est = v.services.get("estimation")
         ekf = ""
         if est is not None and est.status is not None:
-            rej = {k: val for k, val in est.status.counters.items() if "reject" in k}
-            ekf = f" · EKF loop {est.status.rate_hz:.0f} Hz · rejections " + (
-                ", ".join(f"{html.escape(k)} {val:.0f}" for k, val in sorted(rej.items())) or "0")
-        rows.append(f"<br><b>estimate</b> {self.est_rate:.0f} msg/s" + ekf +
+            rej = {k.removeprefix("ekf.").removesuffix("_rejected").removesuffix("_rejections"): val
+                   for k, val in est.status.counters.items() if "reject" in k}
+            ekf = " · rejections " + (", ".join(f"{html.escape(k)} {val:.0f}" for k, val in sorted(rej.items())) or "0")
+        rows.append(f"<br><b>EKF</b> <span id='ss-ekf-rate'>{self.est_rate:.0f}</span> Hz (estimates received)" + ekf +
                     (" · LIDAR used" if e is not None and e.lidar_used else ""))
         rs = self.rec_state
         if rs is not None:
@@ -510,9 +581,11 @@ class DashboardNode(Node):
             if age > 3.0:
                 rec += " · <span style='color:#d00000'>recorder silent</span>"
             rows.append(f"<br><b>recording</b> <span id='ss-rec'>{rec}</span>")
-        rows.append(f"<table id='ss-health' data-at='{wall:.3f}' style='border-collapse:collapse;margin-top:4px;width:100%'>"
-                    "<tr><th align=left>service</th><th>alive</th><th>hb age</th><th>rate</th>"
-                    "<th>late p99</th><th align=left>state</th></tr>")
+        rows.append(f"<table id='ss-health' data-at='{wall:.3f}' style='border-collapse:collapse;margin-top:4px;"
+                    "width:100%;font-size:0.92em;line-height:1.3'>"
+                    "<style>#ss-health td, #ss-health th {padding: 0 0.2em}</style>"
+                    "<tr style='white-space:nowrap'><th align=left>service</th><th>alive</th><th>heartbeat</th>"
+                    "<th align=right>rate</th><th align=right>late p99</th><th align=left>&nbsp;state</th></tr>")
         health = v.health(wall, self.stale_after)
         names = list(EXPECTED) + [n for n in health if n not in EXPECTED]
         for name in names:
@@ -522,20 +595,22 @@ class DashboardNode(Node):
             else:
                 level = h["level"]
                 svc = v.services[name]
+                late = h["lateness_ms"]
                 cells = ("yes" if svc.alive else "no",
                          f"{h['age_s']:.1f} s" if math.isfinite(h["age_s"]) else "–",
                          f"{h['rate_hz']:.0f} Hz" if h["rate_hz"] == h["rate_hz"] else "–",
-                         f"{h['lateness_ms']:.1f} ms" if h["lateness_ms"] == h["lateness_ms"] else "–",
+                         (f"{late:.1f} ms" if late < 100 else f"{late / 1e3:.1f} s") if late == late else "–",
                          html.escape(h["why"] or h["state"]))
             col = LEVEL_COLOR[level]
             prev = self._levels.get(name)
             if prev is None or prev[0] != level:
                 self._levels[name] = prev = (level, wall)
             rows.append(f"<tr data-service='{html.escape(name)}' data-level='{level}' data-since='{prev[1]:.3f}' "
-                        f"style='color:{col}'>"
-                        f"<td><b>{'●' if level != 'unseen' else '○'} {html.escape(name)}</b></td>"
-                        + "".join(f"<td align=center>{x}</td>" for x in cells[:-1])
-                        + f"<td>{cells[-1]}</td></tr>")
+                        f"style='color:{col};vertical-align:top'>"
+                        f"<td style='white-space:nowrap'><b>{'●' if level != 'unseen' else '○'} {html.escape(name)}</b></td>"
+                        + "".join(f"<td align={a} style='white-space:nowrap'>{x}</td>"
+                                  for a, x in zip(("center", "center", "right", "right"), cells[:-1]))
+                        + f"<td>&nbsp;{cells[-1]}</td></tr>")
         rows.append("</table></div>")
         return "".join(rows)
 

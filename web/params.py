@@ -10,8 +10,9 @@ PARAMS = [
           "reported in the log and in status/dashboard counters.port)", 1, 65535, service=_S),
     Param("dashboard.passcode", "", "", "clinician passcode; empty = generate one at start and print it once",
           service=_S),
-    Param("dashboard.scene_hz", 30.0, "Hz", "3-D scene update rate (server-side decimation; viser coalesces "
-          "within 1/60 s)", 5.0, 60.0, service=_S),
+    Param("dashboard.scene_hz", 40.0, "Hz", "3-D scene update rate (server-side decimation; viser coalesces "
+          "within 1/60 s); above 30 so that a loaded machine's late ticks still leave at least 30 Hz",
+          5.0, 60.0, service=_S),
     Param("dashboard.panel_hz", 10.0, "Hz", "highest update rate of the knee/ankle/hip panels (they update "
           "at each replan, no faster)", 1.0, 30.0, service=_S),
     Param("dashboard.status_hz", 4.0, "Hz", "update rate of the status and health text", 1.0, 10.0, service=_S),
