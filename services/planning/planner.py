@@ -40,9 +40,7 @@ from services.planning.minjerk import MinJerkParams, MinJerkPlanner, SwingPlan
 from services.planning.regions import RegionPath, apply_buffer, choose_path
 from services.planning.safety import JointLimits, limits_from_config
 from services.planning.spline import PiecewiseQuintic
-from services.planning.spline_qp import (AngleBounds, AngleCost, Continuity, FinalState, InitialState,
-                                         JerkCost, JointVar, LinearClearance, SolverPool, SplineQP,
-                                         VelocityLimits)
+from services.planning.spline_qp import CycleQP, JointVar, SolverPool
 
 MODES = ("alternating", "joint")
 
@@ -382,12 +380,14 @@ class SwingPlanner:
         return self.p.uncertainty_k * self._sigma_z(thigh, zh, sth, szh, knee, ankle)
 
     # ------------------------------------------------------------ one joint (alternating)
-    def _solve_joint(self, joint: str, t0, tf, ts, ground, var: JointVar, thigh, zh, other_vals, margin,
+    def _solve_joint(self, joint: str, t0, tf, ts, ground, cq: CycleQP, thigh, zh, other_vals, margin,
                      state, final, ref: PiecewiseQuintic, last: PiecewiseQuintic, hf=None, tq=None):
         """One joint's IK bounds (eqs. 27–28), regions and path (eq. 29) and spline QP (eqs. 30–47).
 
-        ``tq``: the samples followed by ``var.gl_times()``, where the reference is evaluated in one go.
+        ``cq`` holds the cycle's QP blocks (shared by both joints); ``tq``: the samples followed by
+        the cost's Gauss–Legendre nodes, where the reference is evaluated in one go.
         """
+        var = cq.var
         lim = self.knee_lim if joint == "knee" else self.ankle_lim
         bset = joint_bounds(self.leg, joint, thigh, zh, other_vals, lim.lo, lim.hi, ground, margin)
         if hf is not None and hf.any():
@@ -410,26 +410,21 @@ class SwingPlanner:
             ref_vals = np.zeros_like(ts)
         path = choose_path(ts, bset.intervals_lo, bset.intervals_hi, state[0], final, ref_vals, t0, tf,
                            self.p.buffer, self.p.region_volume_weight)
-        costs = [AngleCost(var, tf, ref.eval if ref_gl is not None else None, ref_gl=ref_gl),
-                 JerkCost(var, tf, self.p.jerk_weight)]
-        eqs = [InitialState(var, state), FinalState(var, final), Continuity(var)]
-        vel = VelocityLimits(var, ts, lim.vel)
+        # eq. 34 (angle about the reference + jerk), eqs. 39–47, bounds eqs. 35–38 at the samples
+        c = cq.linear(ref_gl)
         qp_ms, n_qp, status = 0.0, 0, "ok"
         lower, upper = path.lower, path.upper
         sol = None
         if path.ok:
-            qp = SplineQP(18, costs, eqs, [AngleBounds(var, ts, lower, upper), vel], pool=self._pool)
-            sol = qp.solve()
+            sol = cq.solve_joint(c, state, final, lower, upper, lim.vel)
             qp_ms += sol.qp_ms
             n_qp += 1
         if (sol is None or not sol.ok) and self.p.soft_fallback:
             if not path.ok:
                 lower, upper = self._soft_targets(joint, bset, ts, thigh, zh, other_vals, margin, ref_vals, lim,
                                                   t0, tf)
-            qp = SplineQP(18, costs, eqs, [AngleBounds(var, ts, lower, upper, soft=True),
-                                           AngleBounds(var, ts, np.full(ts.size, lim.lo), np.full(ts.size, lim.hi)),
-                                           vel], pool=self._pool)
-            sol = qp.solve(soft=True)
+            # the path's bounds on penalised slacks, the joint and velocity limits hard
+            sol = cq.solve_joint_soft(c, state, final, lower, upper, np.full(n, lim.lo), np.full(n, lim.hi), lim.vel)
             qp_ms += sol.qp_ms
             n_qp += 1
             status = "soft" if sol.ok else status
@@ -439,7 +434,7 @@ class SwingPlanner:
             vals = last.eval_array(ts)
         else:
             spline = var.spline(sol.x)
-            vals = var.rows(ts, 0, 18) @ sol.x      # θ at the samples, from the cached rows
+            vals = cq.R0 @ sol.x                      # θ at the samples, from the cached rows
         info = JointPlanBounds(bset, path, lower, upper)
         return spline, status, info, qp_ms, n_qp, path.reason, vals
 
@@ -482,11 +477,12 @@ class SwingPlanner:
             margin = margin + self.p.alternating_clearance_m * self._clearance_profile(ts, t0, tf)
         # one coefficient layout for both joints: the sample rows are built once per cycle
         var = JointVar("joint", knots)
+        cq = CycleQP(var, ts, tf, self.p.jerk_weight, self._pool)
         tq = np.concatenate([ts, var.gl_times()])   # where both references are evaluated
         ankle, st_a, info_a, qa, na, why_a, ankle_vals = self._solve_joint(
-            "ankle", t0, tf, ts, ground, var, thigh, zh, knee_prev, margin, as_, aF, ref.ankle, self.ankle, hf, tq)
+            "ankle", t0, tf, ts, ground, cq, thigh, zh, knee_prev, margin, as_, aF, ref.ankle, self.ankle, hf, tq)
         knee, st_k, info_k, qk, nk, why_k, knee_vals = self._solve_joint(
-            "knee", t0, tf, ts, ground, var, thigh, zh, ankle_vals, margin, ks, kF, ref.knee, self.knee, hf, tq)
+            "knee", t0, tf, ts, ground, cq, thigh, zh, ankle_vals, margin, ks, kF, ref.knee, self.knee, hf, tq)
         statuses = (st_a, st_k)
         status = "reused" if "reused" in statuses else ("soft" if "soft" in statuses else "ok")
         if st_a != "reused":
@@ -505,25 +501,21 @@ class SwingPlanner:
         ref = self.reference
         kv = JointVar("knee", knots, 0)
         av = JointVar("ankle", knots, 18)
-        nx = 36
         use_ref = p.angle_reference == "minjerk"
+        # one 36-variable QP per SQP iterate (PairQP): eq. 34 for both joints, eqs. 39–47 each,
+        # velocity limits, heel first, the trust region and the linearised toe/heel clearance
+        cq = CycleQP(kv, ts, tf, p.jerk_weight, self._pool)
         gl = kv.gl_times()               # the same nodes for both joints (one knot vector)
-        costs = [AngleCost(kv, tf, ref.knee.eval if use_ref else None,
-                           ref_gl=ref.knee.eval_array(gl) if use_ref else None),
-                 AngleCost(av, tf, ref.ankle.eval if use_ref else None,
-                           ref_gl=ref.ankle.eval_array(gl) if use_ref else None),
-                 JerkCost(kv, tf, p.jerk_weight), JerkCost(av, tf, p.jerk_weight)]
-        eqs = [InitialState(kv, ks), FinalState(kv, kF), Continuity(kv),
-               InitialState(av, as_), FinalState(av, aF), Continuity(av)]
-        vel = [VelocityLimits(kv, ts, self.knee_lim.vel), VelocityLimits(av, ts, self.ankle_lim.vel)]
-        if hf.any():
-            # heel first: −θk + θa ≥ φ_min − θh (linear, exact)
-            one = np.ones(int(hf.sum()))
-            vel.append(LinearClearance(kv, av, ts[hf], -one, one, self.p.heel_first_pitch - thigh[hf]))
+        ck = cq.linear(ref.knee.eval_array(gl) if use_ref else None)
+        ca = cq.linear(ref.ankle.eval_array(gl) if use_ref else None)
+        # heel first: −θk + θa ≥ φ_min − θh (linear, exact)
+        hf_rhs = self.p.heel_first_pitch - thigh[hf] if hf.any() else None
         span = max(tf - t0, 1e-9)
         shape = self._clearance_profile(ts, t0, tf)
         tg = ts[ground]
         thg, zhg = thigh[ground], zh[ground]
+        pq = cq.pair(ts[hf] if hf_rhs is not None else None, tg if tg.size else None)
+        vk, va = self.knee_lim.vel, self.ankle_lim.vel
         knee_lin, ankle_lin = self.knee.eval_array(ts), self.ankle.eval_array(ts)
         qp_ms, n_qp, soft_used, best = 0.0, 0, False, None
         best_splines = None
@@ -533,21 +525,21 @@ class SwingPlanner:
             # margin does not need it, as the forecast std is itself ≈ 0 now and grows with horizon
             margin = p.clearance_buffer_m * shape + self._margin(thigh, zh, sth, szh, knee_lin, ankle_lin)
             mg = margin[ground]
-            ineqs = list(vel)
-            for var, lin, lim in ((kv, knee_lin, self.knee_lim), (av, ankle_lin, self.ankle_lim)):
-                ineqs.append(AngleBounds(var, ts, np.clip(lin - p.trust_region, lim.lo, lim.hi),
-                                         np.clip(lin + p.trust_region, lim.lo, lim.hi)))
+            trust = []
+            for lin, lim in ((knee_lin, self.knee_lim), (ankle_lin, self.ankle_lim)):
+                trust += [np.clip(lin - p.trust_region, lim.lo, lim.hi), np.clip(lin + p.trust_region, lim.lo, lim.hi)]
+            rows = []
             if tg.size:
                 kg, ag = knee_lin[ground], ankle_lin[ground]
                 for z, gk, ga in foot_heights_grads(self.leg, thg, zhg, kg, ag):      # toe, heel
-                    ineqs.append(LinearClearance(kv, av, tg, gk, ga, mg - z + gk * kg + ga * ag))
-            qp = SplineQP(nx, costs, eqs, ineqs, pool=self._pool)
+                    rows.append((gk, ga, mg - z + gk * kg + ga * ag))
+            args = (ck, ca, ks, kF, as_, aF, vk, va, hf_rhs, tuple(trust), rows)
             # once the hard problem was infeasible, later iterations go straight to the soft one
-            sol = qp.solve(soft=True) if soft_used else qp.solve()
+            sol = pq.solve(*args, soft=soft_used)
             qp_ms += sol.qp_ms
             n_qp += 1
             if not sol.ok and p.soft_fallback and not soft_used:
-                sol = qp.solve(soft=True)
+                sol = pq.solve(*args, soft=True)
                 qp_ms += sol.qp_ms
                 n_qp += 1
                 soft_used = sol.ok

@@ -574,44 +574,47 @@ class SplineQP:
     def solve(self, soft: bool = False) -> QPSolution:
         """Solve; with ``soft`` the soft inequalities get penalised slacks."""
         P, c, Af, b, G, hl, hu, x_l, A = self.problem(soft)
-        # P, A and G are finite constants times finite powers of the span; what can carry a
-        # NaN in from outside is the state (b), the reference (c) and the bounds (h_l, h_u)
-        if not (np.isfinite(c).all() and np.isfinite(b).all() and not np.isnan(hl).any()
-                and not np.isnan(hu).any()):
-            return QPSolution(None, "non-finite problem data", 0.0, soft)
-        if (hl > hu).any():
-            return QPSolution(None, "crossed bounds", 0.0, soft)
-        n = P.shape[0]
         if self.pool is not None and self.pool.eps == self.eps and self.pool.max_iter == self.max_iter:
-            solver = self.pool.get((n, A.shape[0], G.shape[0], x_l is not None))
+            solver = self.pool.get((P.shape[0], A.shape[0], G.shape[0], x_l is not None))
         else:
             solver = _new_solver(self.eps, self.max_iter)
-        t = time.perf_counter()
-        if x_l is not None:
-            solver.setup(P, c, Af, b, G, h_l=hl, h_u=hu, x_l=x_l)
-        else:
-            solver.setup(P, c, Af, b, G, h_l=hl, h_u=hu)
-        status = solver.solve()
-        qp_ms = (time.perf_counter() - t) * 1e3
-        if status != piqp.PIQP_SOLVED:
-            return QPSolution(None, getattr(status, "name", str(status)), qp_ms, soft)
-        nx = self.nx
-        x = np.array(solver.result.x, dtype=float)
-        xa = x[:nx]
-        # Project onto the equalities: the start and landing states and the C² joins
-        # are then met to round-off, not to the solver's tolerance.
-        eq_res = 0.0
-        if A.shape[0]:
+        return _run(solver, self.nx, P, c, Af, b, G, hl, hu, x_l, A, None, soft)
+
+
+def _run(solver, nx: int, P, c, Af, b, G, hl, hu, x_l, A, AAT, soft: bool) -> QPSolution:
+    """Check the data, solve with ``solver`` (set up afresh), project onto the equalities."""
+    # P, A and G are finite constants times finite powers of the span; what can carry a
+    # NaN in from outside is the state (b), the reference (c) and the bounds (h_l, h_u)
+    if not (np.isfinite(c).all() and np.isfinite(b).all() and not np.isnan(hl).any()
+            and not np.isnan(hu).any()):
+        return QPSolution(None, "non-finite problem data", 0.0, soft)
+    if (hl > hu).any():
+        return QPSolution(None, "crossed bounds", 0.0, soft)
+    t = time.perf_counter()
+    if x_l is not None:
+        solver.setup(P, c, Af, b, G, h_l=hl, h_u=hu, x_l=x_l)
+    else:
+        solver.setup(P, c, Af, b, G, h_l=hl, h_u=hu)
+    status = solver.solve()
+    qp_ms = (time.perf_counter() - t) * 1e3
+    if status != piqp.PIQP_SOLVED:
+        return QPSolution(None, getattr(status, "name", str(status)), qp_ms, soft)
+    x = np.array(solver.result.x, dtype=float)
+    xa = x[:nx]
+    # Project onto the equalities: the start and landing states and the C² joins
+    # are then met to round-off, not to the solver's tolerance.
+    eq_res = 0.0
+    if A.shape[0]:
+        r = A @ xa - b
+        if np.abs(r).max() > 1e-12:
+            # minimum-norm correction; A has full row rank by construction
+            xa = xa - A.T @ np.linalg.solve(A @ A.T if AAT is None else AAT, r)
             r = A @ xa - b
-            if np.abs(r).max() > 1e-12:
-                # minimum-norm correction; A has full row rank by construction
-                xa = xa - A.T @ np.linalg.solve(A @ A.T, r)
-                r = A @ xa - b
-            eq_res = float(np.abs(r).max())
-        if not np.isfinite(xa).all():
-            return QPSolution(None, "non-finite solution", qp_ms, soft)
-        slack = float(x[nx:].max()) if n > nx else 0.0
-        return QPSolution(xa, "solved", qp_ms, soft, slack, eq_res)
+        eq_res = float(np.abs(r).max())
+    if not np.isfinite(xa).all():
+        return QPSolution(None, "non-finite solution", qp_ms, soft)
+    slack = float(x[nx:].max()) if P.shape[0] > nx else 0.0
+    return QPSolution(xa, "solved", qp_ms, soft, slack, eq_res)
 
 
 def _write_rows(g, out: np.ndarray, nx: int) -> None:
@@ -619,3 +622,269 @@ def _write_rows(g, out: np.ndarray, nx: int) -> None:
         g.write(out)
     else:
         out[:] = g.inequality(nx)[0]
+
+
+# ------------------------------------------------------------------ the planner's cycle
+class CycleQP:
+    """The planner's spline QPs of one cycle: one knot vector, one set of sample times (eqs. 34–47).
+
+    What does not change between the QPs of a cycle — the Hessian of eq. 34 (angle and jerk
+    terms), the equality rows of eqs. 39–47 with the projection's A Aᵀ, the angle and velocity
+    rows at the samples — is built once and shared by both joints (alternating) or all SQP
+    iterates (joint, :class:`PairQP`); a solve writes only its own vectors.  The data are those
+    :meth:`SplineQP.problem` builds from the pieces (AngleCost, JerkCost, InitialState,
+    FinalState, Continuity, AngleBounds, VelocityLimits, LinearClearance), bit for bit
+    (tests/planning/test_spline_qp_fast.py); solves go through ``pool``.
+    """
+
+    def __init__(self, var: JointVar, ts: np.ndarray, duration: float, jerk_weight: float,
+                 pool: SolverPool):
+        self.var = var
+        self.ts = ts
+        self.pool = pool
+        self.n = n = ts.size
+        u = var.unit
+        self.s0 = 2 * 1.0 * var.span / duration           # AngleCost's scale (weight 1)
+        P1 = np.zeros((18, 18), order="F")
+        P1 += self.s0 * u.K0
+        P1 += (2 * jerk_weight * duration ** 5 / var.span ** 5) * u.K3
+        self.P1 = P1
+        A1 = np.zeros((12, 18))
+        A1[0:3] = u.end[0, 0] * var.end_scale()            # eqs. 39–41
+        A1[3:6] = u.end[2, 1] * var.end_scale()            # eqs. 42–44
+        A1[6:12] = u.joins * var.join_scale()              # eqs. 45–47
+        self.A1 = A1
+        self.A1f = np.asfortranarray(A1)
+        self.AAT1 = A1 @ A1.T
+        self.R0 = var.unit_rows(ts, 0)
+        self.R1 = var.unit_rows(ts, 1)
+        G = np.zeros((2 * n, 18), order="F")
+        G[:n] = self.R0
+        G[n:] = self.R1
+        self.G1 = G
+        self._soft: dict = {}
+
+    def linear(self, ref_gl: np.ndarray | None) -> np.ndarray:
+        """The linear term of eq. 34's angle cost for θ_ref given at ``var.gl_times()`` (zeros if None)."""
+        c = np.zeros(18)
+        if ref_gl is not None:
+            c += (-self.s0 * ((np.asarray(ref_gl, float).reshape(3, -1) * self.var.unit.gl_w) @ _B0)).reshape(-1)
+        return c
+
+    @staticmethod
+    def _b1(state, final) -> np.ndarray:
+        b = np.zeros(12)
+        b[:3] = state[:3]
+        b[3] = final
+        return b
+
+    # -------------------------------------------------- one joint (alternating)
+    def joint_problem(self, c, state, final, lo, hi, vmax):
+        """Hard: min eq. 34 s.t. eqs. 39–47, lo ≤ θ(t_k) ≤ hi, |θ̇(t_k)| ≤ vmax."""
+        n = self.n
+        hl = np.empty(2 * n)
+        hu = np.empty(2 * n)
+        hl[:n] = lo
+        hu[:n] = hi
+        hl[n:] = -vmax
+        hu[n:] = vmax
+        return self.P1, c, self.A1f, self._b1(state, final), self.G1, hl, hu, None, self.A1
+
+    def joint_soft_problem(self, c, state, final, lo, hi, lim_lo, lim_hi, vmax,
+                           penalty: float = AngleBounds.penalty, penalty_l1: float = AngleBounds.penalty_l1):
+        """Soft: the bounds lo/hi relaxed by penalised slacks, the joint and velocity limits hard."""
+        n = self.n
+        hi = np.asarray(hi, float)
+        has_hi = np.isfinite(hi)
+        key = has_hi.tobytes()
+        hit = self._soft.get(key)
+        if hit is None:
+            n_hi = int(has_hi.sum())
+            m = 3 * n + n_hi
+            N = 18 + n
+            G = np.zeros((m, N), order="F")
+            G[:n, :18] = self.R0
+            G[n:2 * n, :18] = self.R1
+            idx = np.arange(n)
+            G[2 * n:3 * n, :18] = self.R0
+            G[2 * n + idx, 18 + idx] = 1.0
+            G[3 * n:, :18] = self.R0[has_hi]
+            G[3 * n + np.arange(n_hi), 18 + idx[has_hi]] = -1.0
+            P = np.zeros((N, N), order="F")
+            P[:18, :18] = self.P1
+            P[18 + idx, 18 + idx] = 2 * penalty
+            Af = np.zeros((12, N), order="F")
+            Af[:, :18] = self.A1
+            x_l = np.full(N, -np.inf)
+            x_l[18:] = 0.0
+            hit = self._soft[key] = (G, P, Af, x_l, n_hi)
+        G, P, Af, x_l, n_hi = hit
+        cf = np.empty(18 + n)
+        cf[:18] = c
+        cf[18:] = penalty_l1
+        m = G.shape[0]
+        hl = np.empty(m)
+        hu = np.empty(m)
+        hl[:n] = lim_lo
+        hu[:n] = lim_hi
+        hl[n:2 * n] = -vmax
+        hu[n:2 * n] = vmax
+        hl[2 * n:3 * n] = lo
+        hu[2 * n:3 * n] = np.inf
+        hl[3 * n:] = -np.inf
+        hu[3 * n:] = hi[has_hi]
+        return P, cf, Af, self._b1(state, final), G, hl, hu, x_l, self.A1
+
+    def solve_joint(self, c, state, final, lo, hi, vmax) -> QPSolution:
+        return self._solve(self.joint_problem(c, state, final, lo, hi, vmax), 18, False, self.AAT1)
+
+    def solve_joint_soft(self, c, state, final, lo, hi, lim_lo, lim_hi, vmax) -> QPSolution:
+        return self._solve(self.joint_soft_problem(c, state, final, lo, hi, lim_lo, lim_hi, vmax), 18, True,
+                           self.AAT1)
+
+    def _solve(self, prob, nx: int, soft: bool, AAT) -> QPSolution:
+        P, c, Af, b, G, hl, hu, x_l, A = prob
+        solver = self.pool.get((P.shape[0], A.shape[0], G.shape[0], x_l is not None))
+        return _run(solver, nx, P, c, Af, b, G, hl, hu, x_l, A, AAT, soft)
+
+    def pair(self, hf_ts: np.ndarray | None, ground_ts: np.ndarray | None) -> "PairQP":
+        return PairQP(self, hf_ts, ground_ts)
+
+
+class PairQP:
+    """Both joints in one 36-variable QP (the joint planner's SQP step), on a :class:`CycleQP`'s blocks.
+
+    Row order as the planner stacks its pieces: velocity limits (knee, ankle), the heel-first
+    rows (θa − θk ≥ φ_min − θh at ``hf_ts``), the trust-region angle bounds (knee, ankle),
+    then toe and heel clearance linearised at ``ground_ts``.  The soft problem puts the
+    heel-first and clearance rows (LinearClearance's penalties) on slacks.
+    """
+
+    def __init__(self, cq: CycleQP, hf_ts: np.ndarray | None, ground_ts: np.ndarray | None):
+        self.cq = cq
+        n = cq.n
+        var = cq.var
+        self.n_hf = n_hf = 0 if hf_ts is None else hf_ts.size
+        self.n_g = n_g = 0 if ground_ts is None else ground_ts.size
+        P = np.zeros((36, 36), order="F")
+        P[:18, :18] = cq.P1
+        P[18:, 18:] = cq.P1
+        self.P = P
+        A = np.zeros((24, 36))
+        A[:12, :18] = cq.A1
+        A[12:, 18:] = cq.A1
+        self.A = A
+        self.Af = np.asfortranarray(A)
+        self.AAT = A @ A.T
+        # constant row blocks (36 columns)
+        HF = np.zeros((n_hf, 36))
+        if n_hf:
+            one = np.ones(n_hf)
+            r = var.unit_rows(hf_ts, 0)
+            HF[:, :18] = (-one)[:, None] * r
+            HF[:, 18:] += one[:, None] * r
+        self.HF = HF
+        self.Rg = var.unit_rows(ground_ts, 0) if n_g else np.zeros((0, 18))
+        # hard G: vel_k, vel_a, hf, trust_k, trust_a, toe, heel
+        self.m = m = 4 * n + n_hf + 2 * n_g
+        G = np.zeros((m, 36), order="F")
+        G[0:n, :18] = cq.R1
+        G[n:2 * n, 18:] = cq.R1
+        G[2 * n:2 * n + n_hf] = HF
+        o = 2 * n + n_hf
+        G[o:o + n, :18] = cq.R0
+        G[o + n:o + 2 * n, 18:] = cq.R0
+        self.G = G
+        self._soft = None
+
+    def _lin_rows(self, G, r0: int, lin) -> None:
+        """Toe and heel rows [gk·R | ga·R] from ``r0`` on (LinearClearance.write)."""
+        n_g = self.n_g
+        for j, (gk, _ga, _) in enumerate(lin):
+            rows = slice(r0 + j * n_g, r0 + (j + 1) * n_g)
+            G[rows, :18] = np.asarray(gk, float)[:, None] * self.Rg
+            G[rows, 18:36] = 0.0
+            G[rows, 18:36] += np.asarray(lin[j][1], float)[:, None] * self.Rg
+
+    def problem(self, ck, ca, ks, kF, as_, aF, vk: float, va: float, hf_rhs, trust, lin, soft: bool):
+        """The arrays for piqp.  ``trust`` = (knee lo, knee hi, ankle lo, ankle hi); ``lin`` = [(gk, ga, rhs)]
+        for toe and heel (empty without ground samples)."""
+        cq = self.cq
+        n, n_hf, n_g = cq.n, self.n_hf, self.n_g
+        if n_g and len(lin) != 2:
+            raise ValueError("PairQP: toe and heel rows expected")
+        b = np.empty(24)
+        b[:12] = cq._b1(ks, kF)
+        b[12:] = cq._b1(as_, aF)
+        if not soft:
+            c = np.zeros(36)
+            c[:18] += ck
+            c[18:] += ca
+            G = self.G
+            o = 4 * n + n_hf
+            if n_g:
+                self._lin_rows(G, o, lin)
+            hl = np.empty(self.m)
+            hu = np.empty(self.m)
+            hl[0:n] = -vk
+            hu[0:n] = vk
+            hl[n:2 * n] = -va
+            hu[n:2 * n] = va
+            hl[2 * n:2 * n + n_hf] = hf_rhs if n_hf else 0.0
+            hu[2 * n:2 * n + n_hf] = np.inf
+            t = 2 * n + n_hf
+            hl[t:t + n], hu[t:t + n], hl[t + n:t + 2 * n], hu[t + n:t + 2 * n] = trust
+            for j in range(2 if n_g else 0):
+                hl[o + j * n_g:o + (j + 1) * n_g] = lin[j][2]
+                hu[o + j * n_g:o + (j + 1) * n_g] = np.inf
+            return self.P, c, self.Af, b, G, hl, hu, None, self.A
+        # soft: hard rows vel_k, vel_a, trust_k, trust_a; then [hf | E], [toe | E], [heel | E]
+        ns = n_hf + 2 * n_g
+        N = 36 + ns
+        if self._soft is None:
+            m = 4 * n + ns
+            G = np.zeros((m, N), order="F")
+            G[0:n, :18] = cq.R1
+            G[n:2 * n, 18:36] = cq.R1
+            G[2 * n:3 * n, :18] = cq.R0
+            G[3 * n:4 * n, 18:36] = cq.R0
+            G[4 * n:4 * n + n_hf, :36] = self.HF
+            k = np.arange(ns)
+            G[4 * n + k, 36 + k] = 1.0
+            P = np.zeros((N, N), order="F")
+            P[:36, :36] = self.P
+            P[36 + k, 36 + k] = 2 * LinearClearance.penalty
+            Af = np.zeros((24, N), order="F")
+            Af[:, :36] = self.A
+            x_l = np.full(N, -np.inf)
+            x_l[36:] = 0.0
+            self._soft = (G, P, Af, x_l)
+        G, P, Af, x_l = self._soft
+        if n_g:
+            self._lin_rows(G, 4 * n + n_hf, lin)
+        c = np.zeros(N)
+        c[:18] += ck
+        c[18:36] += ca
+        c[36:] = LinearClearance.penalty_l1
+        m = G.shape[0]
+        hl = np.empty(m)
+        hu = np.empty(m)
+        hl[0:n] = -vk
+        hu[0:n] = vk
+        hl[n:2 * n] = -va
+        hu[n:2 * n] = va
+        hl[2 * n:3 * n], hu[2 * n:3 * n], hl[3 * n:4 * n], hu[3 * n:4 * n] = trust
+        o = 4 * n
+        if n_hf:
+            hl[o:o + n_hf] = hf_rhs
+        o += n_hf
+        for j in range(2 if n_g else 0):
+            hl[o + j * n_g:o + (j + 1) * n_g] = lin[j][2]
+        hu[4 * n:] = np.inf
+        return P, c, Af, b, G, hl, hu, x_l, self.A
+
+    def solve(self, *args, soft: bool = False) -> QPSolution:
+        prob = self.problem(*args, soft=soft)
+        P, c, Af, b, G, hl, hu, x_l, A = prob
+        solver = self.cq.pool.get((P.shape[0], A.shape[0], G.shape[0], x_l is not None))
+        return _run(solver, 36, P, c, Af, b, G, hl, hu, x_l, A, self.AAT, soft)

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from services.planning.spline import PiecewiseQuintic
-from services.planning.spline_qp import (AngleBounds, AngleCost, Continuity, FinalState, InitialState, JerkCost,
-                                         JointVar, LinearClearance, SolverPool, SplineQP, VelocityLimits)
+from services.planning.spline_qp import (AngleBounds, AngleCost, Continuity, CycleQP, FinalState, InitialState,
+                                         JerkCost, JointVar, LinearClearance, SolverPool, SplineQP, VelocityLimits)
 
 D = math.radians
 
@@ -165,3 +165,103 @@ def test_joint_var_spline_refuses_non_finite_coefficients():
         var.spline(x)
     with pytest.raises(ValueError, match="increasing"):
         JointVar("knee", np.array([0.1, 0.3, 0.2, 0.4]))
+
+
+# ------------------------------------------------------------------ the planner's cycle QPs
+def _same(got, want):
+    names = ("P", "c", "A", "b", "G", "h_l", "h_u", "x_l", "A (projection)")
+    for name, g, w in zip(names, got, want):
+        if w is None:
+            assert g is None, name
+            continue
+        g = np.asarray(g)
+        assert g.shape == w.shape, f"{name}: {g.shape} != {w.shape}"
+        assert np.array_equal(g, w), f"{name} differs by {np.max(np.abs(np.nan_to_num(g - w)))}"
+
+
+def _cycle(rng, n=20):
+    t0 = float(rng.uniform(0.0, 0.3))
+    tf = t0 + float(rng.uniform(0.05, 0.4))
+    ts = t0 + (tf - t0) * np.arange(1, n + 1) / n
+    return t0, tf, ts, np.linspace(t0, tf, 4)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_cycle_qp_one_joint_is_the_pieces_problem(seed):
+    rng = np.random.default_rng(200 + seed)
+    n = int(rng.integers(6, 31))
+    t0, tf, ts, knots = _cycle(rng, n)
+    D_, w = 0.42, 1e-7
+    var = JointVar("joint", knots)
+    cq = CycleQP(var, ts, D_, w, SolverPool())
+    ref = _ref_spline(rng)
+    ref_gl = ref.eval(var.gl_times()) if seed % 3 else None
+    state, final = tuple(rng.normal(size=3) * (0.5, 4, 40)), D(2)
+    lo = rng.uniform(-0.3, 0.3, n)
+    hi = lo + rng.uniform(0.0, 1.0, n)
+    vmax = D(600)
+    costs = [AngleCost(var, D_, ref.eval if ref_gl is not None else None, ref_gl=ref_gl), JerkCost(var, D_, w)]
+    eqs = [InitialState(var, state), FinalState(var, final), Continuity(var)]
+    c = cq.linear(ref_gl)
+    hard = SplineQP(18, costs, eqs, [AngleBounds(var, ts, lo, hi), VelocityLimits(var, ts, vmax)])
+    _same(cq.joint_problem(c, state, final, lo, hi, vmax), hard.problem(False))
+    hi_soft = hi.copy()
+    hi_soft[rng.random(n) < 0.3] = np.inf
+    lim_lo, lim_hi = np.full(n, -1.0), np.full(n, 2.0)
+    soft = SplineQP(18, costs, eqs, [AngleBounds(var, ts, lo, hi_soft, soft=True), AngleBounds(var, ts, lim_lo, lim_hi),
+                                     VelocityLimits(var, ts, vmax)])
+    for _ in range(2):             # the second time from the cached soft layout
+        _same(cq.joint_soft_problem(c, state, final, lo, hi_soft, lim_lo, lim_hi, vmax), soft.problem(True))
+    a, b = cq.solve_joint(c, state, final, lo, hi, vmax), hard.solve()
+    assert a.status == b.status and (not a.ok or np.array_equal(a.x, b.x))
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_pair_qp_is_the_pieces_problem(seed):
+    rng = np.random.default_rng(300 + seed)
+    n = 20
+    t0, tf, ts, knots = _cycle(rng, n)
+    D_, w = 0.4, 1e-7
+    kv, av = JointVar("knee", knots, 0), JointVar("ankle", knots, 18)
+    var = JointVar("joint", knots)
+    cq = CycleQP(var, ts, D_, w, SolverPool())
+    ground = ts <= t0 + 0.5 * (tf - t0) + 1e-12
+    if seed == 3:
+        ground[:] = False                      # no ground rows
+    hf = np.arange(n) >= (int(rng.integers(10, n + 1)) if seed != 4 else n)
+    tg, thf = ts[ground], ts[hf]
+    pq = cq.pair(thf if hf.any() else None, tg if tg.size else None)
+    rk, ra = _ref_spline(rng), _ref_spline(rng)
+    gl = kv.gl_times()
+    rgk, rga = rk.eval(gl), ra.eval(gl)
+    ks, as_ = (0.6, 4.0, 1.0), (-0.2, 1.0, -3.0)
+    kF, aF = D(2), D(-5)
+    vk, va = D(600), D(400)
+    costs = [AngleCost(kv, D_, rk.eval, ref_gl=rgk), AngleCost(av, D_, ra.eval, ref_gl=rga), JerkCost(kv, D_, w),
+             JerkCost(av, D_, w)]
+    eqs = [InitialState(kv, ks), FinalState(kv, kF), Continuity(kv), InitialState(av, as_), FinalState(av, aF),
+           Continuity(av)]
+    hf_rhs = rng.normal(size=int(hf.sum())) * 0.1
+    for it in range(3):                         # SQP iterates share the buffers
+        ineqs = [VelocityLimits(kv, ts, vk), VelocityLimits(av, ts, va)]
+        if hf.any():
+            one = np.ones(int(hf.sum()))
+            ineqs.append(LinearClearance(kv, av, thf, -one, one, hf_rhs))
+        trust = []
+        for v in (kv, av):
+            lin = rng.normal(size=n) * 0.3
+            ineqs.append(AngleBounds(v, ts, lin - 0.5, lin + 0.5))
+            trust += [lin - 0.5, lin + 0.5]
+        lin_rows = []
+        if tg.size:
+            for _ in ("toe", "heel"):
+                m = tg.size
+                g = (rng.normal(size=m) * 0.3, rng.normal(size=m) * 0.1, rng.normal(size=m) * 0.05)
+                ineqs.append(LinearClearance(kv, av, tg, *g))
+                lin_rows.append(g)
+        qp = SplineQP(36, costs, eqs, ineqs)
+        args = (cq.linear(rgk), cq.linear(rga), ks, kF, as_, aF, vk, va, hf_rhs, tuple(trust), lin_rows)
+        for soft in ((False, True) if it != 1 else (True, False)):
+            _same(pq.problem(*args, soft=soft), qp.problem(soft))
+        a, b = pq.solve(*args, soft=False), qp.solve()
+        assert a.status == b.status and (not a.ok or np.array_equal(a.x, b.x))
