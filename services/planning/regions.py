@@ -17,12 +17,18 @@ Input: the valid angle intervals of one joint at each sample time (from
    bounds and subtracted from upper bounds, capped so a narrow region keeps
    a feasible band.
 
-Dijkstra is ``scipy.sparse.csgraph.dijkstra`` from a virtual source linked to
-the regions that contain the current angle, to the last-stage region that
-contains the landing angle.
+Dijkstra runs from a virtual source linked to the regions that contain the
+current angle, to the last-stage region that contains the landing angle.  Every
+edge goes from one stage to the next, so Dijkstra settles the nodes stage by
+stage; :func:`_staged_dijkstra` does exactly that (same distances, summed in the
+same order, same predecessors) without building a sparse matrix, and hands the
+graph to ``scipy.sparse.csgraph.dijkstra`` when two predecessors tie exactly
+(where the pick is scipy's) or when asked (``force_dijkstra``).  A single
+unbroken band (one region) and a chain of single regions need no search at all.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -106,6 +112,14 @@ def region_cost(r: Region, dts: np.ndarray, ref: np.ndarray, volume_weight: floa
     return float(msq.mean()), volume_weight * float(w @ dts[r.k0:r.k1])
 
 
+def _nan_to_zero(x: np.ndarray) -> np.ndarray:
+    """``np.nan_to_num(x)`` in place, without its wrapper's cost in the common NaN-only case."""
+    x[np.isnan(x)] = 0.0
+    if np.isinf(x).any():
+        return np.nan_to_num(x)
+    return x
+
+
 def _region_costs(regions: list[Region], ts: np.ndarray, lo: np.ndarray, hi: np.ndarray, ref: np.ndarray,
                   volume_weight: float) -> list[float]:
     """:func:`region_cost` (average squared angle − volume) of every region, from one pass over the samples."""
@@ -113,8 +127,8 @@ def _region_costs(regions: list[Region], ts: np.ndarray, lo: np.ndarray, hi: np.
     dts = np.append(dt, dt[-1] if dt.size else 1.0)
     w = np.maximum(hi - lo, 1e-12)
     r = ref[:, None]
-    msq = np.nan_to_num(((hi - r) ** 3 - (lo - r) ** 3) / (3 * w))
-    vol = np.nan_to_num(w * dts[:, None])
+    msq = _nan_to_zero(((hi - r) ** 3 - (lo - r) ** 3) / (3 * w))
+    vol = _nan_to_zero(w * dts[:, None])
     z = np.zeros((1, lo.shape[1]))
     cm = np.concatenate([z, np.cumsum(msq, axis=0)]).tolist()
     cv = np.concatenate([z, np.cumsum(vol, axis=0)]).tolist()
@@ -129,6 +143,40 @@ def _overlap(a: Region, b: Region) -> bool:
     return max(a.lo[-1], b.lo[0]) <= min(a.hi[-1], b.hi[0])
 
 
+def _staged_dijkstra(by_stage: list[list[int]], succ: list[list[int]], start: list[int], wts: list[float],
+                     nr: int):
+    """Dijkstra's distances and predecessors from the virtual source (node ``nr``) on the stage graph.
+
+    Edges only go from a stage to the next, so settling the stages in order is Dijkstra's
+    own order of finality: each distance is the minimum over its predecessors of their
+    distance plus the node's weight, summed in the same order, so the values are those of
+    ``scipy.sparse.csgraph.dijkstra``.  The predecessor is that of the strict minimum; where
+    two predecessors tie exactly the choice would depend on scipy's heap, so ``None`` is
+    returned and the caller asks scipy.  Unreached nodes: inf, predecessor −9999 (scipy's).
+    """
+    inf = math.inf
+    dist = [inf] * (nr + 1)
+    pred = [-9999] * (nr + 1)
+    dist[nr] = 0.0
+    for j in start:
+        dist[j] = 0.0 + wts[j]
+        pred[j] = nr
+    for stage in by_stage:
+        for i in stage:
+            di = dist[i]
+            if di == inf:
+                continue
+            for j in succ[i]:
+                d = di + wts[j]
+                dj = dist[j]
+                if d < dj:
+                    dist[j] = d
+                    pred[j] = i
+                elif d == dj:
+                    return None
+    return np.asarray(dist), pred
+
+
 def choose_path(ts: np.ndarray, lo: np.ndarray, hi: np.ndarray, theta0: float, thetaF: float,
                 ref: np.ndarray | None = None, t0: float | None = None, tf: float | None = None,
                 buffer0: float = np.radians(5.0), volume_weight: float = 1.0,
@@ -139,7 +187,9 @@ def choose_path(ts: np.ndarray, lo: np.ndarray, hi: np.ndarray, theta0: float, t
     the angle the cost measures against (zeros: the paper's average squared angle).
     ``t0``/``tf`` span the buffer's half sine (default: the first/last sample).
     When every stage holds a single region the graph is a chain and its only path
-    is taken without calling Dijkstra (same answer, less time) unless ``force_dijkstra``.
+    is taken without calling Dijkstra (same answer, less time), and other graphs are
+    searched stage by stage (:func:`_staged_dijkstra`), unless ``force_dijkstra``
+    (then ``scipy.sparse.csgraph.dijkstra`` always).
     """
     ts = np.asarray(ts, float)
     n = ts.size
@@ -186,23 +236,28 @@ def choose_path(ts: np.ndarray, lo: np.ndarray, hi: np.ndarray, theta0: float, t
                                          volume_weight))
         # every path visits one region per stage, so a common shift keeps the best path
         wts = (costs + (1e-6 - min(0.0, float(costs.min())))).tolist()
-        # CSR built directly: node nr is the virtual source; edges go stage s → s + 1
-        indptr, indices, data = [0], [], []
+        # edges go stage s → s + 1; node nr is the virtual source, linked to the start regions
         succ: list[list[int]] = []
         for i in range(nr):
             s = regions[i].stage
             nb = [j for j in by_stage[s + 1] if _overlap(regions[i], regions[j])] if s + 1 < n_st else []
             succ.append(nb)
-        for i in range(nr):
-            indices.extend(succ[i])
-            data.extend(wts[j] for j in succ[i])
+        staged = None if force_dijkstra else _staged_dijkstra(by_stage, succ, start, wts, nr)
+        if staged is not None:
+            dist, pred = staged
+        else:
+            # CSR built directly
+            indptr, indices, data = [0], [], []
+            for i in range(nr):
+                indices.extend(succ[i])
+                data.extend(wts[j] for j in succ[i])
+                indptr.append(len(indices))
+            indices.extend(start)
+            data.extend(wts[j] for j in start)
             indptr.append(len(indices))
-        indices.extend(start)
-        data.extend(wts[j] for j in start)
-        indptr.append(len(indices))
-        g = csr_matrix((np.asarray(data, float), np.asarray(indices, np.int32), np.asarray(indptr, np.int32)),
-                       shape=(nr + 1, nr + 1))
-        dist, pred = dijkstra(g, directed=True, indices=nr, return_predecessors=True)
+            g = csr_matrix((np.asarray(data, float), np.asarray(indices, np.int32), np.asarray(indptr, np.int32)),
+                           shape=(nr + 1, nr + 1))
+            dist, pred = dijkstra(g, directed=True, indices=nr, return_predecessors=True)
         end = min(ends, key=lambda i: dist[i])
         if not np.isfinite(dist[end]):
             return RegionPath(regions, [], nan, nan, nan, nan, start_inside,
