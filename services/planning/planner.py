@@ -444,27 +444,30 @@ class SwingPlanner:
         At each sample: the valid interval nearest the reference, or — where no
         angle clears the ground — the angle with the most clearance.
         """
-        n = ts.size
-        lo = np.empty(n)
-        hi = np.empty(n)
-        grid = np.linspace(lim.lo, lim.hi, 49)
-        for k in range(n):
-            L, H = bset.intervals_lo[k], bset.intervals_hi[k]
-            ok = ~np.isnan(L)
-            if np.any(ok):
-                d = np.maximum(np.maximum(L[ok] - ref_vals[k], ref_vals[k] - H[ok]), 0.0)
-                j = int(np.argmin(d))
-                lo[k], hi[k] = L[ok][j], H[ok][j]
-                continue
-            zeff = zh[k] - margin[k]
+        L, H = bset.intervals_lo, bset.intervals_hi
+        ok = ~np.isnan(L)
+        has = ok.any(axis=1)
+        r = ref_vals[:, None]
+        # distance of the reference to each interval; padding never wins the argmin
+        d = np.maximum(np.maximum(L - r, r - H), 0.0)
+        d[~ok] = np.inf
+        j = d.argmin(axis=1)
+        rows = np.arange(ts.size)
+        lo = L[rows, j]
+        hi = H[rows, j]
+        if not has.all():
+            # no valid angle: the grid angle with the most clearance, both feet, per sample
+            k = np.flatnonzero(~has)
+            grid = np.linspace(lim.lo, lim.hi, 49)
+            zeff = (zh[k] - margin[k])[:, None]
+            th, ot = thigh[k][:, None], other[k][:, None]
             if joint == "knee":
-                z = np.minimum(point_height(self.leg, thigh[k], zeff, grid, other[k], "toe"),
-                               point_height(self.leg, thigh[k], zeff, grid, other[k], "heel"))
+                z = np.minimum(*foot_heights(self.leg, th, zeff, grid, ot))
             else:
-                z = np.minimum(point_height(self.leg, thigh[k], zeff, other[k], grid, "toe"),
-                               point_height(self.leg, thigh[k], zeff, other[k], grid, "heel"))
-            best = grid[int(np.argmax(z))]
-            lo[k] = hi[k] = best
+                z = np.minimum(*foot_heights(self.leg, th, zeff, ot, grid))
+            best = grid[z.argmax(axis=1)]
+            lo[k] = best
+            hi[k] = best
         return apply_buffer(ts, lo, hi, self.p.buffer, t0, tf)
 
     def _alternating(self, t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds, hf) -> PlanResult:
