@@ -85,10 +85,23 @@ class ContactRoots:
 
 
 @lru_cache(maxsize=16)
-def _feet(p: LegParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Foot-point offsets f (toe, heel), and R = √(f² + a_h²), β = atan2(a_h, f) for the ankle solution."""
+def _feet_of(p: LegParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     F = np.array([p.toe_forward_m, -p.heel_back_m])
     return F, np.hypot(F, p.ankle_height_m), np.arctan2(p.ankle_height_m, F)
+
+
+_FEET_LAST: list = [None, None]
+
+
+def _feet(p: LegParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Foot-point offsets f (toe, heel), and R = √(f² + a_h²), β = atan2(a_h, f) for the ankle solution.
+
+    The last leg's answer is kept by identity: hashing the parameter dataclass for the
+    cache costs more than the look-up saves, every call of every cycle."""
+    if _FEET_LAST[0] is not p:
+        _FEET_LAST[1] = _feet_of(p)
+        _FEET_LAST[0] = p
+    return _FEET_LAST[1]
 
 
 def _roots_both(p: LegParams, joint: str, thigh, hip_eff, other, centre: float, parts: dict | None = None):
@@ -133,13 +146,13 @@ def _roots_both(p: LegParams, joint: str, thigh, hip_eff, other, centre: float, 
     r += centre
     r0, r1 = r[:, :2], r[:, 2:]
     if joint == "knee":
+        # ∂z/∂θk = −(L_s sin s + f cos φ + a_h sin φ) > 0 at the first root ⇔ the bracket < 0
         s0 = th - r0
         phi0 = s0 + a
-        slope0 = -(p.shank_length_m * np.sin(s0) + F * np.cos(phi0) + ah * np.sin(phi0))
+        rising = (p.shank_length_m * np.sin(s0) + F * np.cos(phi0) + ah * np.sin(phi0)) < 0
     else:
-        slope0 = F * np.cos(phi0) + ah * np.sin(phi0)
+        rising = F * np.cos(phi0) + ah * np.sin(phi0) > 0
     exists = np.abs(ratio) <= 1.0
-    rising = slope0 > 0
     lower = np.where(rising, r0, r1)
     upper = np.where(rising, r1, r0)
     gone = ~exists
@@ -332,3 +345,15 @@ def foot_heights_grads(p: LegParams, thigh, hip_h, knee, ankle):
         dphi = f * cp + ahs
         out.append(((pre + f * sp) - ac, -(lss + dphi), dphi))
     return out[0], out[1]
+
+
+def foot_thigh_grads(p: LegParams, thigh, knee, ankle) -> tuple[np.ndarray, np.ndarray]:
+    """∂z/∂θh of toe and heel (:func:`point_height_grad`'s third output for both points, same values)."""
+    thigh = np.asarray(thigh, float)
+    s = thigh - knee
+    phi = s + ankle
+    cp = np.cos(phi)
+    ahs = p.ankle_height_m * np.sin(phi)
+    lss = p.shank_length_m * np.sin(s)
+    lts = p.thigh_length_m * np.sin(thigh)
+    return lts + (lss + (p.toe_forward_m * cp + ahs)), lts + (lss + ((-p.heel_back_m) * cp + ahs))

@@ -35,7 +35,7 @@ import numpy as np
 from schemas.messages import JointBounds, PlanBounds
 from services.common.leg_model import LegParams
 from services.planning.ik_bounds import (JointBoundSet, clip_intervals, foot_heights, foot_heights_grads,
-                                         joint_bounds, point_height, point_height_grad)
+                                         foot_thigh_grads, joint_bounds)
 from services.planning.minjerk import MinJerkParams, MinJerkPlanner, SwingPlan
 from services.planning.regions import RegionPath, apply_buffer, choose_path
 from services.planning.safety import JointLimits, limits_from_config
@@ -178,17 +178,27 @@ class PlanResult:
                           minjerk_ankle_deg=np.degrees(ref.ankle.eval(self.sample_s)).tolist() if ref else [])
 
 
-def _state3(x: Sequence[float], fallback: PiecewiseQuintic | None, t: float, name: str) -> tuple[float, float, float]:
+def _state3(x: Sequence[float], fallback: PiecewiseQuintic | None, t: float, name: str,
+            fallback_acc: float | None = None) -> tuple[float, float, float]:
     x = tuple(float(v) for v in x)
     if len(x) not in (2, 3):
         raise ValueError(f"{name} state must be (θ, ω) or (θ, ω, α), got {len(x)} values")
     if len(x) == 2:
         # the commanded acceleration of the plan in force keeps the command C²
-        a = fallback.eval(t, 2) if fallback is not None else 0.0
+        if fallback_acc is not None:
+            a = fallback_acc
+        else:
+            a = fallback.eval(t, 2) if fallback is not None else 0.0
         x = x + (float(a),)
     if not all(math.isfinite(v) for v in x):
         raise ValueError(f"{name} state must be finite, got {x}")
     return x
+
+
+def _knots4(t0: float, tf: float) -> np.ndarray:
+    """``np.linspace(t0, tf, 4)``, the same arithmetic (i·step + t0, the last knot tf) without its overhead."""
+    step = (tf - t0) / 3
+    return np.array([0.0 * step + t0, 1.0 * step + t0, 2.0 * step + t0, tf])
 
 
 class SwingPlanner:
@@ -311,7 +321,7 @@ class SwingPlanner:
             zh = np.interp(ts, ft, zh_m)
         sth = np.interp(ts, ft, th_s)
         szh = np.interp(ts, ft, zh_s)
-        knots = np.linspace(t0, tf, 4)
+        knots = _knots4(t0, tf)
         # heel first: from heel_first_frac of the swing on, foot pitch θh − θk + θa ≥ heel_first_pitch
         hf = ts >= self.p.heel_first_frac * tf - 1e-12 if self.p.heel_first_frac > 0 else np.zeros(n, bool)
         if self.p.mode == "alternating":
@@ -339,11 +349,11 @@ class SwingPlanner:
         in MPC with a low-level servo) and re-seeds from the measurement only when the
         joint is more than ``reseed`` away from its command (a collision, a catch).
         """
-        x = _state3(measured, plan, t0, name)
-        if self.p.initial_state == "plan" and plan is not None:
-            cmd = plan.state(t0)
+        cmd = plan.state(t0) if plan is not None else None      # (θ, θ̇, θ̈) of the command now
+        x = _state3(measured, plan, t0, name, cmd[2] if cmd is not None else None)
+        if self.p.initial_state == "plan" and cmd is not None:
             if abs(cmd[0] - x[0]) <= self.p.reseed and all(math.isfinite(v) for v in cmd):
-                return tuple(float(v) for v in cmd)
+                return cmd
         return x
 
     def _finish(self, res: PlanResult, tic: float) -> PlanResult:
@@ -356,8 +366,7 @@ class SwingPlanner:
     def _sigma_z(self, thigh, zh, sth, szh, knee, ankle) -> np.ndarray:
         """Std of toe/heel height from the forecast std, through the kinematics (worse of the two)."""
         out = np.zeros_like(thigh)
-        for pt in ("toe", "heel"):
-            dth = point_height_grad(self.leg, thigh, zh, knee, ankle, pt)[2]
+        for dth in foot_thigh_grads(self.leg, thigh, knee, ankle):          # toe, heel
             out = np.maximum(out, np.hypot(dth * sth, szh))
         return out
 
@@ -371,8 +380,8 @@ class SwingPlanner:
         """
         if self.p.clearance_ramp_s <= 0:
             span = max(tf - t0, 1e-9)
-            return np.sin(np.pi * np.clip((ts - t0) / span, 0, 1))
-        return np.clip((ts - t0) / self.p.clearance_ramp_s, 0.0, 1.0)
+            return np.sin(np.pi * np.minimum(np.maximum((ts - t0) / span, 0), 1))
+        return np.minimum(np.maximum((ts - t0) / self.p.clearance_ramp_s, 0.0), 1.0)
 
     def _margin(self, thigh, zh, sth, szh, knee, ankle) -> np.ndarray:
         if not self.p.use_uncertainty:
@@ -433,7 +442,7 @@ class SwingPlanner:
             spline, status = last, "reused"
             vals = last.eval_array(ts)
         else:
-            spline = var.spline(sol.x)
+            spline = var.spline_of(sol.x)
             vals = cq.R0 @ sol.x                      # θ at the samples, from the cached rows
         info = JointPlanBounds(bset, path, lower, upper)
         return spline, status, info, qp_ms, n_qp, path.reason, vals
@@ -473,8 +482,7 @@ class SwingPlanner:
     def _alternating(self, t0, tf, ts, ground, knots, thigh, zh, sth, szh, ks, as_, with_bounds, hf) -> PlanResult:
         kF, aF = self.p_final
         ref = self.reference
-        knee_prev = self.knee.eval_array(ts)
-        ankle_prev = self.ankle.eval_array(ts)
+        knee_prev, ankle_prev = PiecewiseQuintic.eval_pair(self.knee, self.ankle, ts)
         margin = self._margin(thigh, zh, sth, szh, knee_prev, ankle_prev)
         if self.p.alternating_clearance_m > 0:
             margin = margin + self.p.alternating_clearance_m * self._clearance_profile(ts, t0, tf)
@@ -502,8 +510,7 @@ class SwingPlanner:
         p = self.p
         kF, aF = self.p_final
         ref = self.reference
-        kv = JointVar("knee", knots, 0)
-        av = JointVar("ankle", knots, 18)
+        kv = JointVar("knee", knots, 0)    # the ankle's 18 coefficients follow on the same knots
         use_ref = p.angle_reference == "minjerk"
         # one 36-variable QP per SQP iterate (PairQP): eq. 34 for both joints, eqs. 39–47 each,
         # velocity limits, heel first, the trust region and the linearised toe/heel clearance
@@ -519,7 +526,7 @@ class SwingPlanner:
         thg, zhg = thigh[ground], zh[ground]
         pq = cq.pair(ts[hf] if hf_rhs is not None else None, tg if tg.size else None)
         vk, va = self.knee_lim.vel, self.ankle_lim.vel
-        knee_lin, ankle_lin = self.knee.eval_array(ts), self.ankle.eval_array(ts)
+        knee_lin, ankle_lin = PiecewiseQuintic.eval_pair(self.knee, self.ankle, ts)
         qp_ms, n_qp, soft_used, best = 0.0, 0, False, None
         best_splines = None
         violation = float("inf")
@@ -530,7 +537,9 @@ class SwingPlanner:
             mg = margin[ground]
             trust = []
             for lin, lim in ((knee_lin, self.knee_lim), (ankle_lin, self.ankle_lim)):
-                trust += [np.clip(lin - p.trust_region, lim.lo, lim.hi), np.clip(lin + p.trust_region, lim.lo, lim.hi)]
+                # np.clip as maximum-then-minimum: the same values
+                trust += [np.minimum(np.maximum(lin - p.trust_region, lim.lo), lim.hi),
+                          np.minimum(np.maximum(lin + p.trust_region, lim.lo), lim.hi)]
             rows = []
             if tg.size:
                 kg, ag = knee_lin[ground], ankle_lin[ground]
@@ -549,8 +558,8 @@ class SwingPlanner:
             if not sol.ok:
                 break
             best = sol
-            best_splines = kv.spline(sol.x), av.spline(sol.x)
-            knee_lin, ankle_lin = best_splines[0].eval_array(ts), best_splines[1].eval_array(ts)
+            best_splines = kv.spline_of(sol.x[:18]), kv.spline_of(sol.x[18:])
+            knee_lin, ankle_lin = PiecewiseQuintic.eval_pair(*best_splines, ts)
             if tg.size:
                 kg, ag = knee_lin[ground], ankle_lin[ground]
                 z = np.minimum(*foot_heights(self.leg, thg, zhg, kg, ag))

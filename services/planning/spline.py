@@ -183,6 +183,25 @@ class PiecewiseQuintic:
             val[t > kl[-1]] = 0.0
         return val
 
+    @staticmethod
+    def eval_pair(a: "PiecewiseQuintic", b: "PiecewiseQuintic", t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``a.eval_array(t), b.eval_array(t)`` (angles); when the two share their knots (the knee and
+        ankle of one plan) the segment look-up and τ are computed once and Horner runs on both rows."""
+        if a._kl != b._kl:
+            return a.eval_array(t), b.eval_array(t)
+        kl = a._kl
+        tc = np.minimum(np.maximum(t, kl[0]), kl[-1])
+        seg = np.searchsorted(a._inner, tc, side="right")
+        tau = tc - a.knots[seg]
+        tau /= a._dT[seg]
+        ab = np.stack([a.coeffs, b.coeffs])[:, seg]         # (2, N, 6)
+        val = ab[..., 5] * tau
+        for j in range(4, 0, -1):
+            val += ab[..., j]
+            val *= tau
+        val += ab[..., 0]
+        return val[0], val[1]
+
     def state(self, t: float) -> tuple[float, float, float]:
         """(θ, θ̇, θ̈) at t: :meth:`eval` for orders 0–2 with one segment look-up."""
         t = float(t)

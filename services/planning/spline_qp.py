@@ -52,6 +52,7 @@ _GL_WB0 = _B0 * _GL_W[:, None]          # for the integral of b ref
 # basis(end, d) for d = 0..2 at tau = 0 and tau = 1, (3, 6) each
 _END = {0: np.stack([basis(0.0, d) for d in range(3)]), 1: np.stack([basis(1.0, d) for d in range(3)])}
 _POW = np.arange(6)
+_A_POW = np.array([0, 1, 2] * 4)       # derivative order of each row of _Unit.A_unit
 
 
 class _Unit:
@@ -85,6 +86,8 @@ class _Unit:
                 self.end[seg, e, :, 6 * seg:6 * seg + 6] = _END[e] / self.dT[seg] ** np.arange(3)[:, None]
         # the C² joins at T1 and T2 (eqs. 45–47): end rows of one segment minus start rows of the next
         self.joins = np.vstack([self.end[0, 1] - self.end[1, 0], self.end[1, 1] - self.end[2, 0]])
+        # the 12 equality rows of one joint (eqs. 39–41, 42–44, 45–47) before their span powers _A_POW
+        self.A_unit = np.vstack([self.end[0, 0], self.end[2, 1], self.joins])
         self.rows: dict = {}
 
     def sample_rows(self, u: np.ndarray, deriv: int) -> np.ndarray:
@@ -124,6 +127,7 @@ class JointVar:
         # rounding makes equal patterns (e.g. uniform knots) share one cache entry
         self.unit = _Unit.get(np.round((k - self.t0) / self.span, 12))
         self._cache: dict = {}
+        self._u: dict = {}
         self._end_scale: np.ndarray | None = None
         self._join_scale: np.ndarray | None = None
         self._gl_times: np.ndarray | None = None
@@ -145,7 +149,12 @@ class JointVar:
         hit = self._cache.get(key)
         if hit is not None and hit[0] is t:
             return hit[1]
-        u = np.round((np.asarray(t, float).reshape(-1) - self.t0) / self.span, 12)
+        uh = self._u.get(id(t))
+        if uh is not None and uh[0] is t:
+            u = uh[1]
+        else:
+            u = np.round((np.asarray(t, float).reshape(-1) - self.t0) / self.span, 12)
+            self._u[id(t)] = (t, u)
         r = self.unit.sample_rows(u, deriv)
         if deriv:
             r = r * self.span ** -deriv
@@ -184,6 +193,10 @@ class JointVar:
         if self._gl_times is None:
             self._gl_times = self.t0 + self.span * self.unit.gl_t
         return self._gl_times
+
+    def spline_of(self, x: np.ndarray) -> PiecewiseQuintic:
+        """:meth:`spline` of a solution already checked finite (a QPSolution's x), for 18 coefficients x."""
+        return PiecewiseQuintic.trusted(self.knots.copy(), x.reshape(3, 6).copy(), self.dT.copy())
 
     def spline(self, x: np.ndarray) -> PiecewiseQuintic:
         c = np.asarray(x[self.cols], float).reshape(3, 6).copy()
@@ -584,11 +597,12 @@ class SplineQP:
 def _run(solver, nx: int, P, c, Af, b, G, hl, hu, x_l, A, AAT, soft: bool) -> QPSolution:
     """Check the data, solve with ``solver`` (set up afresh), project onto the equalities."""
     # P, A and G are finite constants times finite powers of the span; what can carry a
-    # NaN in from outside is the state (b), the reference (c) and the bounds (h_l, h_u)
-    if not (np.isfinite(c).all() and np.isfinite(b).all() and not np.isnan(hl).any()
-            and not np.isnan(hu).any()):
-        return QPSolution(None, "non-finite problem data", 0.0, soft)
-    if (hl > hu).any():
+    # NaN in from outside is the state (b), the reference (c) and the bounds (h_l, h_u).
+    # hl <= hu everywhere rules out both NaN bounds and crossed ones in one pass.
+    if not ((hl <= hu).all() and np.isfinite(c).all() and np.isfinite(b).all()):
+        if not (np.isfinite(c).all() and np.isfinite(b).all() and not np.isnan(hl).any()
+                and not np.isnan(hu).any()):
+            return QPSolution(None, "non-finite problem data", 0.0, soft)
         return QPSolution(None, "crossed bounds", 0.0, soft)
     t = time.perf_counter()
     if x_l is not None:
@@ -649,10 +663,8 @@ class CycleQP:
         P1 += self.s0 * u.K0
         P1 += (2 * jerk_weight * duration ** 5 / var.span ** 5) * u.K3
         self.P1 = P1
-        A1 = np.zeros((12, 18))
-        A1[0:3] = u.end[0, 0] * var.end_scale()            # eqs. 39–41
-        A1[3:6] = u.end[2, 1] * var.end_scale()            # eqs. 42–44
-        A1[6:12] = u.joins * var.join_scale()              # eqs. 45–47
+        # eqs. 39–41, 42–44, 45–47: each row times the span power of its derivative order
+        A1 = u.A_unit * var.end_scale()[_A_POW]
         self.A1 = A1
         self.A1f = np.asfortranarray(A1)
         self.AAT1 = A1 @ A1.T
