@@ -5,9 +5,21 @@
 * Messages are msgspec Structs, JSON on the wire; the type of a key comes from
   the topic map.
 * Zenoh delivers samples on its own threads.  The bus only enqueues the raw
-  bytes there; decoding and handlers run on the service's thread (:meth:`Bus.poll`),
-  so services never need locks.  A payload that does not decode is counted,
-  logged at most once per topic per second, and dropped.
+  bytes there (one tuple per sample, the key string made once per subscription
+  unless it has wildcards); decoding and handlers run on the service's thread
+  (:meth:`Bus.poll`), so services never need locks.  A payload that does not
+  decode is counted, logged at most once per topic per second, and dropped.
+* Every session stamps its puts with its clock (zenoh ``timestamping``), so a
+  subscriber sees when a sample was published (``bench/bench_lab.py`` times each
+  hop of the pipeline with it).
+* The control path (sensors, ground truth, estimate, forecast, plan, gait events) is
+  published at zenoh priority ``interactive_high``; the planner's bounds and the trip
+  records at ``data_low``, the rest (heartbeats, parameters) at ``data``: a burst of
+  them never queues ahead of a sensor sample or a plan.  (Not
+  ``express``: it gave nothing measurable in ping-pong tests here, zenoh sends at once
+  when the link is free, and express gives up batching when the link is backed up.)
+* Typed subscribers' callbacks run on the zenoh thread that read the link (:func:`_direct`),
+  so the samples of one publisher reach :meth:`Bus.poll` in the order they were published.
 """
 from __future__ import annotations
 
@@ -28,8 +40,11 @@ log = logging.getLogger("swingsafe.bus")
 from services.common.codec import ENCODER as _encoder  # noqa: E402
 
 
+_encode = _encoder.encode
+
+
 def encode(msg: Any) -> bytes:
-    return _encoder.encode(msg)
+    return _encode(msg)
 
 
 def zenoh_config(mode: str = "peer", connect: str | list[str] = "", listen: str | list[str] = "",
@@ -42,6 +57,9 @@ def zenoh_config(mode: str = "peer", connect: str | list[str] = "", listen: str 
         if eps:
             conf.insert_json5(f"{name}/endpoints", json.dumps(eps))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    if conf.get_json("timestamping/enabled") in ("null", ""):
+        # each put carries its publisher's clock (unless the file decides otherwise)
+        conf.insert_json5("timestamping/enabled", "true")
     if mode == "client":
         # keep retrying the router for ever so a restarted router is rejoined by itself
         conf.insert_json5("connect/timeout_ms", "-1")
@@ -75,23 +93,64 @@ class _DropLog:
         return sum(self.counts.values())
 
 
+# zenoh priority by topic: the control loop (with ground truth, which a planner or the predictor may take
+# as the pose, and the gait events, which must keep their order with the samples) first; then heartbeats
+# and parameters; the planner's bounds (the largest messages) and the trip records last
+CONTROL_GROUPS = ("sensors", "estimate", "predict", "plan/trajectory", "gait", "truth/leg")
+
+
+def qos_for(name: str) -> dict:
+    """Publisher options of a topic name (after ``swingsafe/{rig}/``)."""
+    t = topics.TOPICS.get(name)
+    reliable = t.reliable if t is not None else True
+    control = any(name == g or name.startswith(g + "/") for g in CONTROL_GROUPS)
+    if control:
+        prio = zenoh.Priority.INTERACTIVE_HIGH
+    elif name in ("plan/bounds", "truth/trips"):
+        prio = zenoh.Priority.DATA_LOW
+    else:
+        prio = zenoh.Priority.DATA
+    return {"congestion_control": zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP,
+            "reliability": zenoh.Reliability.RELIABLE if reliable else zenoh.Reliability.BEST_EFFORT,
+            "priority": prio}
+
+
 class Publisher:
-    def __init__(self, bus: "Bus", key: str, reliable: bool):
+    def __init__(self, bus: "Bus", key: str, reliable: bool, qos: dict | None = None):
         self.key = key
         self._bus = bus
-        cc = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
-        self._pub = bus.session.declare_publisher(
-            key, congestion_control=cc,
-            reliability=zenoh.Reliability.RELIABLE if reliable else zenoh.Reliability.BEST_EFFORT)
+        if qos is None:
+            qos = {"congestion_control": zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP,
+                   "reliability": zenoh.Reliability.RELIABLE if reliable else zenoh.Reliability.BEST_EFFORT}
+        self._pub = bus.session.declare_publisher(key, **qos)
+        self._put = self._pub.put
         self.count = 0
 
     def put(self, msg: Any) -> None:
-        self._pub.put(encode(msg))
+        self._put(_encode(msg))
         self.count += 1
 
     def put_raw(self, payload: bytes) -> None:
-        self._pub.put(payload)
+        self._put(payload)
         self.count += 1
+
+
+def _direct(callback: Callable) -> Any:
+    """``callback`` run on the zenoh thread that received the sample, not on a thread of its own.
+
+    zenoh-python runs a plain callable on a Python thread per subscription: every sample then
+    wakes one more thread, and the subscriptions' threads race for the GIL, so a service sees
+    its topics out of the order they were published in (by tens of milliseconds when it is
+    busy).  Run directly, the callbacks of one link keep the wire's order and cost one wake-up
+    less; the price is that a service whose own thread cannot keep up reads its link more
+    slowly (the samples wait in the socket, not in the process), which is right for the control
+    path and wrong for a recorder of everything (raw subscriptions are not direct).
+    (``indirect=False`` is marked unstable in zenoh-python 1.x; without it, the plain callable.)
+    """
+    try:
+        return zenoh.handlers.Callback(callback, indirect=False)
+    except (AttributeError, TypeError):
+        return callback
 
 
 class Bus:
@@ -137,8 +196,8 @@ class Bus:
         return topics.key(rig or self.rig, name)
 
     def publisher(self, name: str, rig: str | None = None) -> Publisher:
-        reliable = topics.TOPICS[name].reliable if name in topics.TOPICS else True
-        return Publisher(self, self.key(name, rig), reliable)
+        q = qos_for(name)
+        return Publisher(self, self.key(name, rig), q["reliability"] == zenoh.Reliability.RELIABLE, q)
 
     def _decoder(self, tp: type) -> msgspec.json.Decoder:
         d = self._decoders.get(tp)
@@ -158,40 +217,58 @@ class Bus:
 
     def _declare(self, key_expr: str, handler, decoder, raw: bool) -> None:
         idx = len(self._handlers)
-        self._handlers.append((handler, decoder, raw))
+        self._handlers.append((handler, decoder.decode if decoder is not None else None, raw))
+        put = self._q.put        # runs on zenoh's thread: as little Python as possible
+
+        if any(c in key_expr for c in "*$"):
+            def on_sample(sample: zenoh.Sample, _i=idx) -> None:
+                put((_i, str(sample.key_expr), sample.payload.to_bytes()))
+        else:                    # one key: the string is made once, not per sample
+            def on_sample(sample: zenoh.Sample, _i=idx, _k=key_expr) -> None:
+                put((_i, _k, sample.payload.to_bytes()))
+
+        # typed subscriptions (the control path) in the wire's order; raw ones (the recorder, which takes
+        # everything and may fall behind) on zenoh-python's own thread, whose queue never backs up the link
+        self._subs.append(self.session.declare_subscriber(key_expr, on_sample if raw else _direct(on_sample)))
+
+    def wake(self) -> None:
+        """Make a waiting :meth:`poll` return now (safe from a signal handler or another thread)."""
+        self._q.put(None)
+
+    def poll(self, timeout: float | None = 0.0, max_items: int = 10_000, until: float | None = None) -> int:
+        """Dispatch queued samples; wait up to ``timeout`` s for the first. Returns how many ran.
+
+        Stops after ``max_items``, or once ``time.monotonic()`` passes ``until`` (a ticking node's
+        next deadline), whichever comes first; the rest stay queued for the next call.
+        """
         q = self._q
-
-        def on_sample(sample: zenoh.Sample, _i=idx) -> None:
-            q.put((_i, str(sample.key_expr), sample.payload.to_bytes()))
-
-        self._subs.append(self.session.declare_subscriber(key_expr, on_sample))
-
-    def poll(self, timeout: float | None = 0.0, max_items: int = 10_000) -> int:
-        """Dispatch queued samples; wait up to ``timeout`` s for the first. Returns how many ran."""
-        n = 0
         try:
-            item = self._q.get(timeout=timeout) if timeout else self._q.get_nowait()
+            item = q.get(timeout=timeout) if timeout else q.get_nowait()
         except queue.Empty:
             return 0
+        n = 0
+        dispatch = self.dispatch
+        clock = time.monotonic
         while True:
-            self.dispatch(*item)
-            n += 1
-            if n >= max_items:
-                break
+            if item is not None:
+                dispatch(*item)
+                n += 1
+                if n >= max_items or (until is not None and clock() >= until):
+                    break
             try:
-                item = self._q.get_nowait()
+                item = q.get_nowait()
             except queue.Empty:
                 break
         return n
 
     def dispatch(self, idx: int, key: str, payload: bytes) -> None:
-        handler, decoder, raw = self._handlers[idx]
+        handler, decode, raw = self._handlers[idx]
         self.received[key] += 1
         if raw:
             handler(key, payload)
             return
         try:
-            msg = decoder.decode(payload)
+            msg = decode(payload)
         except (msgspec.DecodeError, msgspec.ValidationError, UnicodeDecodeError) as e:
             self.drops.drop(key, str(e)[:200])
             return

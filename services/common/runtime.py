@@ -5,9 +5,10 @@ publishers and subscriptions in :meth:`Node.setup` and reacts to messages,
 using rig time from the messages.  The same node runs
 
 * **live** — :func:`run_live`: one OS process, a zenoh :class:`~services.common.bus.Bus`,
-  a drift-free periodic loop for nodes with ``tick_hz``, a 2 Hz heartbeat on
-  ``status/{service}``, a liveliness token, signed parameter updates, and clean
-  shutdown on SIGINT/SIGTERM;
+  a drift-free periodic loop for nodes with ``tick_hz`` (a failing ``tick()`` is counted,
+  shown in the status as ``degraded`` and logged at most every 10 s; the loop goes on),
+  a 2 Hz heartbeat on ``status/{service}``, a liveliness token, signed parameter updates,
+  and clean shutdown on SIGINT/SIGTERM;
 * **batch** — :func:`services.common.lockstep.run_batch`: in one process, in lockstep.
 """
 from __future__ import annotations
@@ -45,7 +46,8 @@ class Node:
         self.state_why = ""
         self.last_t = math.nan                    # newest rig time seen
         self.handled = 0
-        self.errors = 0
+        self.errors = 0                            # handler and tick() failures
+        self.tick_errors = 0
         self.last_error = ""
         self._pubs: dict[tuple[str, str | None], Any] = {}
         self.verifier = verifier or RequestVerifier(lab_secret())
@@ -171,9 +173,75 @@ class LoopStats:
         return rate, lat
 
 
+TICK_LOG_EVERY_S = 10.0               # a failing tick() is logged at most this often (with its traceback)
+
+
+def scheduling() -> str:
+    """How this process is scheduled, for its log: ``nice -10, autogroup -10, SCHED_FIFO 20``.
+
+    ``swingsafe up`` sets it between fork and exec (``services.lab.priority``)."""
+    out = [f"nice {os.getpriority(os.PRIO_PROCESS, 0):+d}"]
+    try:
+        with open("/proc/self/autogroup") as f:        # "/autogroup-123 nice -10"
+            out.append(f"autogroup {int(f.read().split()[-1]):+d}")
+    except (OSError, IndexError, ValueError):
+        pass
+    try:
+        if os.sched_getscheduler(0) == os.SCHED_FIFO:
+            out.append(f"SCHED_FIFO {os.sched_getparam(0).sched_priority}")
+    except (OSError, AttributeError):
+        pass
+    return ", ".join(out)
+
+
+class _TickGuard:
+    """tick() failures: counted on the node, shown in its status, logged rate-limited; the loop goes on."""
+
+    def __init__(self, node: Node):
+        self.node = node
+        self.failures = 0            # in a row
+        self.last_log = -math.inf
+        self.unlogged = 0
+
+    def __call__(self) -> None:
+        node = self.node
+        try:
+            node.tick()
+        except Exception as e:  # noqa: BLE001 - a failing tick must not stop the service
+            self.failed(e)
+            return
+        if self.failures:
+            self.failures = 0
+            if node.state == "degraded" and node.state_why.startswith("tick() failing"):
+                node.set_state("ok", "")
+
+    def failed(self, e: Exception) -> None:
+        node = self.node
+        node.errors += 1
+        node.tick_errors += 1
+        self.failures += 1
+        node.last_error = f"tick: {type(e).__name__}: {e}"[:300]
+        if self.failures == 1 or node.state != "degraded":
+            # set directly: the log below is the rate-limited report, set_state would log every change
+            node.state, node.state_why = "degraded", f"tick() failing: {node.last_error}"[:300]
+        now = time.monotonic()
+        if now - self.last_log >= TICK_LOG_EVERY_S:
+            more = f" ({self.unlogged} more since the last report)" if self.unlogged else ""
+            node.log.exception("tick() failed%s", more)
+            self.last_log, self.unlogged = now, 0
+        else:
+            self.unlogged += 1
+
+
 def run_live(node_cls: type[Node], cfg: Config, stop: threading.Event | None = None,
              bus_factory=None) -> int:
-    """Run one node as this process's service until SIGINT/SIGTERM (or ``stop``)."""
+    """Run one node as this process's service until SIGINT/SIGTERM (or ``stop``).
+
+    The loop sleeps only in :meth:`Bus.poll`, on the queue the zenoh threads fill, until
+    the next deadline (the next tick, or the heartbeat): a message is handled as soon as it
+    arrives, a tick runs on time, and an idle service does not wake to poll.  A tick never
+    waits behind a long queue: dispatching stops at the tick's deadline and resumes after it.
+    """
     from services.common.bus import Bus
 
     stop = stop or threading.Event()
@@ -181,8 +249,11 @@ def run_live(node_cls: type[Node], cfg: Config, stop: threading.Event | None = N
     # in native code (router down), where a Python handler would never run.
     bus = (bus_factory or Bus.from_config)(cfg, node_cls.name)
     if threading.current_thread() is threading.main_thread():
+        def on_signal(*_):
+            stop.set()
+            bus.wake()
         for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+            signal.signal(sig, on_signal)
     node = None
     try:
         node = node_cls(bus, cfg)
@@ -195,40 +266,55 @@ def run_live(node_cls: type[Node], cfg: Config, stop: threading.Event | None = N
         status_pub = bus.publisher(f"status/{node.name}")
         hb_period = 1.0 / cfg["runtime.heartbeat_hz"]
         stats = LoopStats()
-        next_hb = time.monotonic() + hb_period
+        tick = _TickGuard(node)
+        clock = time.monotonic
+        poll = bus.poll
+        next_hb = clock() + hb_period
         period = 1.0 / node.tick_hz if node.tick_hz else None
-        next_tick = time.monotonic()
-        node.log.info("running on rig %s (pid %d)", bus.rig, os.getpid())
+        next_tick = clock() if period else math.inf
+        # an external ``stop`` (tests) cannot wake the queue: look at it at least this often
+        max_wait = 0.25
+        node.log.info("running on rig %s (pid %d, %s)", bus.rig, os.getpid(), scheduling())
         while not stop.is_set():
-            now = time.monotonic()
-            if period is not None and now >= next_tick:
+            now = clock()
+            if now >= next_tick:
                 late = now - next_tick
                 n = 0
                 # catch up a short backlog at full speed, skip a long one (and count it)
                 while now >= next_tick and n < 20:
-                    node.tick()
+                    tick()
                     stats.count += 1
                     next_tick += period
                     n += 1
-                    bus.poll(0)
+                    if n < 20 and now >= next_tick:
+                        poll(0, max_items=16)     # a few of what arrived meanwhile (plans for the rig)
                 if now - next_tick > 0.05:
                     stats.overruns += int((now - next_tick) / period)
                     next_tick = now + period
                 stats.lateness_s.append(late)
             if now >= next_hb:
-                rate, lat = stats.window()
-                if period is None:
-                    rate = node.handled / hb_period
-                    node.handled = 0
-                st = node.status(rate, lat)
-                st.counters["overruns"] = float(stats.overruns)
-                st.counters["backlog"] = float(bus.backlog())
-                status_pub.put(st)
+                try:
+                    rate, lat = stats.window()
+                    if period is None:
+                        rate = node.handled / hb_period
+                        node.handled = 0
+                    st = node.status(rate, lat)
+                    st.counters["overruns"] = float(stats.overruns)
+                    st.counters["backlog"] = float(bus.backlog())
+                    st.counters["tick_errors"] = float(node.tick_errors)
+                    status_pub.put(st)
+                except Exception:  # noqa: BLE001 - a broken counter must not stop the service
+                    node.errors += 1
+                    node.log.exception("heartbeat failed")
                 next_hb += hb_period
                 if now - next_hb > hb_period:
                     next_hb = now + hb_period
-            wait = min(next_hb, next_tick if period else next_hb) - time.monotonic()
-            bus.poll(max(wait, 0.0) if period is None else max(min(wait, 0.002), 0.0))
+            deadline = min(next_hb, next_tick)
+            wait = deadline - clock()
+            if wait > 0:
+                poll(min(wait, max_wait), until=deadline)
+            else:
+                poll(0, until=deadline)       # due already: take nothing longer than one pass
         token.undeclare()
         queryable.undeclare()
         return 0

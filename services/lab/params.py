@@ -18,6 +18,15 @@ PARAMS = [
     Param("lab.stable_after_s", 10.0, "s", "a service up this long has its backoff reset", 0.5, 3600.0),
     Param("lab.stop_timeout_s", 3.0, "s", "Ctrl-C: everything is stopped within this time", 0.5, 30.0),
     Param("lab.status_hz", 2.0, "Hz", "rate of the supervisor's status/lab heartbeat", 0.5, 20.0),
+    Param("lab.control_nice", -10, "", "nice value of the control path (router, acquisition, estimation, "
+          "prediction, planning), for the process and its session's autogroup; lowering it needs "
+          "CAP_SYS_NICE, without it the default applies", -20, 19),
+    Param("lab.background_nice", 0, "", "nice value of the recorder, the dashboard and the first-start GP "
+          "training (a starved subscriber holds up the router: reliable topics block when a subscriber "
+          "falls behind)", -20, 19),
+    Param("lab.rt_priority", 0, "", "SCHED_FIFO priority of the control processes, every thread (0 = off; "
+          "needs CAP_SYS_NICE). Keeps the loop within milliseconds under heavy load; the lab then takes "
+          "what it needs of the CPU before anything else: for a machine that runs the lab only", 0, 99),
     Param("lab.gp_model", "", "", "GP model for the prediction service; empty = recordings/.lab/gp-default "
           "(trained on first start when the commands exist)"),
 ]

@@ -19,6 +19,7 @@ All methods are called from one thread (the one that created the supervisor).
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import signal
 import subprocess
@@ -27,16 +28,23 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from services.lab import priority as _priority     # here: nothing may be imported between fork and exec
+
 PR_SET_PDEATHSIG = 1
 
 
-def _child_setup() -> None:  # runs in the child between fork and exec
+def _child_setup(prio: _priority.Priority | None = None) -> None:  # runs in the child between fork and exec
     try:
         # SIGKILL, not SIGTERM: a service blocked in zenoh.open (router gone) only sets a flag on
         # SIGTERM and would outlive a killed supervisor; recordings survive a SIGKILL (mcap recover)
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
     except OSError:
         pass
+    if prio is not None:
+        # before exec: every thread the program starts inherits it (numpy's, zenoh's); the child is in
+        # a new session (setsid ran already), so its autogroup takes the nice value too.  What is not
+        # permitted is left as it was (the service's log says how it runs).
+        _priority.apply(prio)
 
 
 @dataclass
@@ -48,6 +56,7 @@ class ChildSpec:
     stop_stage: int = 0                    # lower stages stop first
     cwd: str | None = None
     deferred: bool = False                 # not started by start(); by start_child() later
+    priority: _priority.Priority | None = None   # nice value / SCHED_FIFO of the whole child (None: inherited)
 
 
 @dataclass
@@ -129,7 +138,7 @@ class Supervisor:
             out = c.log
         c.proc = subprocess.Popen(c.spec.argv, env=c.spec.env, cwd=c.spec.cwd, stdin=subprocess.DEVNULL,
                                   stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
-                                  preexec_fn=_child_setup, close_fds=True)
+                                  preexec_fn=functools.partial(_child_setup, c.spec.priority), close_fds=True)
         c.started_at = now
         c.next_start = None
         c.history.append(now)
@@ -185,11 +194,16 @@ class Supervisor:
                 tick()
             time.sleep(period_s)
 
-    def stop(self, timeout_s: float = 3.0, stage_wait_s: float = 2.2) -> dict[str, int | None]:
-        """Stop every child within ``timeout_s``; returns name → return code."""
+    def stop(self, timeout_s: float = 3.0, stage_wait_s: float = 2.0) -> dict[str, int | None]:
+        """Stop every child within ``timeout_s``; returns name → return code.
+
+        What has not exited at ``timeout_s`` minus a margin (a fifth of it, at most 0.6 s) is
+        SIGKILLed; the margin is for the kernel to run the killed processes to their end and for
+        them to be reaped, which on a loaded machine is not instantaneous.
+        """
         self.stopping = True
         t0 = time.monotonic()
-        deadline = t0 + max(0.1, timeout_s - 0.15)
+        deadline = t0 + max(0.1, timeout_s - min(0.6, 0.2 * timeout_s))
         stages = sorted({c.spec.stop_stage for c in self.children.values()})
         for i, stage in enumerate(stages):
             group = [c for c in self.children.values() if c.spec.stop_stage == stage and c.proc is not None]
@@ -201,7 +215,7 @@ class Supervisor:
         alive = [c for c in self.children.values() if c.proc is not None and c.proc.poll() is None]
         for c in alive:
             _killpg(c.proc.pid, signal.SIGKILL)
-        _wait_all(alive, max(t0 + timeout_s - 0.02, time.monotonic() + 0.05))
+        _wait_all(alive, max(t0 + timeout_s - 0.05, time.monotonic() + 0.05))
         codes: dict[str, int | None] = {}
         for c in self.children.values():
             if c.proc is not None:

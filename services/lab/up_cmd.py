@@ -6,6 +6,8 @@
    a client of that router, with the same configuration (``--config`` + ``--set``);
 3. the dashboard on http://127.0.0.1:PORT, with the clinician passcode
    (``dashboard.passcode``, or generated at first start and kept in ``lab.state_dir``);
+   both are printed once the dashboard accepts connections, with the port it really
+   took (viser takes the next free one if PORT is busy);
 4. at the first start, the GP model of the default user (``services.lab.train_default``,
    about 30 s, cached in ``lab.state_dir``) before the control services, which then use it.
 
@@ -162,9 +164,17 @@ class LabPlan:
 
     @property
     def url(self) -> str:
+        return self.url_for(self.port)
+
+    def url_for(self, port: int) -> str:
+        host = self.dashboard_host
+        return f"http://{'[' + host + ']' if ':' in host else host}:{port}"
+
+    @property
+    def dashboard_host(self) -> str:
+        """Where the dashboard can be reached on this machine (a wildcard bind is reached on loopback)."""
         host = self.cfg["dashboard.host"]
-        host = "127.0.0.1" if host in ("0.0.0.0", "", "::") else host
-        return f"http://{host}:{self.port}"
+        return "127.0.0.1" if host in ("0.0.0.0", "") else "::1" if host == "::" else host
 
     def bus_overrides(self, name: str) -> dict:
         if self.security == "lab":
@@ -212,39 +222,115 @@ class LabPlan:
         e.setdefault("PYTHONUNBUFFERED", "1")
         return e
 
+    def priority(self, name: str):
+        from services.lab import priority
+
+        return priority.for_service(name, self.cfg)
+
     def specs(self):
         from services.lab.supervisor import ChildSpec
 
         env = self.env()
+
+        def spec(name: str, argv: list[str], **kw) -> ChildSpec:
+            return ChildSpec(name, argv, env=env, priority=self.priority(name), **kw)
+
         router = [sys.executable, "-m", "services.lab.router"]
         if self.security == "lab":
             router += ["--config", str(self.secrets_dir / "zenoh-lab-router.json5")]
         else:
             router += ["--listen", self.endpoint]
-        out = [ChildSpec("router", router, env=env, stop_stage=1)]
+        out = [spec("router", router, stop_stage=1)]
         if self.gp_train:
-            out.append(ChildSpec("gp-train", [sys.executable, "-m", "services.lab.train_default",
-                                              "--out", str(self.gp_model),
-                                              "--config", str(self.child_config("gp-train"))],
-                                 env=env, restart=False))
+            out.append(spec("gp-train", [sys.executable, "-m", "services.lab.train_default",
+                                         "--out", str(self.gp_model),
+                                         "--config", str(self.child_config("gp-train"))], restart=False))
         for child, service, rig in self.children():
             # the first start trains the GP model before the control loop runs, with the CPU to itself
-            out.append(ChildSpec(child, [sys.executable, "-m", "services.cli", "service", service,
-                                         "--config", str(self.child_config(child, rig))], env=env,
-                                 deferred=self.gp_train and service in PER_RIG))
+            out.append(spec(child, [sys.executable, "-m", "services.cli", "service", service,
+                                    "--config", str(self.child_config(child, rig))],
+                            deferred=self.gp_train and service in PER_RIG))
         return out
+
+
+# ----------------------------------------------------------------------------- the dashboard's address
+def _accepts(host: str, port: int, timeout_s: float = 1.0) -> bool:
+    """The port answers an HTTP request (a bare connect would leave a failed handshake in viser's log)."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s) as s:
+            s.sendall(f"GET / HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n".encode())
+            return s.recv(16).startswith(b"HTTP/")
+    except OSError:
+        return False
+
+
+class DashboardAnnouncer:
+    """The dashboard's real address, printed (with the passcode) once it accepts connections.
+
+    The port comes from the dashboard itself: its heartbeat (``status/dashboard``,
+    ``counters.port``), or else the line ``dashboard: serving on URL`` in its log; viser takes
+    the next free port when the one asked for is busy.  :meth:`poll` returns the URL once,
+    when that port accepts a TCP connection; again if a restarted dashboard moved.
+    """
+
+    SERVING = "dashboard: serving on "
+
+    def __init__(self, plan: LabPlan, log_file: Path | None = None):
+        self.plan = plan
+        self.log_file = log_file
+        self.port: int | None = None          # reported by the dashboard
+        self.announced: int | None = None
+        try:                                  # the log is appended to: earlier runs' lines are not this one's
+            self._log_pos = log_file.stat().st_size if log_file is not None else 0
+        except OSError:
+            self._log_pos = 0
+
+    def on_status(self, st) -> None:
+        if st.service == "dashboard":
+            p = (st.counters or {}).get("port")
+            if p and 0 < p < 65536:
+                self.port = int(p)
+
+    def _from_log(self) -> None:
+        f = self.log_file
+        if f is None or not f.exists():
+            return
+        try:
+            with open(f, "rb") as fh:
+                fh.seek(self._log_pos)
+                chunk = fh.read(1 << 16)
+        except OSError:
+            return
+        cut = chunk.rfind(b"\n") + 1          # whole lines only
+        self._log_pos += cut
+        for ln in chunk[:cut].decode(errors="replace").splitlines():
+            if self.SERVING in ln:
+                try:
+                    self.port = int(ln.rsplit(":", 1)[1].strip().rstrip("/"))
+                except ValueError:
+                    pass
+
+    def poll(self) -> str | None:
+        self._from_log()
+        if self.port is None or self.port == self.announced:
+            return None
+        if not _accepts(self.plan.dashboard_host, self.port):
+            return None
+        self.announced = self.port
+        return self.plan.url_for(self.port)
 
 
 # ----------------------------------------------------------------------------- status/lab
 class LabStatus:
     """The supervisor's heartbeat on ``status/lab``: per-service restarts and liveness, the last crash."""
 
-    def __init__(self, plan: LabPlan):
+    def __init__(self, plan: LabPlan, on_status=None):
         self.plan = plan
         self.bus = None
         self.pub = None
         self.last_error = ""
         self.crashes = 0
+        self.on_status = on_status            # heartbeats of the services (the dashboard's port)
 
     def open(self) -> None:
         from services.common.bus import Bus
@@ -254,9 +340,18 @@ class LabStatus:
         try:
             self.bus = Bus.from_config(c, "lab")
             self.pub = self.bus.publisher("status/lab")
+            if self.on_status is not None:
+                self.bus.subscribe("status/dashboard", self.on_status)
         except Exception as e:  # noqa: BLE001 - the lab runs without its heartbeat rather than not at all
             print(f"swingsafe up: status/lab unavailable: {e}", file=sys.stderr)
             self.bus = None
+
+    def poll(self) -> None:
+        if self.bus is not None:
+            try:
+                self.bus.poll(0)
+            except Exception:  # noqa: BLE001 - a bad heartbeat must not stop supervision
+                pass
 
     def event(self, ev) -> None:
         if ev.kind == "exit" and ev.name == "gp-train" and ev.returncode == 0:
@@ -317,7 +412,8 @@ def run(args, cfg) -> int:
         stop.set()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    status = LabStatus(plan)
+    dash = DashboardAnnouncer(plan, plan.log_dir / "dashboard.log") if "dashboard" in plan.services else None
+    status = LabStatus(plan, on_status=dash.on_status if dash is not None else None)
     sup = Supervisor(plan.specs(), backoff_initial_s=cfg["lab.backoff_initial_s"],
                      backoff_max_s=cfg["lab.backoff_max_s"], stable_after_s=cfg["lab.stable_after_s"],
                      log_dir=plan.log_dir, on_event=status.event)
@@ -328,11 +424,13 @@ def run(args, cfg) -> int:
         status.open()
         print(f"SwingSafe lab: {len(plan.services)} services on rig {', '.join(plan.rigs)}, router {plan.endpoint} "
               f"(security: {plan.security})", flush=True)
-        if "dashboard" in plan.services:
-            print(f"  dashboard: {plan.url}", flush=True)
-        print(f"  clinician passcode: {plan.passcode}"
-              + ("  (new; kept in " + str(plan.state / "passcode") + ")" if plan.passcode_created else ""),
-              flush=True)
+        passcode = (f"  clinician passcode: {plan.passcode}"
+                    + ("  (new; kept in " + str(plan.state / "passcode") + ")" if plan.passcode_created else ""))
+        if dash is None:
+            print(passcode, flush=True)
+        else:
+            print("  dashboard: starting (its address and the passcode follow once it accepts connections)",
+                  flush=True)
         if plan.gp_train:
             print(f"  training the GP model of the default user (first start only, about 30 s) into "
                   f"{plan.gp_model}; the rig starts walking when it is ready", flush=True)
@@ -341,6 +439,7 @@ def run(args, cfg) -> int:
         next_hb = [time.monotonic()]
 
         gp_done = [not plan.gp_train]
+        next_dash, announced = [0.0], [False]
 
         def tick():
             if not gp_done[0]:
@@ -359,6 +458,16 @@ def run(args, cfg) -> int:
                             plan.child_config(child, rig)          # now with gp.model_path
                             sup.start_child(child)
             now = time.monotonic()
+            if dash is not None and now >= next_dash[0]:
+                next_dash[0] = now + 0.1
+                status.poll()
+                url = dash.poll()
+                if url is not None:
+                    first = not announced[0]
+                    announced[0] = True
+                    print(f"  dashboard: {url}" + ("" if first else "  (the restarted dashboard moved)"), flush=True)
+                    if first:
+                        print(passcode, flush=True)
             if now >= next_hb[0]:
                 next_hb[0] = now + hb
                 status.publish(sup)

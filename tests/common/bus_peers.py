@@ -21,6 +21,25 @@ def publish(endpoint: str, n: int) -> None:
         print("sent", n, flush=True)
 
 
+def interleaved(endpoint: str, n: int) -> None:
+    """n rounds of imu, lidar, joints, load (one publisher session, like the rig), with t = round."""
+    from schemas.messages import Imu, Lidar, Load
+
+    with Bus(zenoh.open(zenoh_config("client", connect=endpoint)), "sim0", "rig") as bus:
+        pubs = [bus.publisher(t) for t in ("sensors/imu", "sensors/lidar", "sensors/joints", "sensors/load")]
+        deadline = time.monotonic() + 30
+        while not all(p._pub.matching_status.matching for p in pubs) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        for i in range(n):
+            t = i * 1e-3
+            pubs[0].put(Imu(t=t, gyro=[0.0, 0.0, 0.0], accel=[0.0, 0.0, 9.81]))
+            pubs[1].put(Lidar(t=t, range_m=0.5, valid=True))
+            pubs[2].put(Joints(t=t, knee_deg=0.0, knee_vel_dps=0.0, ankle_deg=0.0, ankle_vel_dps=0.0))
+            pubs[3].put(Load(t=t, force_n=[0.0, 0.0, 0.0]))
+        time.sleep(0.5)
+        print("sent", n, flush=True)
+
+
 def garbage(endpoint: str, names: str, per_topic: int) -> None:
     """Put undecodable payloads on every topic, then one valid Joints message."""
     s = zenoh.open(zenoh_config("client", connect=endpoint))
@@ -38,4 +57,5 @@ def garbage(endpoint: str, names: str, per_topic: int) -> None:
 
 if __name__ == "__main__":
     {"publish": lambda: publish(sys.argv[2], int(sys.argv[3])),
+     "interleaved": lambda: interleaved(sys.argv[2], int(sys.argv[3])),
      "garbage": lambda: garbage(sys.argv[2], sys.argv[3], int(sys.argv[4]))}[sys.argv[1]]()

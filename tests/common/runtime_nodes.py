@@ -1,4 +1,8 @@
-"""A small node for runtime tests: ticks at 200 Hz and echoes joints on the estimate topic's rate counter."""
+"""Small nodes for runtime tests, run as services: ``python -m tests.common.runtime_nodes ROUTER [flaky]``.
+
+* ``TickerNode``: ticks at 200 Hz, publishing ``sensors/joints`` with t = tick / 200 Hz;
+* ``FlakyTickerNode`` (``flaky``): the same, but its first ``FAILING`` ticks raise.
+"""
 import sys
 
 from schemas.messages import Joints
@@ -23,6 +27,22 @@ class TickerNode(Node):
         return {"pub.sensors/joints": self.n}
 
 
+class FlakyTickerNode(TickerNode):
+    FAILING = 100
+
+    def setup(self):
+        super().setup()
+        self.calls = 0
+
+    def tick(self):
+        self.calls += 1
+        if self.calls <= self.FAILING:
+            raise RuntimeError(f"boom {self.calls}")
+        super().tick()
+
+
 if __name__ == "__main__":
-    cfg = Config.load(None, ["bus.mode=client", f"bus.connect={sys.argv[1]}"])
-    sys.exit(run_live(TickerNode, cfg))
+    flaky = sys.argv[2:] == ["flaky"]
+    cfg = Config.load(None, ["bus.mode=client", f"bus.connect={sys.argv[1]}"]
+                      + (["runtime.heartbeat_hz=10"] if flaky else []))
+    sys.exit(run_live(FlakyTickerNode if flaky else TickerNode, cfg))

@@ -129,3 +129,137 @@ def test_lockstep_batch_is_synchronous_and_deterministic():
                       on_message=lambda k, m: seen.append(k))
     assert nodes[1].out == [2.0 * i for i in range(1, 1501)], "each step fully delivered before the next"
     assert seen.count("swingsafe/sim0/status/estimation") == 3, "heartbeats every 0.5 s of sim time"
+
+
+# ---------------------------------------------------------------- tick() failures (run_live's guard)
+class _Broken(Node):
+    name = "acquisition"
+    tick_hz = 100.0
+
+    def setup(self):
+        self.fail = True
+        self.ticks = 0
+
+    def tick(self):
+        if self.fail:
+            raise ValueError("sensor bus on fire")
+        self.ticks += 1
+
+
+def test_failing_tick_is_counted_shown_and_logged_rate_limited(caplog):
+    from services.common import runtime
+
+    n = _Broken(LocalBus(), Config())
+    n.setup()
+    guard = runtime._TickGuard(n)
+    with caplog.at_level("WARNING", logger="swingsafe.acquisition"):
+        for _ in range(50):
+            guard()
+    assert n.ticks == 0 and n.errors == 50 and n.tick_errors == 50
+    st = n.status(100.0, 0.0)
+    assert st.state == "degraded", "visible in the heartbeat"
+    assert "ValueError: sensor bus on fire" in st.last_error and st.counters["handler_errors"] == 50
+    failed = [r for r in caplog.records if "tick() failed" in r.getMessage()]
+    assert len(failed) == 1 and failed[0].exc_info, "one report with its traceback, not 50"
+    n.fail = False
+    guard()
+    assert n.ticks == 1 and n.state == "ok", "the next good tick clears the state the guard set"
+    n.set_state("fallback", "the node's own state")
+    n.fail = True
+    guard()
+    assert n.state == "degraded" and n.tick_errors == 51
+
+
+@pytest.mark.integration
+def test_live_node_survives_failing_ticks(router):
+    """A tick() that raises does not stop the service: counted, shown as degraded, then ok again."""
+    statuses, joints = [], []
+    with Bus(zenoh.open(zenoh_config("client", connect=router)), "sim0", "t") as bus:
+        bus.subscribe("status/acquisition", statuses.append)
+        bus.subscribe("sensors/joints", joints.append)
+        node = Proc([sys.executable, "-m", "tests.common.runtime_nodes", router, "flaky"], cwd=ROOT)
+        deadline = time.monotonic() + 120.0           # generous: start-up is slow on a loaded machine
+        while time.monotonic() < deadline and not (
+                len(joints) > 50 and any(s.state == "ok" and s.counters.get("tick_errors") == 100 for s in statuses)):
+            bus.poll(0.05)
+        rc = node.stop(signal.SIGTERM)
+        out = node.output()
+    assert rc == 0, out
+    bad = [s for s in statuses if s.state == "degraded"]
+    assert bad, [(s.state, s.last_error) for s in statuses]
+    assert "RuntimeError: boom" in bad[0].last_error and bad[0].counters["tick_errors"] >= 1
+    good = [s for s in statuses if s.state == "ok" and s.counters.get("tick_errors") == 100]
+    assert good, "it went on ticking and cleared its state"
+    assert joints and joints[0].t == 1 / 200, "the first good tick published"
+    assert out.count("tick() failed") == 1, out[-2000:]
+
+
+# ---------------------------------------------------------------- run_live waits, it does not poll
+class _CountingBus(Bus):
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.polls = 0
+
+    def poll(self, *a, **kw):
+        self.polls += 1
+        return super().poll(*a, **kw)
+
+
+class _Slow(Node):
+    name = "recorder"
+    tick_hz = 5.0
+
+    def setup(self):
+        self.ticks = 0
+        self.got = []
+        self.subscribe("sensors/joints", self.got.append)
+
+    def tick(self):
+        self.ticks += 1
+
+
+def test_run_live_sleeps_until_the_next_deadline_or_message():
+    """A 5 Hz node wakes for its ticks, heartbeats and messages, not every 2 ms."""
+    import threading
+
+    from services.common.runtime import run_live
+
+    made = {}
+
+    def factory(cfg, name):
+        conf = zenoh_config("peer", multicast=False)
+        conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+        made["bus"] = _CountingBus(zenoh.open(conf), "sim0", name)
+        return made["bus"]
+
+    made_node = {}
+
+    class Node_(_Slow):
+        def setup(self):
+            super().setup()
+            made_node["n"] = self
+
+    stop = threading.Event()
+    th = threading.Thread(target=run_live, args=(Node_, Config()), kwargs={"stop": stop, "bus_factory": factory})
+    th.start()
+    try:
+        deadline = time.monotonic() + 60
+        while "n" not in made_node and time.monotonic() < deadline:
+            time.sleep(0.05)
+        n, bus = made_node["n"], made["bus"]
+        pub = bus.publisher("sensors/joints")
+        t0, polls0, ticks0 = time.monotonic(), bus.polls, n.ticks
+        for i in range(5):
+            pub.put(Joints(t=float(i), knee_deg=0.0, knee_vel_dps=0.0, ankle_deg=0.0, ankle_vel_dps=0.0))
+            time.sleep(0.3)
+        wall = time.monotonic() - t0
+        polls, ticks = bus.polls - polls0, n.ticks - ticks0
+    finally:
+        stop.set()
+        th.join(30)
+    assert not th.is_alive()
+    assert [m.t for m in n.got] == [0.0, 1.0, 2.0, 3.0, 4.0], "messages are handled while it waits"
+    # wake-ups: ticks (5 Hz), heartbeats (2 Hz), the 5 messages, the 4 Hz look at ``stop``; polling every
+    # 2 ms would be ~750 in 1.5 s
+    bound = 3 * (ticks + wall * (2 + 4) + 5) + 10
+    assert polls <= bound, (polls, ticks, wall)

@@ -12,6 +12,15 @@ import pytest
 from tests.conftest import free_port
 
 
+def _wait_log(path, text: str, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return True
+        time.sleep(0.1)
+    return False
+
+
 @pytest.fixture(scope="session")
 def default_gp(tmp_path_factory):
     """First start of `swingsafe up` with the prediction service and no model: it trains the
@@ -22,11 +31,11 @@ def default_gp(tmp_path_factory):
     t0 = time.monotonic()
     p = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--services", "prediction",
                           "--set", f"lab.router_port={free_port()}", "--set", f"lab.state_dir={state}",
-                          "--max-s", "150"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                          "--max-s", "900"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                          env=env, start_new_session=True)
     lines, ready_s = [], None
     try:
-        deadline = t0 + 150
+        deadline = t0 + 600          # generous (about 30 s alone); the loop ends at the line it waits for
         while time.monotonic() < deadline:
             ln = p.stdout.readline()
             if not ln:
@@ -37,9 +46,10 @@ def default_gp(tmp_path_factory):
                 break
             if "GP training failed" in ln:
                 break
-        time.sleep(3.0)       # let the restarted prediction load the model
+        if ready_s is not None:      # until the prediction service that uses the model is beating
+            _wait_log(state / "logs" / "prediction.log", "running on rig", 120)
         p.send_signal(signal.SIGINT)
-        p.wait(15)
+        p.wait(60)
         lines.extend(p.stdout.readlines())
     finally:
         if p.poll() is None:

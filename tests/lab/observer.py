@@ -3,8 +3,10 @@
 It watches heartbeats (``status/*``), plans (``plan/trajectory``), poses (``estimate/leg``)
 and the measured joints (``sensors/joints``, checked for NaN and range at every sample).
 
-``python -m tests.lab.observer --zenoh-config F [--connect E] [--seconds S]`` prints one JSON
-object per line: ``{"k": "st"|"plan"|"est"|"j", ...}`` with the observer's wall time ``w``.
+``python -m tests.lab.observer --zenoh-config F [--connect E] [--seconds S] [--topics st,plan,j]``
+prints one JSON object per line: ``{"k": "st"|"plan"|"est"|"j", ...}`` with the observer's wall time
+``w`` (when it saw it) and, for heartbeats and plans, ``pub``: when the sample was published (the
+publisher's clock, zenoh timestamping), which a slow observer cannot delay.
 """
 from __future__ import annotations
 
@@ -21,6 +23,12 @@ KNEE = (-10.0, 130.0)      # wider than every configurable joint range: a value 
 ANKLE = (-50.0, 40.0)
 
 
+def _pub(smp) -> float | None:
+    """Wall time at which the sample was published (s), from its zenoh timestamp."""
+    ts = smp.timestamp
+    return ts.get_time_as_ntp64().as_nanos() / 1e9 if ts is not None else None
+
+
 class Observer:
     def __init__(self, emit=None):
         self.lock = threading.Lock()
@@ -33,12 +41,11 @@ class Observer:
         self.emit = emit
         self._subs = []
 
-    def attach(self, session, rig: str = "sim0") -> None:
+    def attach(self, session, rig: str = "sim0", topics=("st", "plan", "est", "j")) -> None:
         p = f"swingsafe/{rig}/"
-        self._subs = [session.declare_subscriber(p + "status/*", self._on_status),
-                      session.declare_subscriber(p + "plan/trajectory", self._on_plan),
-                      session.declare_subscriber(p + "estimate/leg", self._on_est),
-                      session.declare_subscriber(p + "sensors/joints", self._on_joints)]
+        subs = {"st": ("status/*", self._on_status), "plan": ("plan/trajectory", self._on_plan),
+                "est": ("estimate/leg", self._on_est), "j": ("sensors/joints", self._on_joints)}
+        self._subs = [session.declare_subscriber(p + subs[k][0], subs[k][1]) for k in topics]
 
     def detach(self) -> None:
         for s in self._subs:
@@ -60,7 +67,7 @@ class Observer:
         if not isinstance(d, dict) or not isinstance(d.get("service"), str):
             return
         e = {"k": "st", "s": d["service"], "state": d.get("state"), "why": d.get("last_error", ""),
-             "c": d.get("counters", {}), "pid": d.get("pid"), "t": d.get("t"), "w": time.time()}
+             "c": d.get("counters", {}), "pid": d.get("pid"), "t": d.get("t"), "w": time.time(), "pub": _pub(smp)}
         with self.lock:
             self.status[d["service"]] = e
             self.status_n[d["service"]] = self.status_n.get(d["service"], 0) + 1
@@ -78,7 +85,7 @@ class Observer:
         finite = all(math.isfinite(c) for j in ("knee", "ankle") for row in d.get(j, {}).get("coeffs", [])
                      for c in row if isinstance(c, (int, float)))
         e = {"k": "plan", "t": d.get("t"), "swing": d.get("swing"), "ctl": d.get("controller"),
-             "status": d.get("status"), "sensor_t": d.get("sensor_t"), "finite": finite, "w": w}
+             "status": d.get("status"), "sensor_t": d.get("sensor_t"), "finite": finite, "w": w, "pub": _pub(smp)}
         with self.lock:
             self.plans.append(e)
         self._out(e)
@@ -125,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--zenoh-config", default="")
     ap.add_argument("--connect", default="")
     ap.add_argument("--seconds", type=float, default=120.0)
+    ap.add_argument("--topics", default="st,plan,est,j", help="of st, plan, est, j")
     a = ap.parse_args(argv)
     conf = zenoh.Config.from_file(a.zenoh_config) if a.zenoh_config else zenoh.Config()
     conf.insert_json5("mode", '"client"')
@@ -141,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     s = zenoh.open(conf)
     obs = Observer(emit)
     try:
-        obs.attach(s)
+        obs.attach(s, topics=[t for t in a.topics.split(",") if t])
         emit({"k": "ready", "w": time.time()})
         t_end = time.monotonic() + a.seconds
         while time.monotonic() < t_end:

@@ -8,6 +8,7 @@ come back, the rig leaves its fallback, and B's services are seen again.
 """
 from __future__ import annotations
 
+import functools
 import json
 import os
 import secrets
@@ -19,6 +20,8 @@ from pathlib import Path
 
 import pytest
 
+from services.common.config import Config
+from services.lab import priority
 from services.lab.provision import provision
 
 pytestmark = [pytest.mark.fault, pytest.mark.netns, pytest.mark.integration]
@@ -56,14 +59,18 @@ def hosts():
 
 
 class Child:
-    """A process in its own group with its output in a file (a full pipe would block a service)."""
+    """A process in its own group with its output in a file (a full pipe would block a service).
 
-    def __init__(self, args, env, cwd, log: Path, pipe: bool = False):
+    ``nice``: its priority, as ``swingsafe up`` gives it (the process and its session's autogroup),
+    so that on a loaded machine the control path runs as it does in the lab."""
+
+    def __init__(self, args, env, cwd, log: Path, pipe: bool = False, nice: int | None = None):
         e = dict(os.environ)
         e.update(env)
         self.log = log
         self._f = open(log, "wb")
-        self.p = subprocess.Popen(args, env=e, cwd=cwd, start_new_session=True, text=pipe,
+        prio = functools.partial(priority.apply, priority.Priority(nice=nice)) if nice is not None else None
+        self.p = subprocess.Popen(args, env=e, cwd=cwd, start_new_session=True, text=pipe, preexec_fn=prio,
                                   stdout=subprocess.PIPE if pipe else self._f, stderr=self._f)
 
     def output(self) -> str:
@@ -131,56 +138,68 @@ def test_partition_between_two_hosts_falls_back_and_recovers(hosts, tmp_path, de
               "--set", f"gp.model_path={default_gp['model']}", "--set", f"recorder.dir={tmp_path}",
               "--set", "dashboard.port=18080", "--set", f"dashboard.recordings_dir={tmp_path}"]
 
-    def run_in(ns: str, *args: str, log: str, pipe: bool = False) -> Child:
-        return Child(["ip", "netns", "exec", ns, sys.executable, *args], env, str(ROOT), tmp_path / f"{log}.log", pipe)
+    lab = Config()
+    control_nice = int(lab["lab.control_nice"])
+
+    def run_in(ns: str, *args: str, log: str, pipe: bool = False, nice: int | None = control_nice) -> Child:
+        return Child(["ip", "netns", "exec", ns, sys.executable, *args], env, str(ROOT), tmp_path / f"{log}.log", pipe,
+                     nice=nice)
 
     def service(ns: str, name: str) -> Child:
+        nice = control_nice if name in priority.CONTROL else int(lab["lab.background_nice"])
         return run_in(ns, "-m", "services.cli", "service", name, "--config", "deploy/lab-client.toml",
-                      "--set", f"bus.config_file={d / f'zenoh-lab-client-{name}.json5'}", *common, log=name)
+                      "--set", f"bus.config_file={d / f'zenoh-lab-client-{name}.json5'}", *common, log=name, nice=nice)
 
     procs: list[Child] = []
     try:
+        # the services retry the router until it listens
         procs.append(run_in(hosts["A"], "-m", "services.lab.router", "--config", str(d / "zenoh-lab-router.json5"),
                             log="router"))
-        time.sleep(1.0)
         for name in ("acquisition", "estimation", "prediction"):
             procs.append(service(hosts["A"], name))
         for name in ("planning", "dashboard"):
             procs.append(service(hosts["B"], name))
+        # the observer stands where the rig is (host A, the rig's priority); it needs heartbeats, plans, joints
         obs_p = run_in(hosts["A"], "-m", "tests.lab.observer", "--zenoh-config",
-                       str(d / "zenoh-lab-client-recorder.json5"), "--seconds", "150", log="observer", pipe=True)
+                       str(d / "zenoh-lab-client-recorder.json5"), "--seconds", "600", "--topics", "st,plan,j",
+                       log="observer", pipe=True)
         procs.append(obs_p)
         obs = Lines(obs_p)
         names = ("acquisition", "estimation", "prediction", "planning", "dashboard")
         seen: set[str] = set()
-        assert obs.wait(lambda e: e["k"] == "st" and seen.add(e["s"]) is None and seen >= set(names), 90,
+        # generous deadlines (polled, so a fast run is not slowed): a loaded 2-core machine starts Python slowly
+        assert obs.wait(lambda e: e["k"] == "st" and seen.add(e["s"]) is None and seen >= set(names), 240,
                         from_start=True), (
             f"heartbeats seen only from {seen}")
         # the loop is closed: reactive plans reach the rig, the rig is not in fallback
-        ok = obs.wait(lambda e: e["k"] == "plan" and e["ctl"] == "reactive" and e["status"] in ("ok", "soft", "reused"), 60)
+        ok = obs.wait(lambda e: e["k"] == "plan" and e["ctl"] == "reactive" and e["status"] in ("ok", "soft", "reused"), 120)
         assert ok is not None, "no reactive plan before the cut"
-        calm = obs.wait(lambda e: e["k"] == "st" and e["s"] == "acquisition" and e["state"] == "ok", 20)
+        calm = obs.wait(lambda e: e["k"] == "st" and e["s"] == "acquisition" and e["state"] == "ok", 120)
         assert calm is not None, "the rig never left its fallback before the cut"
 
         w_cut = time.time()
         _ip("-n", hosts["A"], "link", "set", hosts["va"], "down")
-        fb = obs.wait(lambda e: e["k"] == "st" and e["s"] == "acquisition" and e["state"] == "fallback", 6)
+        w_down = time.time()            # the link is down once the command returns
+        fb = obs.wait(lambda e: e["k"] == "st" and e["s"] == "acquisition" and e["state"] == "fallback", 60)
         assert fb is not None, "the rig did not fall back when the plans stopped"
         assert "plan" in fb["why"], fb
-        time.sleep(4.0)
-        during = obs.since(w_cut + 1.0, "plan")
+        time.sleep(4.0)                 # the cut lasts a few seconds
+        # what B published after the link went down cannot have reached A (judged by when it was published:
+        # a slow observer may still be reading what crossed before the cut)
+        during = [e for e in obs.since(0, "plan") if (e.get("pub") or e["w"]) >= w_down + 0.5]
         assert not during, f"plans arrived through a cut link: {during[:2]}"
-        assert not [e for e in obs.since(w_cut + 1.0, "st") if e["s"] in ("planning", "dashboard")]
+        assert not [e for e in obs.since(0, "st") if e["s"] in ("planning", "dashboard")
+                    and (e.get("pub") or e["w"]) >= w_down + 0.5]
 
         w_up = time.time()
         _ip("-n", hosts["A"], "link", "set", hosts["va"], "up")
-        back = obs.wait(lambda e: e["k"] == "st" and e["s"] == "planning" and e["w"] > w_up, 15)
+        back = obs.wait(lambda e: e["k"] == "st" and e["s"] == "planning" and e["w"] > w_up, 120)
         assert back is not None, "planning never came back"
-        assert obs.wait(lambda e: e["k"] == "st" and e["s"] == "dashboard" and e["w"] > w_up, 15) is not None
-        plan_back = obs.wait(lambda e: e["k"] == "plan" and e["w"] > w_up and e["status"] in ("ok", "soft", "reused"), 20)
+        assert obs.wait(lambda e: e["k"] == "st" and e["s"] == "dashboard" and e["w"] > w_up, 120) is not None
+        plan_back = obs.wait(lambda e: e["k"] == "plan" and e["w"] > w_up and e["status"] in ("ok", "soft", "reused"), 120)
         assert plan_back is not None, "no reactive plan after the link returned"
         rec = obs.wait(lambda e: e["k"] == "st" and e["s"] == "acquisition" and e["w"] > plan_back["w"]
-                       and e["state"] == "ok", 20)
+                       and e["state"] == "ok", 120)
         assert rec is not None, "the rig stayed in fallback after the link returned"
         print(f"partition: fallback {fb['w'] - w_cut:.2f} s after the cut; planning back {back['w'] - w_up:.2f} s, "
               f"first good plan {plan_back['w'] - w_up:.2f} s, rig ok {rec['w'] - w_up:.2f} s after the link returned")

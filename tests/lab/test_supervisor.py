@@ -28,6 +28,22 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _until(cond, timeout_s: float = 60.0) -> bool:
+    """Poll ``cond`` until true (generous: a loaded machine starts Python in seconds, not milliseconds)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()
+
+
+def _gone(pids, timeout_s: float = 10.0) -> list[int]:
+    """The pids still alive once SIGKILLed processes had the time to be run and vanish."""
+    _until(lambda: not [p for p in pids if _alive(p)], timeout_s)
+    return [p for p in pids if _alive(p)]
+
+
 def test_backoff_doubles_and_caps():
     s = Supervisor([], backoff_initial_s=0.5, backoff_max_s=3.0)
     assert [s.backoff(n) for n in (1, 2, 3, 4, 5)] == [0.5, 1.0, 2.0, 3.0, 3.0]
@@ -43,7 +59,7 @@ def test_crashing_child_is_restarted_with_exponential_backoff():
                      backoff_initial_s=0.1, backoff_max_s=0.4, stable_after_s=30)
     try:
         sup.start()
-        sup.run(lambda: sup.children["crash"].restarts >= 5, period_s=0.01, max_s=6.0)
+        sup.run(lambda: sup.children["crash"].restarts >= 5, period_s=0.01, max_s=120.0)
     finally:
         sup.stop(2.0)
     sched = [e for e in sup.events if e.name == "crash" and e.kind == "restart_scheduled"]
@@ -61,7 +77,7 @@ def test_backoff_resets_after_a_stable_run():
     sup = Supervisor([ChildSpec("flaky", child)], backoff_initial_s=0.05, stable_after_s=0.2)
     try:
         sup.start()
-        sup.run(lambda: sup.children["flaky"].restarts >= 3, period_s=0.01, max_s=6.0)
+        sup.run(lambda: sup.children["flaky"].restarts >= 3, period_s=0.01, max_s=120.0)
     finally:
         sup.stop(2.0)
     sched = [e.delay_s for e in sup.events if e.kind == "restart_scheduled"]
@@ -72,7 +88,7 @@ def test_no_restart_when_not_wanted():
     sup = Supervisor([ChildSpec("once", CRASHER, restart=False)], backoff_initial_s=0.05)
     try:
         sup.start()
-        sup.run(lambda: any(e.kind == "gave_up" for e in sup.events), period_s=0.01, max_s=3.0)
+        sup.run(lambda: any(e.kind == "gave_up" for e in sup.events), period_s=0.01, max_s=120.0)
         time.sleep(0.2)
         sup.poll()
     finally:
@@ -80,25 +96,25 @@ def test_no_restart_when_not_wanted():
     assert [e.kind for e in sup.events] == ["start", "exit", "gave_up"]
 
 
-def test_stop_within_3s_leaves_no_process_even_if_a_child_ignores_sigterm():
+def test_stop_within_3s_leaves_no_process_even_if_a_child_ignores_sigterm(tmp_path):
     sup = Supervisor([ChildSpec("sleeper", SLEEPER), ChildSpec("stubborn", STUBBORN),
-                      ChildSpec("family", FAMILY), ChildSpec("router", SLEEPER, stop_stage=1)])
+                      ChildSpec("family", FAMILY), ChildSpec("router", SLEEPER, stop_stage=1)], log_dir=tmp_path)
     before = set(descendants(os.getpid()))  # what other tests left running is not this supervisor's
     sup.start()
-    time.sleep(0.5)                   # let the family fork and the stubborn one ignore SIGTERM
     pgids = dict(sup.pids())
     assert len(pgids) == 4
-    assert len(process_group_members(pgids["family"])) >= 3
+    # the stubborn one ignores SIGTERM once it says so; the family has forked once its group has 3
+    assert _until(lambda: "ready" in (tmp_path / "stubborn.log").read_text()), "stubborn child never started"
+    assert _until(lambda: len(process_group_members(pgids["family"])) >= 3)
     t0 = time.monotonic()
     codes = sup.stop(3.0)
     took = time.monotonic() - t0
     assert took < 3.0, took
     assert codes["sleeper"] == -signal.SIGTERM
     assert codes["stubborn"] == -signal.SIGKILL
-    time.sleep(0.1)
     for name, pgid in pgids.items():
-        assert not [p for p in process_group_members(pgid) if _alive(p)], f"{name} left processes behind"
-    assert not [p for p in descendants(os.getpid()) if p not in before and _alive(p)]
+        assert not _gone(process_group_members(pgid)), f"{name} left processes behind"
+    assert not _gone([p for p in descendants(os.getpid()) if p not in before])
 
 
 def test_stop_stages_the_router_after_the_services(tmp_path):
@@ -109,11 +125,12 @@ def test_stop_stages_the_router_after_the_services(tmp_path):
                 open({str(tmp_path / tag)!r}, 'w').write(repr(time.time()))
                 sys.exit(0)
             signal.signal(signal.SIGTERM, bye)
+            open({str(tmp_path / (tag + '.ready'))!r}, 'w').close()
             time.sleep(100)
         """)]
     sup = Supervisor([ChildSpec("router", child("router"), stop_stage=1), ChildSpec("svc", child("svc"))])
     sup.start()
-    time.sleep(0.6)
+    assert _until(lambda: (tmp_path / "router.ready").exists() and (tmp_path / "svc.ready").exists())
     codes = sup.stop(3.0)
     assert codes == {"router": 0, "svc": 0}
     assert float((tmp_path / "svc").read_text()) <= float((tmp_path / "router").read_text())
@@ -133,11 +150,8 @@ def test_children_die_with_a_killed_supervisor(tmp_path):
         child = int(p.stdout.readline())
         assert _alive(child)
         p.kill()
-        p.wait(5)
-        deadline = time.monotonic() + 3
-        while time.monotonic() < deadline and _alive(child):
-            time.sleep(0.05)
-        assert not _alive(child), "orphan left behind"
+        p.wait(30)
+        assert _until(lambda: not _alive(child), 30), "orphan left behind"
     finally:
         if p.poll() is None:
             p.kill()
@@ -150,7 +164,7 @@ def test_events_describe_crashes_and_logs_are_written(tmp_path):
                      log_dir=tmp_path, on_event=got.append)
     try:
         sup.start()
-        sup.run(lambda: any(e.kind == "restart_scheduled" for e in got), period_s=0.01, max_s=3.0)
+        sup.run(lambda: any(e.kind == "restart_scheduled" for e in got), period_s=0.01, max_s=120.0)
     finally:
         sup.stop(1.0)
     exits = [e for e in got if e.kind == "exit"]
@@ -167,11 +181,10 @@ def test_planned_restart_is_not_a_crash():
         pid0 = sup.pids()["s"]
         sup.restart("s")
         pid1 = sup.pids()["s"]
-        time.sleep(0.2)
         sup.poll()
     finally:
         sup.stop(2.0)
-    assert pid1 != pid0 and not _alive(pid0)
+    assert pid1 != pid0 and not _gone([pid0])
     assert sup.children["s"].restarts == 0
     assert [e.kind for e in sup.events][:3] == ["start", "planned_restart", "start"]
 
