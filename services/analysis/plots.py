@@ -49,7 +49,13 @@ def _pick_swing(ctx: Context, need: Callable[[Session, Swing], bool]) -> tuple[S
 
 # ---------------------------------------------------------------- Fig. 2
 def fig2(ctx: Context):
-    pick = _pick_swing(ctx, lambda s, w: s.has_truth and len(ctx.estimate(w.session).window(w.t0, w.t1)) > 10)
+    def usable(s, w):
+        return s.has_truth and len(ctx.estimate(w.session).window(w.t0, w.t1)) > 10
+
+    # prefer a swing of a session that was also re-estimated without the LIDAR (only the first
+    # analysis.reestimate_max_recordings are), so the figure shows all three
+    pick = (_pick_swing(ctx, lambda s, w: usable(s, w) and w.session in ctx.no_lidar)
+            or _pick_swing(ctx, usable))
     if pick is None:
         return None, "Fig. 2 needs estimate/leg and truth/leg"
     s, w = pick
