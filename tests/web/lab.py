@@ -112,12 +112,38 @@ def browser():
             b.close()
 
 
-def open_page(b, url: str, width: int = 1280, height: int = 900):
+SCENE_JS = """(show) => {
+  // viser's 3-D view sits in a div (position relative, z-index 0) watched by an IntersectionObserver:
+  // out of view, viser stops drawing it (software WebGL is most of a page's CPU here) and keeps
+  // applying every message, so the GUI and the header stay live
+  for (const c of document.querySelectorAll('canvas')) {
+    let w = c.parentElement;
+    for (let i = 0; w && i < 4 && !(w.style.position === 'relative' && w.style.zIndex === '0'); i++) w = w.parentElement;
+    if (w && w.style.zIndex === '0') { w.style.display = show ? '' : 'none'; return true; }
+  }
+  return false;
+}"""
+
+
+def show_scene(page, show: bool = True) -> None:
+    """Hide the 3-D view for tests about the GUI (a loaded machine then still answers clicks), and show
+    it again for a screenshot."""
+    assert page.evaluate(SCENE_JS, show), "no 3-D view found"
+    if show:
+        page.wait_for_timeout(1500)        # a few frames to draw it again
+
+
+def open_page(b, url: str, width: int = 1280, height: int = 900, scene: bool = True):
     page = b.new_page(viewport={"width": width, "height": height})
-    page.set_default_timeout(90000)   # a software-rendered page on a loaded machine can be very slow
-    page.goto(url)
+    page.set_default_timeout(180000)  # a software-rendered page on a loaded machine can be very slow
+    # the page is one large file: on a machine at load 15 its "load" event has taken over 90 s, so
+    # wait for the response only and then for the dashboard itself, with deadlines to match
+    page.goto(url, wait_until="commit", timeout=180000)
     # the header is re-rendered at the scene rate, so poll for it rather than wait on one element
-    page.wait_for_function("() => !!document.getElementById('ss-est')", timeout=60000, polling=200)
+    page.wait_for_function("() => !!document.getElementById('ss-est')", timeout=240000, polling=250)
+    if not scene:
+        page.wait_for_function("() => document.querySelectorAll('canvas').length > 0", timeout=240000, polling=250)
+        show_scene(page, False)
     return page
 
 

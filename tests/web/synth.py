@@ -54,6 +54,14 @@ def gait(t: float, k_trip: bool = False):
     return "swing", k, u - STANCE_S, thigh, hip_h, knee, ankle
 
 
+ANCHOR_S = 0.2       # the estimator re-anchors its step frame this long into a stance
+
+
+def u_stance(t: float) -> float:
+    """Time since the current stance began (valid in stance)."""
+    return t - (t // PERIOD) * PERIOD
+
+
 def knee_plan(s: float) -> float:
     x = min(max(s / SWING_S, 0.0), 1.0)
     return 36.0 + 30.0 * abs(math.sin(math.pi * x)) ** 0.8 * (1 - 0.5 * x) + 2.0 * x
@@ -115,6 +123,9 @@ def main(argv=None) -> int:
         n = 0
         cond: list = []
         qp_fail = 0
+        foot = hip_x = anchor = None
+        foot_k = anchor_k = -1
+        t_prev = 0.0
         while not stop:
             now = time.time()
             t = now - t0
@@ -127,11 +138,23 @@ def main(argv=None) -> int:
                 elif last_phase is not None:
                     pub["gait/events"].put(GaitEvent(t=t, kind="heel_strike", swing=last_k, controller=ctrl))
                 last_phase, last_k = phase, k
-            # world truth: hip moves forward; the step frame's origin is the stance toe of stride k
-            hip_x = SPEED * t
+            # world truth: the stance toe stays planted (the hip vaults over it), the hip moves on at
+            # SPEED in swing; the estimator's step frame is re-anchored on the planted toe ANCHOR_S
+            # into each stance, as the EKF does (ekf.toe_delay_s)
             R = rot_y(-math.radians(thigh))
-            pts = model.forward(np.array([hip_x, 0.0, hip_h]), R, math.radians(knee), math.radians(ankle))
-            anchor = np.array([SPEED * (k * PERIOD + STANCE_S * 0.5) + 0.25, 0.0, 0.0])
+            rel = model.forward(np.array([0.0, 0.0, hip_h]), R, math.radians(knee), math.radians(ankle))
+            if phase == "stance":
+                if foot is None or k != foot_k:
+                    foot, foot_k = (hip_x + rel["toe"][0]) if hip_x is not None else rel["toe"][0], k
+                hip_x = foot - rel["toe"][0]
+                if anchor is None or (k != anchor_k and u_stance(t) >= ANCHOR_S):
+                    anchor, anchor_k = np.array([foot, 0.0, 0.0]), k
+            else:
+                hip_x = (hip_x if hip_x is not None else 0.0) + SPEED * max(0.0, t - t_prev)
+                if anchor is None:
+                    anchor = np.zeros(3)
+            t_prev = t
+            pts = {n: v + np.array([hip_x, 0.0, 0.0]) for n, v in rel.items() if n != "beam"}
             qi, pi = model.imu_pose_from_hip(pts["hip"] - anchor + [0.01, 0, 0], R)
             est = {p: (pts[p] - anchor + np.array([0.01, 0.0, 0.003 * math.sin(7 * t)])).tolist()
                    for p in ("hip", "knee", "ankle", "heel", "toe")}

@@ -18,7 +18,7 @@ from web.panels import (OTHER_SLOTS, PATH_SLOTS, hip_series, hip_series_config, 
                         joint_series_config, place, spline_deg)
 from web.recording import Replay
 from web.state import LabView
-from web.tuning import Tuning, tunable_groups
+from web.tuning import Tuning, fmt, tunable_groups
 
 
 def test_interp_nan_gaps_and_ends():
@@ -209,3 +209,193 @@ def test_replay_rebuilds_the_view_at_any_time(tmp_path):
     assert mid.current is not None and mid.current.index == 10
     assert mid.estimate.t <= t_off + 0.1 + 1e-9
     assert len(mid.current.rows) < len(rp.view_at(rp.t1).current.rows)
+
+
+class _Handle:
+    def __init__(self, value=None, content=None):
+        self.value, self.content, self.pushed = value, content, []
+
+    def on_update(self, cb):
+        self.cb = cb
+
+    def __setattr__(self, name, v):
+        if name == "value" and "value" in self.__dict__ and v != self.__dict__["value"]:
+            self.__dict__.setdefault("pushed", []).append(v)   # what the server sends to the browser
+        object.__setattr__(self, name, v)
+
+
+class _Gui:
+    """The part of viser's client GUI API that Tuning.build uses."""
+
+    def __init__(self):
+        self.kinds = {}
+
+    def add_folder(self, *a, **k):
+        import contextlib
+        return contextlib.nullcontext()
+
+    def add_markdown(self, content):
+        return _Handle(content=content)
+
+    def _add(self, kind, label, value, **k):
+        self.kinds[label] = kind
+        return _Handle(value)
+
+    def add_text(self, label, value, **k):
+        return self._add("text", label, value)
+
+    def add_checkbox(self, label, value, **k):
+        return self._add("checkbox", label, value)
+
+    def add_dropdown(self, label, options, initial_value=None, **k):
+        return self._add("dropdown", label, initial_value)
+
+    def add_number(self, label, value, **k):
+        return self._add("number", label, value)
+
+
+class _GuiClient(_Client):
+    def __init__(self, cid):
+        super().__init__(cid)
+        self.gui = _Gui()
+
+
+def test_tuning_numbers_are_text_fields_parsed_on_the_server():
+    sent = []
+    roles = Roles("pc")
+    roles.login(1, "pc")
+    tu = Tuning(roles, lambda svc, req: sent.append(req), b"secret", clock=lambda: 0.0)
+    c = _GuiClient(1)
+    tu.build(c)
+    assert "number" not in c.gui.kinds.values(), "no react-number-format fields (they drop edits after a reset)"
+    assert c.gui.kinds["sigma_lidar_m (m)"] == "text" and c.gui.kinds["use_lidar"] == "checkbox"
+    assert tu.clients[1].inputs["ekf.sigma_lidar_m"].value == fmt(registry()["ekf.sigma_lidar_m"].default)
+    assert tu.request(1, "ekf.sigma_lidar_m", " 0.02 ") == "sent" and sent[-1].value == 0.02
+    assert tu.request(1, "gp.horizon_samples", "12") == "sent" and sent[-1].value == 12
+    assert tu.request(1, "ekf.sigma_lidar_m", "abc") == "sent" and sent[-1].value == "abc", \
+        "what does not parse goes to the service as typed; the service refuses it with its reason"
+    assert tu.request(1, "ekf.sigma_lidar_m", "nan") == "sent" and sent[-1].value == "nan", "NaN is not a number on the wire"
+    tu.on_state(ParamState(service="estimation", values={"ekf.sigma_lidar_m": 0.02}))
+    n = len(sent)
+    assert tu.request(1, "ekf.sigma_lidar_m", "0.020") == "unchanged" and len(sent) == n
+    assert tu.clients[1].inputs["ekf.sigma_lidar_m"].value == "0.02", "the field shows the value in force"
+
+
+def test_tuning_never_overwrites_a_field_its_browser_is_editing():
+    sent = []
+    roles = Roles("pc")
+    roles.login(1, "pc")
+    clock = [0.0]
+    tu = Tuning(roles, lambda svc, req: sent.append(req), b"secret", clock=lambda: clock[0])
+    me, other = _GuiClient(1), _GuiClient(2)
+    tu.build(me)
+    tu.build(other)
+    key = "ekf.sigma_lidar_m"
+    field, info = tu.clients[1].inputs[key], tu.clients[1].infos[key]
+    # the clinician types 0.02 and it rests: sent
+    field.value = "0.02"
+    tu.inbox.put(("set", 1, key, "0.02"))
+    tu.process()
+    clock[0] = 0.5
+    tu.process()
+    req = sent[-1]
+    # ... and types on (0.025) before the answer to 0.02 comes back
+    field.value = "0.025"
+    tu.inbox.put(("set", 1, key, "0.025"))
+    clock[0] = 0.6
+    tu.process()
+    field.pushed.clear()
+    tu.on_state(ParamState(service="estimation", values={key: 0.02},
+                           ack=ParamAck(request_id=req.request_id, key=key, ok=True, value=0.02)))
+    assert field.pushed == [], "the answer to 0.02 must not clobber the 0.025 being typed"
+    assert "**0.02**" in info.content, "the in-force line follows at once"
+    assert tu.clients[2].inputs[key].value == "0.02", "other browsers show the value in force"
+    # the rest of the typing is sent and answered: now the field follows
+    clock[0] = 1.1
+    tu.process()
+    assert sent[-1].value == 0.025
+    tu.on_state(ParamState(service="estimation", values={key: 0.025},
+                           ack=ParamAck(request_id=sent[-1].request_id, key=key, ok=True, value=0.025)))
+    assert field.value == "0.025" and tu.clients[2].inputs[key].value == "0.025"
+    # a refused value goes back to the value in force once the typing has rested
+    field.value = "5"
+    tu.inbox.put(("set", 1, key, "5"))
+    clock[0] = 1.2
+    tu.process()
+    clock[0] = 1.7
+    tu.process()
+    tu.on_state(ParamState(service="estimation", values={key: 0.025},
+                           ack=ParamAck(request_id=sent[-1].request_id, key=key, ok=False, reason="5 is not allowed")))
+    assert field.value == "0.025" and "not allowed" in tu.note[key]
+
+
+def test_a_page_opened_mid_walk_counts_the_first_swing_once_with_its_controller():
+    v = LabView()
+
+    def est(t, phase):
+        return EstimateLeg(t=t, q=[1, 0, 0, 0], p=[0, 0, 0.9], v=[0, 0, 0], hip=[0, 0, 0.9], knee=[0, 0, 0.5],
+                           ankle=[0, 0, 0.1], heel=[0, 0, 0.02], toe=[0.2, 0, 0.03], thigh_angle_deg=0,
+                           hip_height_m=0.9, cov_diag=[0.0] * 10, phase=phase, knee_deg=0, ankle_deg=0)
+    v.on_estimate(est(10.00, "stance"))
+    v.on_estimate(est(10.01, "swing"))          # the estimator's phase starts a swing: no event seen yet
+    v.on_event(GaitEvent(t=10.005, kind="toe_off", swing=7, controller="reactive"))   # its toe-off arrives late
+    assert v.swing_count == 1 and v.current.index == 7 and v.current.controller == "reactive"
+    assert v.trip_table() == [("reactive", 1, 0, 0.0)], "no phantom controller 'none'"
+    v.on_event(GaitEvent(t=10.4, kind="heel_strike", swing=7, controller="reactive"))
+    v.on_event(GaitEvent(t=11.0, kind="toe_off", swing=8, controller="minjerk"))
+    assert v.swing_count == 2 and v.last.index == 7 and v.current.index == 8
+
+
+def test_truth_ghost_changes_step_frame_when_the_estimator_does():
+    from schemas.messages import TruthLeg
+    v = LabView()
+    base = dict(controller="minjerk", hip=[0, 0, 0.9], knee=[0, 0, 0.5], ankle=[0, 0, 0.1], heel=[0, 0, 0],
+                thigh_angle_deg=0, hip_height_m=0.9, knee_deg=0, ankle_deg=0, grf_n=[0, 0, 0])
+
+    def est(t, phase, toe_x):
+        return EstimateLeg(t=t, q=[1, 0, 0, 0], p=[0, 0, 0.9], v=[0, 0, 0], hip=[0, 0, 0.9], knee=[0, 0, 0.5],
+                           ankle=[0, 0, 0.1], heel=[toe_x - 0.2, 0, 0.0], toe=[toe_x, 0, 0.0], thigh_angle_deg=0,
+                           hip_height_m=0.9, cov_diag=[0.0] * 10, phase=phase)
+    v.on_estimate(est(1.0, "stance", 0.01))
+    v.on_truth(TruthLeg(t=1.0, phase="stance", swing=0, toe=[5.0, 0.0, 0.0], **base))
+    assert np.allclose(v.truth_anchor, [5.0, 0.0])
+    # heel strike of the next step, 0.7 m on: the estimator still draws in the old frame (its toe at x = 0.7)
+    v.on_estimate(est(2.0, "stance", 0.70))
+    v.on_truth(TruthLeg(t=2.0, phase="stance", swing=1, toe=[5.7, 0.0, 0.0], **base))
+    assert np.allclose(v.truth_anchor, [5.0, 0.0]), "the ghost keeps the estimator's frame until it re-anchors"
+    assert np.allclose(v.truth_in_step_frame([5.7, 0.0, 0.0])[:2], [0.7, 0.0])
+    # the estimator anchors (its stance toe at the origin): the ghost follows
+    v.on_estimate(est(2.2, "stance", 0.0))
+    v.on_truth(TruthLeg(t=2.2, phase="stance", swing=1, toe=[5.7, 0.0, 0.0], **base))
+    assert np.allclose(v.truth_anchor, [5.7, 0.0])
+
+
+def test_a_page_opened_mid_swing_takes_the_controller_from_the_landing():
+    v = LabView()
+    e = EstimateLeg(t=10.2, q=[1, 0, 0, 0], p=[0, 0, 0.9], v=[0, 0, 0], hip=[0, 0, 0.9], knee=[0, 0, 0.5],
+                    ankle=[0, 0, 0.1], heel=[0, 0, 0.02], toe=[0.2, 0, 0.03], thigh_angle_deg=0, hip_height_m=0.9,
+                    cov_diag=[0.0] * 10, phase="swing")
+    v.on_estimate(e)                                             # mid-swing, nothing else known yet
+    v.on_event(GaitEvent(t=10.4, kind="heel_strike", swing=7, controller="minjerk"))
+    assert v.trip_table() == [("minjerk", 1, 0, 0.0)] and v.swing_count == 1
+
+
+def test_tuning_escapes_what_browsers_and_services_say():
+    """viser renders markdown with raw HTML: a typed value or a service's reason must not become markup
+    in another clinician's page."""
+    sent = []
+    roles = Roles("pc")
+    roles.login(1, "pc")
+    tu = Tuning(roles, lambda svc, req: sent.append(req), b"secret", clock=lambda: 0.0)
+    me, other = _GuiClient(1), _GuiClient(2)
+    tu.build(me)
+    tu.build(other)
+    key = "ekf.sigma_lidar_m"
+    evil = "<img src=x onerror=alert(1)>"
+    assert tu.request(1, key, evil) == "sent"
+    assert "<img" not in tu.clients[1].result.content
+    tu.on_state(ParamState(service="estimation", values={key: 0.01},
+                           ack=ParamAck(request_id=sent[-1].request_id, key=key, ok=False,
+                                        reason=f"{key}: {evil!r} is not allowed")))
+    for cid in (1, 2):
+        assert "<img" not in tu.clients[cid].infos[key].content and "&lt;img" in tu.clients[cid].infos[key].content
