@@ -482,15 +482,10 @@ class DashboardNode(Node):
 
     # ================================================================== tick
     def tick(self) -> None:
-        try:
-            self._tick()
-        except Exception as e:  # noqa: BLE001 - run_live does not guard tick(): a drawing bug must not stop the page
-            self.errors += 1
-            why = f"tick: {type(e).__name__}: {e}"[:300]
-            if why != self.last_error:        # log each distinct failure once, not at the tick rate
-                self.log.exception("dashboard tick failed")
-            self.last_error = why
-            self.set_state("degraded", why)
+        # a failure (a drawing bug; or viser's AsyncMessageBuffer.push, which sets an asyncio.Event from
+        # this thread and can race the event loop: "deque mutated during iteration") is the runtime's to
+        # count and report (status degraded until a tick succeeds again); the next tick redraws
+        self._tick()
 
     def _tick(self) -> None:
         self._drain()

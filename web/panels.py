@@ -260,10 +260,10 @@ class Panels:
         """Send new data if anything the panels show changed; returns whether it did."""
         if view.panel_version == self._version:
             return False
-        self._version = view.panel_version
         for joint in ("knee", "ankle"):
             self.handles[joint].data = joint_series(view, joint)
         for what in ("thigh", "height"):
             self.handles[what].data = hip_series(view, what)
+        self._version = view.panel_version       # only once all four went out (a failure retries)
         self.updates += 1
         return True

@@ -71,7 +71,6 @@ class LegScene:
     def update(self, view: LabView) -> bool:
         if view.version == self._version:
             return False
-        self._version = view.version
         e = view.estimate
         if e is not None:
             pts = {k: getattr(e, k) for k in MARKS}
@@ -101,6 +100,7 @@ class LegScene:
             self.trace[(which, "heel")].points = polyline(a[:, H_HEEL])
             self.trace[(which, "toe")].points = polyline(a[:, H_TOE])
         self._draw_trips(view)
+        self._version = view.version       # only once drawn (a failure mid-way is retried next tick)
         self.updates += 1
         return True
 
