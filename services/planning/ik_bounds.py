@@ -145,19 +145,34 @@ def _roots_both(p: LegParams, joint: str, thigh, hip_eff, other, centre: float, 
     r -= np.pi
     r += centre
     r0, r1 = r[:, :2], r[:, 2:]
-    if joint == "knee":
-        # ∂z/∂θk = −(L_s sin s + f cos φ + a_h sin φ) > 0 at the first root ⇔ the bracket < 0
-        s0 = th - r0
-        phi0 = s0 + a
-        rising = (p.shank_length_m * np.sin(s0) + F * np.cos(phi0) + ah * np.sin(phi0)) < 0
-    else:
-        rising = F * np.cos(phi0) + ah * np.sin(phi0) > 0
     exists = np.abs(ratio) <= 1.0
-    lower = np.where(rising, r0, r1)
-    upper = np.where(rising, r1, r0)
-    gone = ~exists
-    lower[gone] = np.nan
-    upper[gone] = np.nan
+    # Which root is the lower bound: the sign of ∂z/∂θ at the first root.  Writing the height
+    # as R cos(s − ψ) (knee) or R sin(φ − β) (ankle), that slope is R sin d (knee, d = acos ratio)
+    # or R cos(asin ratio) (ankle): positive unless the roots touch (d = 0 or π, |ratio| = 1).
+    # Only near a touch, where the computed slope is round-off, is it evaluated (as before);
+    # elsewhere its value is certainly positive (margin ≥ R·1e-6 against errors ~1e-15).
+    if joint == "knee":
+        near = (d < 1e-6) | (d > np.pi - 1e-6)
+    else:
+        near = np.abs(asn) > 0.5 * np.pi - 1e-6
+    near &= exists
+    if near.any():
+        if joint == "knee":
+            # ∂z/∂θk = −(L_s sin s + f cos φ + a_h sin φ) > 0 at the first root ⇔ the bracket < 0
+            s0 = th - r0
+            phi0 = s0 + a
+            rising = (p.shank_length_m * np.sin(s0) + F * np.cos(phi0) + ah * np.sin(phi0)) < 0
+        else:
+            rising = F * np.cos(phi0) + ah * np.sin(phi0) > 0
+        rising |= ~near
+        lower = np.where(rising, r0, r1)
+        upper = np.where(rising, r1, r0)
+        gone = ~exists
+        lower[gone] = np.nan
+        upper[gone] = np.nan
+    else:
+        lower = np.where(exists, r0, np.nan)
+        upper = np.where(exists, r1, np.nan)
     if parts is not None:
         parts["lt_cos"] = lt_cos
     return lower, upper, exists
@@ -204,6 +219,25 @@ class JointBoundSet:
 
     def count(self) -> np.ndarray:
         return np.sum(~np.isnan(self.intervals_lo), axis=1)
+
+
+def _run_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each 5-bit pattern of valid elementary intervals (bit j = column j): the number of runs
+    of valid columns, the first run's first column and the first run's last column."""
+    runs = np.zeros(32, np.intp)
+    first = np.zeros(32, np.intp)
+    first_end = np.zeros(32, np.intp)
+    for code in range(32):
+        bits = [(code >> j) & 1 for j in range(5)]
+        starts = [j for j in range(5) if bits[j] and (j == 0 or not bits[j - 1])]
+        ends = [j for j in range(5) if bits[j] and (j == 4 or not bits[j + 1])]
+        runs[code] = len(starts)
+        if starts:
+            first[code], first_end[code] = starts[0], ends[0]
+    return runs, first, first_end
+
+
+_RUNS, _FIRST, _FIRST_END = _run_tables()
 
 
 def joint_bounds(p: LegParams, joint: str, thigh, hip_h, other, lo: float, hi: float,
@@ -262,31 +296,33 @@ def joint_bounds(p: LegParams, joint: str, thigh, hip_h, other, lo: float, hi: f
         phi = s + mid
         ls_cos = parts["ls_cos"]
     sp = np.sin(phi)
-    base = ((zeff[:, None] - parts["lt_cos"]) - ls_cos) - p.ankle_height_m * np.cos(phi)
-    clear = base + p.toe_forward_m * sp >= 0
-    base -= p.heel_back_m * sp
-    clear &= base >= 0
-    clear |= ~ground[:, None]
-    ok = b > a
-    ok &= clear
-    # merge runs of valid elementary intervals, then compact them to the left (vectorised)
-    starts = ok.copy()
-    starts[:, 1:] &= ~ok[:, :-1]
-    ends = ok.copy()
-    ends[:, :-1] &= ~ok[:, 1:]
-    cnt = starts.sum(axis=1)
-    width = max(1, int(cnt.max()))
+    # samples without ground rows: an infinite hip clears every midpoint (ok = nonempty only)
+    zg = np.where(ground, zeff, np.inf)[:, None]
+    base = ((zg - parts["lt_cos"]) - ls_cos) - p.ankle_height_m * np.cos(phi)
+    # toe clear ⇔ base + f_t sin φ ≥ 0 ⇔ base ≥ −(f_t sin φ) (a rounded sum has its exact sign);
+    # heel clear ⇔ base − h_b sin φ ≥ 0 ⇔ base ≥ h_b sin φ: both ⇔ base ≥ the larger
+    ok = base >= np.maximum(-(p.toe_forward_m * sp), p.heel_back_m * sp)
+    ok &= b > a
+    # merge runs of valid elementary intervals, then compact them to the left
+    code = np.packbits(ok, axis=1, bitorder="little")[:, 0]
+    runs = _RUNS[code]
+    width = max(1, int(runs.max()))
     if width == 1:
-        # the common case: one interval per sample; argmax finds its ends
+        # the common case: one interval per sample, its ends from the run's first and last column
         rows = np.arange(n)
-        ilo = a[rows, starts.argmax(axis=1)]
-        ihi = b[rows, ends.argmax(axis=1)]
-        empty = cnt == 0
+        ilo = a[rows, _FIRST[code]]
+        ihi = b[rows, _FIRST_END[code]]
+        empty = runs == 0
         ilo[empty] = np.nan
         ihi[empty] = np.nan
         ilo = ilo[:, None]
         ihi = ihi[:, None]
     else:
+        starts = ok.copy()
+        starts[:, 1:] &= ~ok[:, :-1]
+        ends = ok.copy()
+        ends[:, :-1] &= ~ok[:, 1:]
+        cnt = starts.sum(axis=1)
         order_s = np.argsort(~starts, axis=1, kind="stable")[:, :width]
         order_e = np.argsort(~ends, axis=1, kind="stable")[:, :width]
         valid = np.arange(width)[None, :] < cnt[:, None]
