@@ -6,6 +6,9 @@ issue 6 (commit 88962f2), so :mod:`tests.planning.test_plan_equivalence` checks 
 faster cycle returns the same plans (spline coefficients to 1e-9), statuses, QP counts,
 clearances and ``plan/bounds`` data.  Regenerate it only when the planner's *results*
 are meant to change (a new default or algorithm), and say so in the commit.
+The ``*_c61cade_*`` cases were added later with the then-new defaults (clearance ramp,
+1.5 cm alternating clearance), recorded by a reference copy of the package: the planner
+logic of c61cade on the modules of 88962f2 (``--ref``), i.e. again without the speed work.
 
 Every case records what it needs to be replayed without its closed-loop driver: the
 planner, leg, minimum-jerk and joint-limit parameters, the 1 kHz swing arrays the
@@ -85,6 +88,19 @@ CASES["joint_bench_seed11"] = ({"mode": "joint"}, [_bench_like(_rng) for _ in ra
 
 # Parameters added after the recording, at the value that reproduces the recorded planner.
 _NEUTRAL = {"clearance_ramp_s": 0.0}
+
+# Cases recorded later, with the defaults of the planner logic at c61cade (clearance ramp 30 ms,
+# 1.5 cm alternating clearance) run on the pre-speed-work modules of 88962f2
+# (``python -m tests.planning.plan_fixture --ref DIR --only c61cade``; see :func:`record`).
+_rng = np.random.default_rng(29)
+CASES_C61CADE: dict = {
+    "alt_c61cade_nodrop": ({}, [(0.0, 0.05, 0.25, 0.40, 1.0)], {}),
+    "alt_c61cade_drop6": ({}, [(0.06, 0.04, 0.22, 0.40, 1.0)], {}),
+    "alt_c61cade_bench": ({}, [_bench_like(_rng) for _ in range(3)], {"lag": True}),
+    "joint_c61cade_drop6": ({"mode": "joint"}, [(0.06, 0.04, 0.22, 0.40, 1.0)], {}),
+    "joint_c61cade_bench": ({"mode": "joint"}, [_bench_like(_rng) for _ in range(3)], {"jitter": True}),
+}
+CASES.update(CASES_C61CADE)
 
 
 def _planner(pp: dict, leg: dict, mj: dict, lim: list) -> SwingPlanner:
@@ -167,19 +183,28 @@ def replay(setup: dict) -> SwingPlanner:
     return _planner(setup["params"], setup["leg"], setup["minjerk"], setup["limits"])
 
 
+RECORDED_WITH = "services.planning as it is"
 START_KNEE = (TOE_OFF_KNEE, TOE_OFF_KNEE_VEL, 0.0)
 START_ANKLE = (TOE_OFF_ANKLE, TOE_OFF_ANKLE_VEL, 0.0)
 
 
-def record(path: Path = PATH) -> dict:
-    """Run every case closed loop with the planner as it is now and write the fixture."""
+def record(path: Path = PATH, names=None, merge: bool = False) -> dict:
+    """Run the cases (all, or ``names``) closed loop with the planner as it is now and write the
+    fixture; ``merge`` keeps the other cases already in the file."""
     arrays: dict = {}
     index: dict = {}
+    if merge and path.exists():
+        index, arrays = load(path)
+        arrays = dict(arrays)
     for name, (_, swings, opt) in CASES.items():
+        if names is not None and name not in names:
+            continue
+        for k in [k for k in arrays if k.startswith(name + "/")]:
+            del arrays[k]
         setup = _setup(name)
         sp = replay(setup)
         rng = np.random.default_rng(sum(map(ord, name)))   # a seed per case, stable across runs
-        entry = {"setup": setup, "opt": opt, "swings": []}
+        entry = {"setup": setup, "opt": opt, "swings": [], "recorded_with": RECORDED_WITH}
         outs: dict = {}
         c = 0
         for si, spec in enumerate(swings):
@@ -242,7 +267,30 @@ def expected(index: dict, arrays: dict, name: str) -> dict:
     return out
 
 
+def _use_reference(ref_dir: str) -> None:
+    """Record with a reference copy of the planning package (``<ref_dir>/planning_ref``, imports
+    renamed): the planner logic to be reproduced, on the modules before the speed work."""
+    import importlib
+    import sys
+    sys.path.insert(0, ref_dir)
+    g = globals()
+    pl = importlib.import_module("planning_ref.planner")
+    mj = importlib.import_module("planning_ref.minjerk")
+    sf = importlib.import_module("planning_ref.safety")
+    g.update(SwingPlanner=pl.SwingPlanner, PlannerParams=pl.PlannerParams, MinJerkPlanner=mj.MinJerkPlanner,
+             MinJerkParams=mj.MinJerkParams, JointLimits=sf.JointLimits,
+             RECORDED_WITH=f"reference copy {ref_dir}/planning_ref")
+
+
 if __name__ == "__main__":
-    idx = record()
+    import argparse
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--ref", help="directory holding a reference package planning_ref to record with")
+    ap.add_argument("--only", help="record only the cases whose name contains this, merged into the file")
+    a = ap.parse_args()
+    if a.ref:
+        _use_reference(a.ref)
+    chosen = [n for n in CASES if a.only in n] if a.only else None
+    idx = record(names=chosen, merge=chosen is not None)
     n = sum(sum(len(s["cycles"]) for s in v["swings"]) for v in idx.values())
     print(f"wrote {PATH} ({PATH.stat().st_size / 1e6:.2f} MB): {len(idx)} cases, {n} cycles")
