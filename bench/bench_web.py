@@ -308,7 +308,7 @@ def _phase(name: str, obs: Observer, pids: dict[str, int], duration_s: float, pa
     cpu = {k: round(100.0 * (_ticks(p) - t0_ticks[k]) / HZ / dt, 1) for k, p in pids.items()}
     out: dict = {"duration_s": round(dt, 1), "load_avg_1min": float(open("/proc/loadavg").read().split()[0]),
                  "cpu_pct": cpu}
-    if pages is not None:
+    if pages is not None and pages.kind == "page":
         out["cpu_pct"]["chromium_all"] = round(100.0 * (sum(_ticks(p) for p in extra) - b0) / HZ / dt, 1)
     ctl = _control_path(obs)
     sensor, _, est_by_t, _, _ = obs.snapshot()
@@ -347,7 +347,7 @@ def measure(phase_s: float, browsers: int = 3, again: bool = True, warmup_s: flo
     rport, port = _free_port(), _free_port()
     tmp = Path(tempfile.mkdtemp(prefix="swingsafe-bench-web-"))
     model = Path(gp_model) if gp_model else _gp_model(tmp)
-    total = warmup_s + phase_s * (4 if again else 3) + 300
+    total = 3600.0           # up stops itself after this (a safety net; measure() stops it when done)
     args = [sys.executable, "-m", "services.cli", "up", "--services", ",".join(SERVICES), "--port", str(port),
             "--set", f"lab.router_port={rport}", "--set", f"lab.state_dir={tmp / 'lab'}",
             "--set", f"lab.gp_model={model}", "--set", "dashboard.passcode=bench-web", "--set", "rig.controller=reactive",
@@ -417,6 +417,10 @@ def measure(phase_s: float, browsers: int = 3, again: bool = True, warmup_s: flo
             except subprocess.TimeoutExpired:
                 os.killpg(up.pid, signal.SIGKILL)
                 up.wait()
+    for k, v in out.items():
+        if k.startswith(("browsers_", "wire_")) and isinstance(v, dict) and "error" not in v \
+                and not v.get("control", {}).get("sensor_rate_hz"):
+            v["error"] = "no sensor samples in this phase: the lab was not running (starved or stopped)"
     return _summary(out, browsers)
 
 
