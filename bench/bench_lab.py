@@ -414,7 +414,11 @@ def _child_priority(p) -> None:          # between fork and exec
 
 
 def measure(duration_s: float, warmup_s: float = 10.0, extra_sets: list[str] = (), controller: str = "reactive",
-            gp_model: str | None = None, services: str = SERVICES) -> dict:
+            gp_model: str | None = None, services: str = SERVICES, lab_root: str | None = None,
+            rig_priority=None) -> dict:
+    """One run; ``lab_root``: the source tree ``up`` runs from (another version of the lab, for a
+    before/after comparison; the helpers are this one's), ``rig_priority``: the watch's priority
+    (default: the rig's under this configuration)."""
     from services.lab import priority
 
     rport = _free_port()
@@ -430,12 +434,13 @@ def measure(duration_s: float, warmup_s: float = 10.0, extra_sets: list[str] = (
     env = dict(os.environ)
     env.pop("SWINGSAFE_LAB_SECRET", None)
     root = Path(__file__).resolve().parents[1]
+    env_up = dict(env, PYTHONPATH=str(lab_root or root) + os.pathsep + env.get("PYTHONPATH", ""))
     env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
     load0 = os.getloadavg()
-    up = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+    up = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env_up,
                           start_new_session=True, cwd=str(tmp))
     lab_cfg = _lab_cfg(extra_sets)
-    rig = priority.for_service("acquisition", lab_cfg)
+    rig = rig_priority if rig_priority is not None else priority.for_service("acquisition", lab_cfg)
     tap_out, watch_out = tmp / "tap.npz", tmp / "watch.json"
 
     def child(argv, prio):
@@ -513,7 +518,9 @@ def measure(duration_s: float, warmup_s: float = 10.0, extra_sets: list[str] = (
 def _lab_cfg(sets):
     from services.common.config import Config
 
-    return Config.load(None, [s for s in sets if s.startswith("lab.")])
+    from services.common.config import registry
+
+    return Config.load(None, [s for s in sets if s.startswith("lab.") and s.split("=", 1)[0] in registry()])
 
 
 def default_seconds(quick: bool) -> float:

@@ -53,6 +53,8 @@ def for_service(name: str, cfg) -> Priority:
     service = name.split("@", 1)[0]
     if service in CONTROL:
         nice = int(cfg["lab.control_nice"])
+        # one real-time priority for the whole path: ranking them (router > rig > planner > estimator)
+        # starved the estimator behind the planner under load and was far worse
         return Priority(nice=nice if nice != 0 else None, rt=int(cfg["lab.rt_priority"]))
     if service in BACKGROUND:
         nice = int(cfg["lab.background_nice"])
