@@ -264,7 +264,7 @@ def joint_bounds(p: LegParams, joint: str, thigh, hip_h, other, lo: float, hi: f
     parts: dict = {}
     lower, upper, _ = _roots_both(p, joint, thigh, zeff, other, centre, parts)
     # no-root samples are all-clear or all-blocked; the midpoint test below tells which
-    nan_c = np.full(n, False)
+    nan_c = np.zeros(n, bool)
     toe = ContactRoots(lower[:, 0], upper[:, 0], nan_c, nan_c)
     heel = ContactRoots(lower[:, 1], upper[:, 1], nan_c, nan_c)
 
@@ -276,8 +276,8 @@ def joint_bounds(p: LegParams, joint: str, thigh, hip_h, other, lo: float, hi: f
     inner[:, :2] = lower
     inner[:, 2:] = upper
     # candidates outside (lo, hi), NaN (no root) or at samples without ground rows collapse onto hi
-    with np.errstate(invalid="ignore"):
-        keep = (inner > lo) & (inner < hi)
+    # (comparisons with NaN are False, and quiet: no errstate needed)
+    keep = (inner > lo) & (inner < hi)
     keep &= ground[:, None]
     np.copyto(inner, hi, where=~keep)
     pts[:, 5] = hi
@@ -334,15 +334,16 @@ def joint_bounds(p: LegParams, joint: str, thigh, hip_h, other, lo: float, hi: f
 def clip_intervals(lo: np.ndarray, hi: np.ndarray, floor: np.ndarray, ceil: np.ndarray):
     """Intersect each sample's valid intervals (N, M; NaN-padded, ascending) with [floor, ceil] (N,).
 
-    ±inf leaves a side free.  Intervals left empty are dropped and the rest compacted to
+    ±inf leaves a side free (a scalar applies to every sample).  Intervals left empty are dropped and the rest compacted to
     the left, so the result has the layout :func:`joint_bounds` produces.
     """
     lo = np.asarray(lo, float)
     hi = np.asarray(hi, float)
-    L = np.maximum(lo, np.asarray(floor, float)[:, None])
-    H = np.minimum(hi, np.asarray(ceil, float)[:, None])
-    with np.errstate(invalid="ignore"):
-        valid = H > L
+    floor = np.asarray(floor, float)
+    ceil = np.asarray(ceil, float)
+    L = np.maximum(lo, floor[:, None] if floor.ndim else floor)
+    H = np.minimum(hi, ceil[:, None] if ceil.ndim else ceil)
+    valid = H > L                     # False where NaN
     valid &= ~np.isnan(lo)
     gone = ~valid
     L[gone] = np.nan

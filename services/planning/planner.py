@@ -273,7 +273,7 @@ class SwingPlanner:
             raise ValueError("SwingPlanner.plan: forecast arrays must be non-empty and of one length")
         if not np.isfinite(np.concatenate(fc, axis=None)).all():
             raise ValueError("SwingPlanner.plan: forecast contains NaN or inf")
-        if np.any(np.diff(fc[0]) <= 0):
+        if (fc[0][1:] <= fc[0][:-1]).any():          # np.diff(t) <= 0 anywhere
             raise ValueError("SwingPlanner.plan: forecast times must increase")
         new_swing = (self.reference is None or t0 < self._last_t - 1e-9
                      or abs(tf - self._duration) > 1e-9)
@@ -401,11 +401,10 @@ class SwingPlanner:
         bset = joint_bounds(self.leg, joint, thigh, zh, other_vals, lim.lo, lim.hi, ground, margin)
         if hf is not None and hf.any():
             # heel first, given the other joint: ankle ≥ φ_min − θh + θk, knee ≤ θh + θa − φ_min
-            free = np.full(ts.size, np.inf)
             if joint == "ankle":
-                floor, ceil = np.where(hf, self.p.heel_first_pitch - thigh + other_vals, -np.inf), free
+                floor, ceil = np.where(hf, self.p.heel_first_pitch - thigh + other_vals, -np.inf), np.inf
             else:
-                floor, ceil = -free, np.where(hf, thigh + other_vals - self.p.heel_first_pitch, np.inf)
+                floor, ceil = -np.inf, np.where(hf, thigh + other_vals - self.p.heel_first_pitch, np.inf)
             lo_, hi_ = clip_intervals(bset.intervals_lo, bset.intervals_hi, floor, ceil)
             bset = JointBoundSet(bset.joint, bset.ground, bset.toe, bset.heel, lo_, hi_)
         n = ts.size
@@ -433,7 +432,7 @@ class SwingPlanner:
                 lower, upper = self._soft_targets(joint, bset, ts, thigh, zh, other_vals, margin, ref_vals, lim,
                                                   t0, tf)
             # the path's bounds on penalised slacks, the joint and velocity limits hard
-            sol = cq.solve_joint_soft(c, state, final, lower, upper, np.full(n, lim.lo), np.full(n, lim.hi), lim.vel)
+            sol = cq.solve_joint_soft(c, state, final, lower, upper, lim.lo, lim.hi, lim.vel)
             qp_ms += sol.qp_ms
             n_qp += 1
             status = "soft" if sol.ok else status

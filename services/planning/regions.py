@@ -123,7 +123,7 @@ def _nan_to_zero(x: np.ndarray) -> np.ndarray:
 def _region_costs(regions: list[Region], ts: np.ndarray, lo: np.ndarray, hi: np.ndarray, ref: np.ndarray,
                   volume_weight: float) -> list[float]:
     """:func:`region_cost` (average squared angle − volume) of every region, from one pass over the samples."""
-    dt = np.diff(ts)
+    dt = ts[1:] - ts[:-1]
     dts = np.append(dt, dt[-1] if dt.size else 1.0)
     w = np.maximum(hi - lo, 1e-12)
     r = ref[:, None]
@@ -193,7 +193,8 @@ def choose_path(ts: np.ndarray, lo: np.ndarray, hi: np.ndarray, theta0: float, t
     """
     ts = np.asarray(ts, float)
     n = ts.size
-    nan = np.full(n, np.nan)
+    nan = np.empty(n)
+    nan.fill(np.nan)
     if n == 0:
         return RegionPath([], [], nan, nan, nan, nan, False, "no samples")
     lo = np.asarray(lo, float)
@@ -291,9 +292,8 @@ def _single_band(ts, lo, hi, theta0, thetaF, t0, tf, buffer0, cap, nan) -> Regio
     (an empty sample, a jump, a crossed interval): the general steps handle it.
     """
     lk, hk = lo[1:], hi[1:]
-    with np.errstate(invalid="ignore"):
-        if not ((lo <= hi).all() and not ((lk > hi[:-1]) | (hk < lo[:-1])).any()):
-            return None
+    if not ((lo <= hi).all() and not ((lk > hi[:-1]) | (hk < lo[:-1])).any()):      # NaN: not all ≤
+        return None
     region = Region(0, 0, ts.size, lo.copy(), hi.copy(), 0)
     start_inside = bool(region.lo[0] <= theta0 <= region.hi[0])
     n = ts.size

@@ -194,7 +194,7 @@ class PiecewiseQuintic:
         seg = np.searchsorted(a._inner, tc, side="right")
         tau = tc - a.knots[seg]
         tau /= a._dT[seg]
-        ab = np.stack([a.coeffs, b.coeffs])[:, seg]         # (2, N, 6)
+        ab = np.array([a.coeffs, b.coeffs])[:, seg]         # (2, N, 6)
         val = ab[..., 5] * tau
         for j in range(4, 0, -1):
             val += ab[..., j]

@@ -121,7 +121,7 @@ class JointVar:
         kl = k.tolist() if k.shape == (4,) else None
         if kl is None or not all(math.isfinite(v) for v in kl) or not kl[0] < kl[1] < kl[2] < kl[3]:
             raise ValueError(f"JointVar {self.name}: need 4 increasing finite knots, got {self.knots}")
-        self.dT = np.diff(k)
+        self.dT = k[1:] - k[:-1]          # np.diff
         self.t0 = kl[0]
         self.span = kl[3] - kl[0]
         # rounding makes equal patterns (e.g. uniform knots) share one cache entry
