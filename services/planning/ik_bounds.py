@@ -90,18 +90,19 @@ def _feet_of(p: LegParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return F, np.hypot(F, p.ankle_height_m), np.arctan2(p.ankle_height_m, F)
 
 
-_FEET_LAST: list = [None, None]
+_FEET_LAST: list = [None]
 
 
 def _feet(p: LegParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Foot-point offsets f (toe, heel), and R = √(f² + a_h²), β = atan2(a_h, f) for the ankle solution.
 
-    The last leg's answer is kept by identity: hashing the parameter dataclass for the
-    cache costs more than the look-up saves, every call of every cycle."""
-    if _FEET_LAST[0] is not p:
-        _FEET_LAST[1] = _feet_of(p)
-        _FEET_LAST[0] = p
-    return _FEET_LAST[1]
+    The last leg's answer is kept by identity (one (leg, answer) pair, swapped atomically):
+    hashing the parameter dataclass for the cache costs more than the look-up saves."""
+    last = _FEET_LAST[0]
+    if last is None or last[0] is not p:
+        last = (p, _feet_of(p))
+        _FEET_LAST[0] = last
+    return last[1]
 
 
 def _roots_both(p: LegParams, joint: str, thigh, hip_eff, other, centre: float, parts: dict | None = None):

@@ -519,7 +519,6 @@ class SwingPlanner:
         ca = cq.linear(ref.ankle.eval_array(gl) if use_ref else None)
         # heel first: −θk + θa ≥ φ_min − θh (linear, exact)
         hf_rhs = self.p.heel_first_pitch - thigh[hf] if hf.any() else None
-        span = max(tf - t0, 1e-9)
         shape = self._clearance_profile(ts, t0, tf)
         tg = ts[ground]
         thg, zhg = thigh[ground], zh[ground]
