@@ -101,6 +101,7 @@ class _Unit:
             B = basis(tau, deriv) / self.dT[seg][:, None] ** deriv
             r = np.zeros((u.size, 18))
             r[np.arange(u.size)[:, None], 6 * seg[:, None] + _POW] = B
+            r.setflags(write=False)          # shared by every cycle with this pattern
             self.rows[key] = r
         return r
 
