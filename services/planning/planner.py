@@ -55,7 +55,7 @@ class PlannerParams:
     angle_reference: str = "minjerk"     # "zero": the paper's ∫θ²; "minjerk": ∫(θ − θ_minjerk)²
     region_volume_weight: float = 1.0
     soft_fallback: bool = True
-    uncertainty_margin: str = "auto"     # auto = on in joint mode, off in alternating
+    uncertainty_margin: str = "off"      # auto = on in joint mode; off by default (closed loop: more trips)
     uncertainty_k: float = 1.0           # margin = k σ_z
     clearance_buffer_m: float = 0.01     # joint mode: required clearance (eq. 29's sine profile)
     alternating_clearance_m: float = 0.015  # alternating: the same, on the IK bounds (0 = the paper)
