@@ -295,6 +295,13 @@ class _Pages:
 
 def _phase(name: str, obs: Observer, pids: dict[str, int], duration_s: float, pages: _Pages | None,
            lab_pid: int) -> dict:
+    # the supervisor restarts a crashed service: measure the process that runs now
+    restarted = []
+    for k in list(pids):
+        pid = int(obs.status.get(k, {}).get("pid") or pids[k])
+        if pid != pids[k]:
+            restarted.append(k)
+            pids[k] = pid
     dash0 = obs.status.get("dashboard", {}).get("counters", {}).get("scene_updates", math.nan)
     extra = pages.pids(lab_pid) if pages is not None else []
     t0_ticks = {k: _ticks(p) for k, p in pids.items()}
@@ -307,7 +314,9 @@ def _phase(name: str, obs: Observer, pids: dict[str, int], duration_s: float, pa
     dt = time.monotonic() - t0
     cpu = {k: round(100.0 * (_ticks(p) - t0_ticks[k]) / HZ / dt, 1) for k, p in pids.items()}
     out: dict = {"duration_s": round(dt, 1), "load_avg_1min": float(open("/proc/loadavg").read().split()[0]),
-                 "cpu_pct": cpu}
+                 "cpu_pct": cpu, "restarted_before": restarted,
+                 "heartbeat_age_s": {k: round(time.time() - obs.status.get(k, {}).get("_rx", -math.inf), 1)
+                                     for k in SERVICES}}
     if pages is not None and pages.kind == "page":
         out["cpu_pct"]["chromium_all"] = round(100.0 * (sum(_ticks(p) for p in extra) - b0) / HZ / dt, 1)
     ctl = _control_path(obs)
