@@ -388,12 +388,18 @@ def measure(phase_s: float, browsers: int = 3, again: bool = True, warmup_s: flo
         else:
             raise RuntimeError(f"the lab did not come up (heartbeats from {sorted(obs.status)})")
         pids = {s: int(obs.status[s]["pid"]) for s in SERVICES}
+
+        def ph(name: str, clients) -> dict:
+            r = _phase(name, obs, pids, phase_s, clients, up.pid)
+            r["lab_exit_code"] = up.poll()            # None: the lab was running at the phase's end
+            return r
+
         time.sleep(warmup_s)
-        out["browsers_0"] = _phase("browsers_0", obs, pids, phase_s, None, up.pid)
+        out["browsers_0"] = ph("browsers_0", None)
         try:
             wire = _Wire(out["url"], browsers)
             time.sleep(5.0)
-            out[f"wire_{browsers}"] = _phase(f"wire_{browsers}", obs, pids, phase_s, wire, up.pid)
+            out[f"wire_{browsers}"] = ph(f"wire_{browsers}", wire)
             wire.close()
         except Exception as e:  # noqa: BLE001 - one failed phase must not hide the others
             out[f"wire_{browsers}"] = {"error": f"{type(e).__name__}: {e}"[:300]}
@@ -402,7 +408,7 @@ def measure(phase_s: float, browsers: int = 3, again: bool = True, warmup_s: flo
             pages = _Pages(out["url"], browsers)
             out["pages_loaded_s"] = round(time.monotonic() - t, 1)
             time.sleep(10.0)                  # a page that has just loaded first works through its backlog
-            out[f"browsers_{browsers}"] = _phase(f"browsers_{browsers}", obs, pids, phase_s, pages, up.pid)
+            out[f"browsers_{browsers}"] = ph(f"browsers_{browsers}", pages)
         except Exception as e:  # noqa: BLE001 - e.g. a page that never loads on a saturated machine
             out[f"browsers_{browsers}"] = {"error": f"{type(e).__name__}: {e}"[:300]}
         finally:
@@ -411,7 +417,7 @@ def measure(phase_s: float, browsers: int = 3, again: bool = True, warmup_s: flo
                 pages = None
         if again:
             time.sleep(3.0)
-            out["browsers_0_again"] = _phase("browsers_0_again", obs, pids, phase_s, None, up.pid)
+            out["browsers_0_again"] = ph("browsers_0_again", None)
         for s in subs:
             s.undeclare()
     finally:
