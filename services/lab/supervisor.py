@@ -31,15 +31,26 @@ from typing import Callable
 from services.lab import priority as _priority     # here: nothing may be imported between fork and exec
 
 PR_SET_PDEATHSIG = 1
+try:    # resolved here, not in the child: loading a library between fork and exec can deadlock
+    _LIBC = ctypes.CDLL("libc.so.6", use_errno=True)
+except OSError:
+    _LIBC = None
 
 
-def _child_setup(prio: _priority.Priority | None = None) -> None:  # runs in the child between fork and exec
-    try:
-        # SIGKILL, not SIGTERM: a service blocked in zenoh.open (router gone) only sets a flag on
-        # SIGTERM and would outlive a killed supervisor; recordings survive a SIGKILL (mcap recover)
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-    except OSError:
-        pass
+def set_pdeathsig(sig: int, parent: int | None = None) -> None:
+    """Between fork and exec: the child gets ``sig`` when its parent dies (strictly: when the thread
+    that forked it ends).  ``parent``: the pid that forked it; if it died before the prctl took
+    effect, the child was reparented already and signals itself."""
+    if _LIBC is not None:
+        _LIBC.prctl(PR_SET_PDEATHSIG, int(sig))
+    if parent is not None and os.getppid() != parent:
+        os.kill(os.getpid(), sig)
+
+
+def _child_setup(prio: _priority.Priority | None = None, parent: int | None = None) -> None:  # fork..exec
+    # SIGKILL, not SIGTERM: a service blocked in zenoh.open (router gone) only sets a flag on
+    # SIGTERM and would outlive a killed supervisor; recordings survive a SIGKILL (mcap recover)
+    set_pdeathsig(signal.SIGKILL, parent)
     if prio is not None:
         # before exec: every thread the program starts inherits it (numpy's, zenoh's); the child is in
         # a new session (setsid ran already), so its autogroup takes the nice value too.  What is not
@@ -138,7 +149,8 @@ class Supervisor:
             out = c.log
         c.proc = subprocess.Popen(c.spec.argv, env=c.spec.env, cwd=c.spec.cwd, stdin=subprocess.DEVNULL,
                                   stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
-                                  preexec_fn=functools.partial(_child_setup, c.spec.priority), close_fds=True)
+                                  preexec_fn=functools.partial(_child_setup, c.spec.priority, os.getpid()),
+                                  close_fds=True)
         c.started_at = now
         c.next_start = None
         c.history.append(now)
