@@ -31,6 +31,14 @@ def add_arguments(p) -> None:
 
 
 def run(args, cfg) -> int:
+    from services.lab.child import signals_as_exit
+
+    # SIGTERM/SIGHUP (`timeout`, a closed terminal) unwind like Ctrl-C: each stage's cleanup stops what it started
+    with signals_as_exit():
+        return _run(args)
+
+
+def _run(args) -> int:
     names = stages()
     for n in args.only:
         if n not in names:
@@ -43,7 +51,7 @@ def run(args, cfg) -> int:
         t0 = time.perf_counter()
         try:
             res = mod.run(quick=args.quick)
-        except Exception as e:  # noqa: BLE001 - one broken stage must not hide the others
+        except Exception as e:  # noqa: BLE001 - one broken stage must not hide the others (a signal is no Exception)
             res = {"error": f"{type(e).__name__}: {e}"}
         res["wall_s"] = round(time.perf_counter() - t0, 3)
         results["stages"][name] = res

@@ -372,8 +372,10 @@ def _gp_model(tmp: Path) -> Path:
     if cached.exists():
         return cached.resolve()
     out = tmp / "gp-default.json"
+    from services.lab.child import dies_with_parent
+
     r = subprocess.run([sys.executable, "-m", "services.lab.train_default", "--out", str(out)],
-                       capture_output=True, text=True, timeout=600)
+                       capture_output=True, text=True, timeout=600, preexec_fn=dies_with_parent(signal.SIGKILL))
     if r.returncode != 0:
         raise RuntimeError(f"GP training failed: {r.stderr.strip()[-300:]}")
     return out
@@ -420,6 +422,7 @@ def measure(duration_s: float, warmup_s: float = 10.0, extra_sets: list[str] = (
     before/after comparison; the helpers are this one's), ``rig_priority``: the watch's priority
     (default: the rig's under this configuration)."""
     from services.lab import priority
+    from services.lab.child import dies_with_parent
 
     rport = _free_port()
     endpoint = f"tcp/127.0.0.1:{rport}"
@@ -437,8 +440,9 @@ def measure(duration_s: float, warmup_s: float = 10.0, extra_sets: list[str] = (
     env_up = dict(env, PYTHONPATH=str(lab_root or root) + os.pathsep + env.get("PYTHONPATH", ""))
     env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
     load0 = os.getloadavg()
+    # SIGTERM when this process dies, however (SIGKILL included): up then stops its lab cleanly
     up = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env_up,
-                          start_new_session=True, cwd=str(tmp))
+                          start_new_session=True, cwd=str(tmp), preexec_fn=dies_with_parent(signal.SIGTERM))
     lab_cfg = _lab_cfg(extra_sets)
     rig = rig_priority if rig_priority is not None else priority.for_service("acquisition", lab_cfg)
     tap_out, watch_out = tmp / "tap.npz", tmp / "watch.json"
@@ -450,7 +454,7 @@ def measure(duration_s: float, warmup_s: float = 10.0, extra_sets: list[str] = (
         # link to the router would back up and hold up the lab (reliable topics block)
         return subprocess.Popen([sys.executable, "-m", "bench.bench_lab", *argv], env=env, cwd=str(root),
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, start_new_session=True,
-                                preexec_fn=functools.partial(_child_priority, prio))
+                                preexec_fn=dies_with_parent(signal.SIGKILL, functools.partial(_child_priority, prio)))
 
     tap = child(["--tap", endpoint, str(tap_out)], priority.Priority(nice=rig.nice))
     watch = child(["--watch", endpoint, str(watch_out)], rig)

@@ -363,8 +363,11 @@ def measure(phase_s: float, browsers: int = 3, again: bool = True, warmup_s: flo
             "--max-s", str(total)]
     env = dict(os.environ)
     env.pop("SWINGSAFE_LAB_SECRET", None)
+    from services.lab.child import dies_with_parent
+
+    # SIGTERM when this process dies, however (SIGKILL included): up then stops its lab cleanly
     up = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
-                          start_new_session=True, cwd=str(tmp))
+                          start_new_session=True, cwd=str(tmp), preexec_fn=dies_with_parent(signal.SIGTERM))
     obs = Observer()
     session = pages = None
     out: dict = {"phase_s": phase_s, "browsers": browsers, "url": f"http://127.0.0.1:{port}"}
