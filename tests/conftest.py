@@ -1,4 +1,10 @@
-"""Shared fixtures: free ports, an embedded zenoh router in a subprocess, process helpers."""
+"""Shared fixtures: free ports, an embedded zenoh router in a subprocess, process helpers.
+
+The run checks itself: every process a test starts carries ``SWINGSAFE_TEST_RUN=<id>`` in its
+environment (set here at the start of the session, inherited), and one still running when the
+session ends (after a grace of ``LEAK_GRACE_S``) fails the run, named with its command line,
+and is killed so that it does not load the machine for whatever runs next.
+"""
 from __future__ import annotations
 
 import os
@@ -10,6 +16,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+from services.lab.child import dies_with_parent
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "tests" / "artifacts"
@@ -52,6 +60,8 @@ class Proc:
     def __init__(self, args, env=None, **kw):
         e = dict(os.environ)
         e.update(env or {})
+        # SIGKILL with the test process: a helper blocked in zenoh.open would only note a SIGTERM
+        kw.setdefault("preexec_fn", dies_with_parent(signal.SIGKILL))
         self.p = subprocess.Popen(args, env=e, start_new_session=True, stdout=subprocess.PIPE,
                                   stderr=subprocess.STDOUT, text=True, **kw)
 
@@ -88,3 +98,61 @@ def router():
 def artifacts() -> Path:
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     return ARTIFACTS
+
+
+# ---------------------------------------------------------------- nothing a test starts outlives the run
+RUN_ENV = "SWINGSAFE_TEST_RUN"
+LEAK_GRACE_S = 5.0
+RUN_ID = f"{os.getpid()}-{time.time_ns()}"
+# at import, before any test: a nested pytest (a test of this hook) marks its own run, not its parent's
+os.environ[RUN_ENV] = RUN_ID
+
+
+def _ours(pid: int, marker: bytes) -> bool:
+    try:
+        with open(f"/proc/{pid}/environ", "rb") as f:
+            return marker in f.read().split(b"\0")
+    except OSError:
+        return False
+
+
+def started_by_this_run() -> dict[int, str]:
+    """pid → command line of every live process (not this one) marked with this run's id, or below us."""
+    from services.lab.supervisor import _proc_stats, descendants
+
+    marker = f"{RUN_ENV}={RUN_ID}".encode()
+    zombies = {pid for pid, fields in _proc_stats() if fields[0] in "ZX"}
+    mine = set(descendants(os.getpid()))
+    out = {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit() or int(d) == os.getpid() or int(d) in zombies:
+            continue
+        pid = int(d)
+        if pid in mine or _ours(pid, marker):
+            try:
+                with open(f"/proc/{pid}/cmdline", "rb") as f:
+                    cmd = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+            except OSError:
+                continue
+            if "multiprocessing.resource_tracker" not in cmd:   # Python's own: ends with us (a watched pipe)
+                out[pid] = cmd[:200]
+    return out
+
+
+@pytest.fixture(scope="session", autouse=True)
+def no_process_outlives_the_run():
+    """Set up first, so torn down last: after every other fixture has stopped what it started."""
+    yield
+    deadline = time.monotonic() + LEAK_GRACE_S
+    left = started_by_this_run()
+    while left and time.monotonic() < deadline:
+        time.sleep(0.1)
+        left = started_by_this_run()
+    for pid in left:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+    if left:
+        pytest.fail(f"{len(left)} process(es) started by the tests outlived them (killed now):\n"
+                    + "\n".join(f"  pid {p}: {c}" for p, c in sorted(left.items())), pytrace=False)

@@ -9,6 +9,7 @@ import time
 
 import pytest
 
+from services.lab.child import dies_with_parent
 from tests.conftest import free_port
 
 
@@ -32,7 +33,8 @@ def default_gp(tmp_path_factory):
     p = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--services", "prediction",
                           "--set", f"lab.router_port={free_port()}", "--set", f"lab.state_dir={state}",
                           "--max-s", "900"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                         env=env, start_new_session=True)
+                         env=env, start_new_session=True,
+                         preexec_fn=dies_with_parent(signal.SIGTERM))
     lines, ready_s = [], None
     try:
         deadline = t0 + 600          # generous (about 30 s alone); the loop ends at the line it waits for

@@ -16,6 +16,7 @@ import zenoh
 from schemas import topics
 from services.common import service_cmd
 from services.common.errors import UserError
+from services.lab.child import dies_with_parent
 from tests.conftest import free_port
 
 
@@ -45,7 +46,8 @@ class LiveLab:
         env = dict(os.environ)
         env.pop("SWINGSAFE_LAB_SECRET", None)
         self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     env=env, start_new_session=True, cwd=str(tmp))
+                                     env=env, start_new_session=True, cwd=str(tmp),
+                                     preexec_fn=dies_with_parent(signal.SIGTERM))
         self.lines: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()

@@ -12,6 +12,7 @@ import functools
 import json
 import os
 import secrets
+import signal
 import subprocess
 import sys
 import threading
@@ -21,6 +22,7 @@ from pathlib import Path
 import pytest
 
 from services.common.config import Config
+from services.lab.child import dies_with_parent
 from services.lab import priority
 from services.lab.provision import provision
 
@@ -70,7 +72,8 @@ class Child:
         self.log = log
         self._f = open(log, "wb")
         prio = functools.partial(priority.apply, priority.Priority(nice=nice)) if nice is not None else None
-        self.p = subprocess.Popen(args, env=e, cwd=cwd, start_new_session=True, text=pipe, preexec_fn=prio,
+        self.p = subprocess.Popen(args, env=e, cwd=cwd, start_new_session=True, text=pipe,
+                                  preexec_fn=dies_with_parent(signal.SIGKILL, prio),
                                   stdout=subprocess.PIPE if pipe else self._f, stderr=self._f)
 
     def output(self) -> str:

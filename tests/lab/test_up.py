@@ -14,6 +14,7 @@ import pytest
 import zenoh
 
 from schemas.messages import Status
+from services.lab.child import dies_with_parent
 from services.lab.supervisor import descendants
 from tests.conftest import free_port
 
@@ -46,7 +47,8 @@ def up(tmp_path):
                           "--set", "lab.backoff_initial_s=0.2", "--set", "lab.status_hz=5",
                           "--services", "planning,recorder", "--max-s", "400"],
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-                         start_new_session=True)
+                         start_new_session=True,
+                         preexec_fn=dies_with_parent(signal.SIGTERM))
     try:
         yield p, rport, tmp_path / "lab"
     finally:
@@ -145,7 +147,8 @@ def test_up_with_the_lab_configuration_serves_only_authenticated_tls_clients(tmp
     p = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--security", "lab",
                           "--set", f"lab.router_port={rport}", "--set", f"lab.state_dir={state}",
                           "--set", "lab.status_hz=5", "--services", "recorder", "--max-s", "400"],
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+                         preexec_fn=dies_with_parent(signal.SIGTERM))
     try:
         deadline = time.monotonic() + 120
         out = []
@@ -295,7 +298,8 @@ def test_up_prints_the_dashboard_url_and_passcode_once_it_listens_on_the_port_it
                               "--set", "dashboard.host=::1", "--set", f"lab.router_port={rport}",
                               "--set", f"lab.state_dir={tmp_path / 'lab'}", "--services", "dashboard",
                               "--max-s", "240"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                             env=env, start_new_session=True)
+                             env=env, start_new_session=True,
+                         preexec_fn=dies_with_parent(signal.SIGTERM))
         try:
             lines, url, reachable = [], None, None
             deadline = time.monotonic() + 180          # generous: the dashboard starts slowly on a loaded machine
