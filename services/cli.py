@@ -17,6 +17,8 @@ from services.common.errors import UserError
 # command → module implementing it (in the order ``--help`` lists them)
 COMMANDS: dict[str, str] = {
     "up": "services.lab.up_cmd",
+    "status": "services.lab.status_cmd",
+    "stop": "services.lab.stop_cmd",
     "simulate": "services.acquisition.simulate_cmd",
     "train-gp": "services.prediction.train_cmd",
     "eval-gp": "services.prediction.eval_cmd",
@@ -33,6 +35,8 @@ COMMANDS: dict[str, str] = {
 
 FALLBACK_HELP = {
     "up": "run the live lab: embedded router, every service, the dashboard",
+    "status": "show the running lab (services, pids, rates, heartbeats, recorder file, URL)",
+    "stop": "stop the running lab cleanly",
     "simulate": "batch closed-loop session to MCAP",
     "train-gp": "train the swing-phase hip predictor on recorded swings",
     "eval-gp": "forecast accuracy of a GP model on recordings",
