@@ -113,6 +113,9 @@ services:
 
   recorder:
     <<: *swingsafe
+    # after SIGTERM the recorder drains what the bus already delivered (at most 2 s), then writes the
+    # summary and index of a file that may be hours long: more than the other services' 5 s
+    stop_grace_period: 20s
     command: ["service", "recorder", "--config", "/opt/swingsafe/deploy/lab-client.toml",
               "--set", "bus.config_file=/etc/swingsafe/secrets/zenoh-lab-client-recorder.json5",
               "--set", "recorder.dir=/recordings"]

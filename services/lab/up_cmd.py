@@ -77,6 +77,7 @@ def _run_locked(args, cfg, lock, stop_now, stop_at):
                      log_dir=plan.log_dir, on_event=status.event)
     try:
         sup.start()
+        lock.update(children=sup.pids())          # before readiness: who waits for it may read them
         if not wait_port(plan.router_port, 10.0, stop_now.is_set) and not stop_now.is_set():
             raise UserError(f"the embedded router did not start; see {plan.log_dir / 'router.log'}")
         if not stop_now.is_set():
