@@ -58,6 +58,32 @@ class Load(Msg):
     force_n: Annotated[list[float], _f("force [x, y, z] on the foot from the ground, N", min_length=3, max_length=3)]
 
 
+class SensorFrame(Msg):
+    """sensors/frame, 1 kHz: one tick's IMU, LIDAR, encoders and load cell, sampled together.
+
+    What a prosthesis controller reads each tick, and what the live lab sends: one message per
+    tick instead of four.  Its fields are those of Imu, Lidar (``valid`` → ``lidar_valid``),
+    Joints and Load; :func:`schemas.batching.frame_parts` splits it into them.
+    """
+    t: T
+    gyro: Annotated[list[float], _f("angular rate [x, y, z] in the IMU frame, rad/s", min_length=3, max_length=3)]
+    accel: Annotated[list[float], _f("specific force [x, y, z] in the IMU frame, m/s²", min_length=3, max_length=3)]
+    range_m: Annotated[float, _f("measured LIDAR beam length, m (0 when not valid)")]
+    lidar_valid: Annotated[bool, _f("false on LIDAR dropout or out of range")]
+    knee_deg: Annotated[float, _f("knee angle, deg, flexion positive")]
+    knee_vel_dps: Annotated[float, _f("knee velocity, deg/s")]
+    ankle_deg: Annotated[float, _f("ankle angle, deg, dorsiflexion positive")]
+    ankle_vel_dps: Annotated[float, _f("ankle velocity, deg/s")]
+    force_n: Annotated[list[float], _f("force [x, y, z] on the foot from the ground, N", min_length=3, max_length=3)]
+    saturated: Annotated[bool, _f("any IMU axis at its range limit")] = False
+
+
+class SensorBatch(Msg):
+    """sensors/batch, 100 Hz: the frames since the last batch, oldest first (the recorder's full-rate sensors)."""
+    t: Annotated[float, _f("rig time of the newest frame, s")]
+    frames: Annotated[list[SensorFrame], _f("consecutive sensor frames, oldest first")]
+
+
 # ---------------------------------------------------------------- gait and truth
 GaitEventKind = Literal["toe_off", "heel_strike", "toe_strike", "stance_anchor"]
 
@@ -87,6 +113,12 @@ class TruthLeg(Msg):
     ankle_deg: Annotated[float, _f("true ankle angle, deg")]
     grf_n: Annotated[list[float], _f("true ground reaction force on the foot, N", min_length=3, max_length=3)]
     q: Annotated[list[float], _f("true thigh IMU orientation (w, x, y, z)", min_length=4, max_length=4)] = msgspec.field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0])
+
+
+class TruthBatch(Msg):
+    """truth/batch, 100 Hz: the ground-truth samples since the last batch, oldest first."""
+    t: Annotated[float, _f("rig time of the newest sample, s")]
+    samples: Annotated[list[TruthLeg], _f("consecutive truth samples, oldest first")]
 
 
 class TruthTrip(Msg):
@@ -120,6 +152,19 @@ class EstimateLeg(Msg):
     ankle_deg: Annotated[float, _f("encoder ankle angle used, deg")] = 0.0
     lidar_used: Annotated[bool, _f("the LIDAR update was applied at this step")] = False
     sensor_t: Annotated[float, _f("rig time of the newest sensor sample used, s")] = 0.0
+    knee_vel_dps: Annotated[float, _f("encoder knee velocity used, deg/s")] = 0.0
+    ankle_vel_dps: Annotated[float, _f("encoder ankle velocity used, deg/s")] = 0.0
+
+
+class EstimateBatch(Msg):
+    """estimate/batch, 100 Hz: every estimate since the last batch, oldest first.
+
+    The live lab's pose stream: the newest sample is the pose of the tick the batch was sent
+    on, so the planner and the predictor get a fresh pose at the rate they work at, and the
+    recorder every sample at 1 kHz.
+    """
+    t: Annotated[float, _f("rig time of the newest sample, s")]
+    samples: Annotated[list[EstimateLeg], _f("consecutive estimates, oldest first")]
 
 
 # ---------------------------------------------------------------- prediction
@@ -208,7 +253,11 @@ class ParamSet(Msg):
     value: Annotated[Any, _f("new value in configuration units")]
     issued_at: Annotated[float, _f("wall-clock time of the request, s since epoch")]
     session: Annotated[str, _f("dashboard session id")] = ""
-    signature: Annotated[str, _f("hex HMAC-SHA256 of the request by the lab secret")] = ""
+    signature: Annotated[str, _f("hex HMAC-SHA256 of the request by the target service's key")] = ""
+    rig: Annotated[str, _f("rig the request is for (signed)")] = ""
+    target: Annotated[str, _f("service the request is for (signed; its key signs it)")] = ""
+    sender: Annotated[str, _f("who signed it, e.g. the dashboard instance (signed)")] = ""
+    counter: Annotated[int, _f("per-sender counter, strictly increasing (signed; replays refused)")] = 0
 
 
 class ParamAck(Msg):
@@ -239,3 +288,42 @@ class Status(Msg):
     state: Annotated[str, _f("ok, degraded, fallback, error")] = "ok"
     counters: Annotated[dict[str, float], _f("service-specific counters (published counts per topic, rejections, …)")] = msgspec.field(default_factory=dict)
     pid: int = 0
+
+
+class AuditEntry(Msg):
+    """audit/{source}: one line of the always-on audit log (also appended to the state folder's audit.jsonl)."""
+    wall_time: Annotated[float, _f("wall clock, s since epoch")]
+    source: Annotated[str, _f("process that wrote it: dashboard, planning, recorder, cli, ...")]
+    event: Annotated[str, _f("login, login_failed, logout, idle_logout, lockout, param_set, record_start, "
+                             "record_stop, role_change, user_add, user_revoke, origin_refused")]
+    ok: Annotated[bool, _f("accepted (true) or refused (false)")] = True
+    reason: Annotated[str, _f("why refused, or what happened")] = ""
+    actor: Annotated[str, _f("account name (or 'passcode' in demo mode, or the request's sender)")] = ""
+    role: Annotated[str, _f("the actor's role at the time")] = ""
+    address: Annotated[str, _f("source address of the browser")] = ""
+    rig: str = ""
+    key: Annotated[str, _f("parameter key, for param_set")] = ""
+    old: Annotated[Any, _f("value before, for param_set")] = None
+    new: Annotated[Any, _f("value asked for (refused) or in force after (accepted)")] = None
+    request_id: str = ""
+
+
+# ---------------------------------------------------------------- recorder (recorded with a schema too)
+class RecorderState(Msg):
+    """recorder/state, on change and 2 Hz: what the recorder is doing (``recorder/control`` is a ParamSet)."""
+    recording: bool = False
+    session: str = ""
+    notes: str = ""
+    path: Annotated[str, _f("file being written (or the last one)")] = ""
+    messages: Annotated[int, _f("messages written to it")] = 0
+    bytes: Annotated[int, _f("its size on disk, bytes")] = 0
+    started_wall: Annotated[float, _f("wall clock at start, s since epoch")] = 0.0
+    error: str = ""
+    last_request: Annotated[str, _f("request_id of the last control request")] = ""
+    last_ok: bool = True
+    last_reason: str = ""
+    wall_time: Annotated[float, _f("wall clock, s since epoch")] = 0.0
+
+
+class RawJson(Msg):
+    """A key outside the topic map, recorded as received: any JSON object."""

@@ -1,7 +1,9 @@
 """The recorder service: every topic of one rig (or of all rigs) into MCAP (recordings/README.md).
 
-* Raw subscription on ``swingsafe/{rig}/**`` (``recorder.all_rigs``: ``swingsafe/*/**``); payloads are
-  written as received (no decode, no re-encode), one channel per key, one JSON Schema per type.
+* Raw subscriptions on every recorded topic of ``swingsafe/{rig}`` (``recorder.all_rigs``: of every rig),
+  :func:`schemas.topics.recorded_names`: each group of the topic map whole, but ``sensors/frame``, whose
+  frames ``sensors/batch`` holds; payloads are written as received (no decode, no re-encode), one
+  channel per key, one JSON Schema per type.
 * **Loss bound.** The open chunk is handed to the OS at least every ``recorder.max_loss_s`` (on a
   write, and on the heartbeat when the bus is quiet), so a SIGKILL loses at most the newest
   ``max(recorder.max_loss_s, heartbeat period + 0.05 s)`` of messages; the rest is readable and
@@ -104,7 +106,9 @@ class RecorderNode(Node):
         self._state_pub = self.publisher("recorder/state")
         self._last = ("", True, "")
         self.started_wall = 0.0
-        self.subscribe_raw(self.pattern, self.on_sample)
+        root = f"{topics.ROOT}/*" if self.all_rigs else f"{topics.ROOT}/{self.rig}"
+        for name in topics.recorded_names():
+            self.subscribe_raw(f"{root}/{name}", self.on_sample)
         if c["recorder.autostart"] or c["recorder.out"]:
             self.start(c["recorder.session"], c["recorder.notes"], c["recorder.out"] or None)
 
@@ -177,7 +181,11 @@ class RecorderNode(Node):
             reason = f"unknown recorder command {cmd!r}; expected start, stop or status"
         if reason:
             self._reject(rid, reason)
+            self._audit_control(req, cmd, False, reason)
             return
+        if cmd in ("start", "stop"):
+            # audited once the command has run: what the recorder did, or why not (already recording, ...)
+            self._audit_after = (req, cmd)
         if cmd == "start":
             if self.writer is not None:
                 self._announce(ok=False, reason=f"already recording to {self.path}", request_id=rid)
@@ -190,6 +198,14 @@ class RecorderNode(Node):
             self.stop(request_id=rid)
         else:
             self._announce(ok=True, request_id=rid)
+
+    def _audit_control(self, req, cmd, ok: bool, reason: str) -> None:
+        if self.audit is None:
+            return
+        self.audit.record("record_start" if cmd == "start" else "record_stop" if cmd == "stop" else "record_control",
+                          ok=ok, reason=reason or (f"recording to {self.path}" if cmd == "start" else f"saved {self.path}"),
+                          actor=f"{req.sender}:{req.session}"[:200], request_id=str(req.request_id)[:64],
+                          new=req.value if isinstance(req.value, dict) else None)
 
     def _reject(self, rid: str, reason: str) -> None:
         self.control_rejected += 1
@@ -257,6 +273,10 @@ class RecorderNode(Node):
     def _announce(self, ok: bool = True, reason: str = "", request_id: str | None = None) -> None:
         if request_id is not None:
             self._last = (request_id, ok, reason)
+        pending = getattr(self, "_audit_after", None)
+        if pending is not None and request_id == pending[0].request_id:
+            self._audit_after = None
+            self._audit_control(pending[0], pending[1], ok, reason)
         rid, lok, lreason = self._last
         try:
             size = os.path.getsize(self.path) if self.writer is not None else 0
