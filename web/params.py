@@ -23,5 +23,18 @@ PARAMS = [
           "(nothing outside it is opened)", service=_S),
     Param("dashboard.max_login_failures", 5, "", "wrong passcodes in a row before a browser is locked out "
           "for dashboard.lockout_s", 1, 100, service=_S),
-    Param("dashboard.lockout_s", 30.0, "s", "lockout after too many wrong passcodes", 0.0, 3600.0, service=_S),
+    Param("dashboard.lockout_s", 30.0, "s", "lockout after too many wrong passcodes or passwords (per account "
+          "and per source address; survives reconnects and restarts)", 0.0, 3600.0, service=_S),
+    Param("dashboard.idle_timeout_s", 900.0, "s", "a logged-in browser without a steering action or login for "
+          "this long is logged out (0 = never)", 0.0, 86400.0, service=_S),
+    Param("dashboard.state_dir", "", "", "the lab's state folder (accounts users.json, lockout.json, audit.jsonl, "
+          "request counters); empty = $SWINGSAFE_STATE_DIR or recordings/.lab", service=_S),
+    Param("dashboard.sender", "", "", "name this dashboard signs its requests with (services keep a counter per "
+          "sender); empty = dashboard@RIG", service=_S),
+    Param("dashboard.allowed_hosts", "", "", "extra Host names the page may be reached by (localhost, 127.0.0.1, "
+          "::1 and dashboard.host always; * = any): defends against DNS rebinding", service=_S),
+    Param("dashboard.allowed_origins", "", "", "extra Origins whose pages may open the websocket, e.g. "
+          "https://dash.lab.example:8443 (the page's own origin always may)", service=_S),
+    Param("dashboard.trusted_proxies", "", "", "addresses/networks of proxies whose X-Forwarded-For names the "
+          "browser's address (lockout and audit per source address)", service=_S),
 ]

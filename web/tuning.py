@@ -84,10 +84,15 @@ class _Pending:
 
 class Tuning:
     def __init__(self, roles, publish: Callable[[str, Any], None], secret: bytes | None,
-                 clock=time.monotonic):
+                 clock=time.monotonic, sign: Callable[..., Any] | None = None,
+                 audit: Callable[[int, str, Any, str], None] | None = None):
         self.roles = roles
         self.publish = publish            # publish(service, ParamSet)
         self.secret = secret
+        # sign(key, value, client_id, target) -> ParamSet (the dashboard's Signer: rig, sender, counter)
+        self.sign = sign or (lambda key, value, cid, target: lab_auth.make_request(
+            key, value, secret, session=str(cid), target=target))
+        self.audit = audit or (lambda cid, key, value, why: None)    # a change refused here, before signing
         self.clock = clock
         self.groups = tunable_groups()
         self.params = {p.key: p for ps in self.groups.values() for p in ps}
@@ -181,6 +186,7 @@ class Tuning:
             return "unknown key"
         if not self.roles.is_clinician(client_id):
             self.refused_locally += 1
+            self.audit(client_id, key, typed, "the clinician role is needed to change parameters")
             self._tell(client_id, f"**{key}**: refused — the clinician passcode is needed to change parameters")
             self._show(key, only=client_id)
             return "refused: not clinician"
@@ -193,7 +199,7 @@ class Tuning:
             self._tell(client_id, f"**{key}** = {_md(fmt(value))} is already in force")
             self._show(key, only=client_id)
             return "unchanged"
-        req = lab_auth.make_request(key, value, self.secret, session=str(client_id))
+        req = self.sign(key, value, client_id, p.owner)
         self.pending[req.request_id] = _Pending(client_id, key, value, self.clock())
         self.publish(p.owner, req)
         self.sent += 1

@@ -26,7 +26,8 @@ import numpy as np
 
 from schemas import topics
 from schemas.messages import ParamAck, ParamSet, ParamState, Status
-from services.common.auth import RequestVerifier, lab_secret
+from services.common.audit import AuditLog
+from services.common.auth import RequestVerifier
 from services.common.config import Config, ConfigError
 
 
@@ -50,7 +51,10 @@ class Node:
         self.tick_errors = 0
         self.last_error = ""
         self._pubs: dict[tuple[str, str | None], Any] = {}
-        self.verifier = verifier or RequestVerifier(lab_secret())
+        # this service's own key (derived from the lab secret, or its key file) and its request
+        # counters in the lab's state folder, so a replay is refused after a restart too
+        self.verifier = (verifier or RequestVerifier.for_service(self.name, self.rig)).bind(self.name, self.rig)
+        self.audit: AuditLog | None = None        # set by start_params (live); batch mode keeps none
         self._params_pub = None
 
     # ---------------------------------------------------------- for subclasses
@@ -118,13 +122,20 @@ class Node:
         return ParamState(service=self.name, values=self.owned_params(), ack=ack, wall_time=time.time())
 
     def start_params(self) -> None:
+        audit_pub = self.bus.publisher(f"audit/{self.name}")
+        self.audit = AuditLog(self.name, rig=self.rig, publish=audit_pub.put)
         self._params_pub = self.bus.publisher(f"params/{self.name}")
         self.subscribe(f"params/{self.name}/set", self.handle_param_set)
         self._params_pub.put(self.param_state())
 
     def handle_param_set(self, req: ParamSet) -> ParamAck:
-        """Verify who asked, then validate and apply: a refused request changes nothing."""
+        """Verify who asked, then validate and apply: a refused request changes nothing.
+
+        Every request, accepted or refused, goes to the audit trail with the value before and
+        after, the signed sender and session (the dashboard puts the account name there)."""
         reason = self.verifier.check(req)
+        known = req.key in self.cfg._reg
+        old = self.cfg[req.key] if known else None
         value = None
         if not reason:
             try:
@@ -136,9 +147,13 @@ class Node:
             except ConfigError as e:
                 reason = str(e)
         ack = ParamAck(request_id=req.request_id, key=req.key, ok=not reason, reason=reason,
-                       value=self.cfg[req.key] if req.key in self.cfg._reg else None)
+                       value=self.cfg[req.key] if known else None)
         if reason:
             self.log.warning("refused parameter %s=%r: %s", req.key, req.value, reason)
+        if self.audit is not None:
+            self.audit.record("param_set", ok=not reason, reason=reason or "applied", key=str(req.key)[:200],
+                              old=old, new=value if not reason else req.value, actor=f"{req.sender}:{req.session}"[:200],
+                              request_id=str(req.request_id)[:64])
         if self._params_pub is not None:
             self._params_pub.put(self.param_state(ack))
         return ack
