@@ -202,3 +202,16 @@ def test_deferred_children_start_only_when_asked():
     finally:
         codes = sup.stop(2.0)
     assert codes == {"now": -signal.SIGTERM, "later": -signal.SIGTERM}
+
+
+def test_a_child_whose_parent_died_before_its_death_signal_was_set_signals_itself():
+    """The race PR_SET_PDEATHSIG alone misses: the parent gone between fork and prctl (here: the child is
+    told its parent is pid 1, so it finds itself reparented already)."""
+    import functools
+
+    from services.lab.supervisor import set_pdeathsig
+
+    p = subprocess.Popen(SLEEPER, preexec_fn=functools.partial(set_pdeathsig, signal.SIGKILL, 1))
+    assert p.wait(30) == -signal.SIGKILL
+    ok = subprocess.Popen([PY, "-c", "pass"], preexec_fn=functools.partial(set_pdeathsig, signal.SIGKILL, os.getpid()))
+    assert ok.wait(30) == 0
