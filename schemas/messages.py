@@ -58,6 +58,32 @@ class Load(Msg):
     force_n: Annotated[list[float], _f("force [x, y, z] on the foot from the ground, N", min_length=3, max_length=3)]
 
 
+class SensorFrame(Msg):
+    """sensors/frame, 1 kHz: one tick's IMU, LIDAR, encoders and load cell, sampled together.
+
+    What a prosthesis controller reads each tick, and what the live lab sends: one message per
+    tick instead of four.  Its fields are those of Imu, Lidar (``valid`` → ``lidar_valid``),
+    Joints and Load; :func:`schemas.batching.frame_parts` splits it into them.
+    """
+    t: T
+    gyro: Annotated[list[float], _f("angular rate [x, y, z] in the IMU frame, rad/s", min_length=3, max_length=3)]
+    accel: Annotated[list[float], _f("specific force [x, y, z] in the IMU frame, m/s²", min_length=3, max_length=3)]
+    range_m: Annotated[float, _f("measured LIDAR beam length, m (0 when not valid)")]
+    lidar_valid: Annotated[bool, _f("false on LIDAR dropout or out of range")]
+    knee_deg: Annotated[float, _f("knee angle, deg, flexion positive")]
+    knee_vel_dps: Annotated[float, _f("knee velocity, deg/s")]
+    ankle_deg: Annotated[float, _f("ankle angle, deg, dorsiflexion positive")]
+    ankle_vel_dps: Annotated[float, _f("ankle velocity, deg/s")]
+    force_n: Annotated[list[float], _f("force [x, y, z] on the foot from the ground, N", min_length=3, max_length=3)]
+    saturated: Annotated[bool, _f("any IMU axis at its range limit")] = False
+
+
+class SensorBatch(Msg):
+    """sensors/batch, 100 Hz: the frames since the last batch, oldest first (the recorder's full-rate sensors)."""
+    t: Annotated[float, _f("rig time of the newest frame, s")]
+    frames: Annotated[list[SensorFrame], _f("consecutive sensor frames, oldest first")]
+
+
 # ---------------------------------------------------------------- gait and truth
 GaitEventKind = Literal["toe_off", "heel_strike", "toe_strike", "stance_anchor"]
 
@@ -87,6 +113,12 @@ class TruthLeg(Msg):
     ankle_deg: Annotated[float, _f("true ankle angle, deg")]
     grf_n: Annotated[list[float], _f("true ground reaction force on the foot, N", min_length=3, max_length=3)]
     q: Annotated[list[float], _f("true thigh IMU orientation (w, x, y, z)", min_length=4, max_length=4)] = msgspec.field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0])
+
+
+class TruthBatch(Msg):
+    """truth/batch, 100 Hz: the ground-truth samples since the last batch, oldest first."""
+    t: Annotated[float, _f("rig time of the newest sample, s")]
+    samples: Annotated[list[TruthLeg], _f("consecutive truth samples, oldest first")]
 
 
 class TruthTrip(Msg):
@@ -120,6 +152,19 @@ class EstimateLeg(Msg):
     ankle_deg: Annotated[float, _f("encoder ankle angle used, deg")] = 0.0
     lidar_used: Annotated[bool, _f("the LIDAR update was applied at this step")] = False
     sensor_t: Annotated[float, _f("rig time of the newest sensor sample used, s")] = 0.0
+    knee_vel_dps: Annotated[float, _f("encoder knee velocity used, deg/s")] = 0.0
+    ankle_vel_dps: Annotated[float, _f("encoder ankle velocity used, deg/s")] = 0.0
+
+
+class EstimateBatch(Msg):
+    """estimate/batch, 100 Hz: every estimate since the last batch, oldest first.
+
+    The live lab's pose stream: the newest sample is the pose of the tick the batch was sent
+    on, so the planner and the predictor get a fresh pose at the rate they work at, and the
+    recorder every sample at 1 kHz.
+    """
+    t: Annotated[float, _f("rig time of the newest sample, s")]
+    samples: Annotated[list[EstimateLeg], _f("consecutive estimates, oldest first")]
 
 
 # ---------------------------------------------------------------- prediction
@@ -261,3 +306,24 @@ class AuditEntry(Msg):
     old: Annotated[Any, _f("value before, for param_set")] = None
     new: Annotated[Any, _f("value asked for (refused) or in force after (accepted)")] = None
     request_id: str = ""
+
+
+# ---------------------------------------------------------------- recorder (recorded with a schema too)
+class RecorderState(Msg):
+    """recorder/state, on change and 2 Hz: what the recorder is doing (``recorder/control`` is a ParamSet)."""
+    recording: bool = False
+    session: str = ""
+    notes: str = ""
+    path: Annotated[str, _f("file being written (or the last one)")] = ""
+    messages: Annotated[int, _f("messages written to it")] = 0
+    bytes: Annotated[int, _f("its size on disk, bytes")] = 0
+    started_wall: Annotated[float, _f("wall clock at start, s since epoch")] = 0.0
+    error: str = ""
+    last_request: Annotated[str, _f("request_id of the last control request")] = ""
+    last_ok: bool = True
+    last_reason: str = ""
+    wall_time: Annotated[float, _f("wall clock, s since epoch")] = 0.0
+
+
+class RawJson(Msg):
+    """A key outside the topic map, recorded as received: any JSON object."""

@@ -1,10 +1,13 @@
 """The acquisition service: the simulated rig (or a recording) on the bus.
 
 Each tick (1 ms of rig time) it advances :class:`RigSimulator` with the swing
-command and publishes ``sensors/imu``, ``sensors/lidar``, ``sensors/joints``,
-``sensors/load`` and ``truth/leg``, plus ``gait/events`` and ``truth/trips`` as
-they happen.  The controller of each swing (``rig.controller``; ``ab`` draws
-it during stance) travels in the ``toe_off`` event, so the planner knows it.
+command and publishes the tick's sensors as one ``sensors/frame`` (for the
+estimator), and every 10 ms the ticks' frames and ground truth as
+``sensors/batch`` and ``truth/batch``; ``gait/events`` and ``truth/trips`` go
+out as they happen, each event after a flush of both batches, so that every
+sample before an event reaches its consumers first.  The controller of each
+swing (``rig.controller``; ``ab`` draws it during stance) travels in the
+``toe_off`` event, so the planner knows it.
 
 Commands come from ``plan/trajectory`` for the current swing.  Until the
 first plan of a swing arrives, and whenever a plan is missing for longer than
@@ -16,7 +19,8 @@ source, passes the rig's :class:`~services.planning.safety.CommandLimiter`.
 
 With ``acquisition.source = replay`` it publishes the rig topics of a
 recording instead (sensors, truth, events, trips), one millisecond of
-recorded rig time per tick.
+recorded rig time per tick, in the same messages (a recording made before
+frames has its per-sample sensor messages assembled into frames).
 """
 from __future__ import annotations
 
@@ -25,12 +29,14 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.messages import GaitEvent, Imu, Joints, Lidar, Load, PlanTrajectory, TruthLeg, TruthTrip
+from schemas.batching import SENSOR_PARTS, FrameAssembler
+from schemas.messages import GaitEvent, PlanTrajectory, SensorBatch, SensorFrame, TruthBatch, TruthLeg, TruthTrip
 from services.acquisition.gait_model import GaitModel, GaitParams
 from services.acquisition.rig import DT, RigParams, RigSimulator
 from services.acquisition.sensors import SensorParams, SensorSuite
 from services.acquisition.trip_elicitation import ElicitationParams, TripElicitation
 from services.acquisition.user_gait_csv import CsvGait
+from services.common.batcher import Batcher
 from services.common.errors import UserError
 from services.common.leg_model import LegParams, rot_to_quat
 from services.common.runtime import Node
@@ -38,8 +44,10 @@ from services.planning.minjerk import MinJerkPlanner
 from services.planning.safety import CommandLimiter
 from services.planning.spline import PiecewiseQuintic
 
-RIG_TOPICS = ("sensors/imu", "sensors/lidar", "sensors/joints", "sensors/load", "truth/leg",
-              "gait/events", "truth/trips")
+RIG_TOPICS = ("sensors/frame", "sensors/batch", "truth/batch", "gait/events", "truth/trips")
+# what a replay reads: frames, truth samples (the batches' contents) and events; the v1 sensor topics
+# of recordings made before frames
+REPLAY_TOPICS = ("sensors/frame", "truth/leg", "gait/events", "truth/trips") + SENSOR_PARTS
 R2D = 180.0 / math.pi
 PLAN_GRID_S = 0.001
 
@@ -81,6 +89,8 @@ class AcquisitionNode(Node):
     def setup(self) -> None:
         self.pubs = {t: self.publisher(t) for t in RIG_TOPICS}
         self.published = {t: 0 for t in RIG_TOPICS}
+        self.sensor_batch = Batcher(self.pubs["sensors/batch"], lambda t, fs: SensorBatch(t=t, frames=fs))
+        self.truth_batch = Batcher(self.pubs["truth/batch"], lambda t, ss: TruthBatch(t=t, samples=ss))
         self.replay = None
         if self.cfg["acquisition.source"] == "replay":
             self._setup_replay()
@@ -104,6 +114,8 @@ class AcquisitionNode(Node):
         self._q_TI = [float(x) for x in rot_to_quat(self.sim.model.R_TI)]
 
     def counters(self) -> dict[str, float]:
+        self.published["sensors/batch"] = self.sensor_batch.sent
+        self.published["truth/batch"] = self.truth_batch.sent
         c = {f"published.{t}": float(n) for t, n in self.published.items()}
         if self.replay is None:
             c.update({"plans": self.n_plans, "fallbacks": self.n_fallbacks, "bad_plans": self.n_bad_plans,
@@ -191,34 +203,42 @@ class AcquisitionNode(Node):
         sim.step(self._command)
         r = self.reading = self.sensors.sample(sim)
         t = sim.t
-        P = self.pubs
-        P["sensors/imu"].put(Imu(t=t, gyro=r.gyro, accel=r.accel, saturated=r.saturated))
-        P["sensors/lidar"].put(Lidar(t=t, range_m=r.range_m, valid=r.lidar_valid))
-        P["sensors/joints"].put(Joints(t=t, knee_deg=r.knee_deg, knee_vel_dps=r.knee_vel_dps,
-                                       ankle_deg=r.ankle_deg, ankle_vel_dps=r.ankle_vel_dps))
-        P["sensors/load"].put(Load(t=t, force_n=r.force_n))
+        self._frame(SensorFrame(t=t, gyro=r.gyro, accel=r.accel, saturated=r.saturated, range_m=r.range_m,
+                                lidar_valid=r.lidar_valid, knee_deg=r.knee_deg, knee_vel_dps=r.knee_vel_dps,
+                                ankle_deg=r.ankle_deg, ankle_vel_dps=r.ankle_vel_dps, force_n=r.force_n))
         pts = sim.points
         h = 0.5 * sim.thigh
         qw, qy = math.cos(h), -math.sin(h)     # R_y(−θh)
         a = self._q_TI
         q = [qw * a[0] - qy * a[2], qw * a[1] - qy * a[3], qw * a[2] + qy * a[0], qw * a[3] + qy * a[1]]
-        P["truth/leg"].put(TruthLeg(
+        self.truth_batch.add(TruthLeg(
             t=t, phase=sim.phase, swing=sim.swing_index, controller=sim.controller,
             hip=pts["hip"], knee=pts["knee"], ankle=pts["ankle"], heel=pts["heel"], toe=pts["toe"],
             thigh_angle_deg=sim.thigh * R2D, hip_height_m=pts["hip"][2], knee_deg=sim.knee * R2D,
             ankle_deg=sim.ankle * R2D, grf_n=sim.grf, q=q))
         events, trips = sim.drain()
         for e in events:
-            P["gait/events"].put(GaitEvent(t=e.t, kind=e.kind, swing=e.swing, controller=e.controller))
-            self.published["gait/events"] += 1
+            self._event(GaitEvent(t=e.t, kind=e.kind, swing=e.swing, controller=e.controller))
         for tr in trips:
-            P["truth/trips"].put(TruthTrip(t=tr.t, swing=tr.swing, controller=tr.controller, kind=tr.kind,
-                                           point=tr.point, impulse_ns=tr.impulse_ns,
-                                           position=[float(x) for x in tr.position]))
-            self.published["truth/trips"] += 1
-        for k in ("sensors/imu", "sensors/lidar", "sensors/joints", "sensors/load", "truth/leg"):
-            self.published[k] += 1
+            self._trip(TruthTrip(t=tr.t, swing=tr.swing, controller=tr.controller, kind=tr.kind,
+                                 point=tr.point, impulse_ns=tr.impulse_ns, position=[float(x) for x in tr.position]))
         self.last_t = t
+
+    # ------------------------------------------------------------ what goes out
+    def _frame(self, f: SensorFrame) -> None:
+        self.pubs["sensors/frame"].put(f)
+        self.published["sensors/frame"] += 1
+        self.sensor_batch.add(f)
+
+    def _event(self, ev: GaitEvent) -> None:
+        self.sensor_batch.flush()
+        self.truth_batch.flush()
+        self.pubs["gait/events"].put(ev)
+        self.published["gait/events"] += 1
+
+    def _trip(self, tr: TruthTrip) -> None:
+        self.pubs["truth/trips"].put(tr)
+        self.published["truth/trips"] += 1
 
     # ------------------------------------------------------------ replay source
     def _setup_replay(self) -> None:
@@ -227,7 +247,9 @@ class AcquisitionNode(Node):
         path = self.cfg["acquisition.replay_file"]
         if not path or not Path(path).exists():
             raise UserError(f"acquisition.replay_file: {path!r} is not a recording")
-        self.replay = iter(mcap_io.read_messages([path], topics=list(RIG_TOPICS)))
+        self.replay = iter(mcap_io.read_messages([path], topics=list(REPLAY_TOPICS)))
+        self._assembler = FrameAssembler()
+        self._frames_seen = False           # frames in the recording: their v1 parts are not needed
         self._pending = None
         self._t_replay = None
         self.sim = None
@@ -244,12 +266,28 @@ class AcquisitionNode(Node):
         self._t_replay += DT
         while self._pending is not None:
             name, msg = self._pending[1], self._pending[2]
-            if float(getattr(msg, "t", 0.0)) > self._t_replay + 1e-9:
+            t = float(getattr(msg, "t", 0.0))
+            if t > self._t_replay + 1e-9:
                 break
-            if name in self.pubs:
-                self.pubs[name].put(msg)
-                self.published[name] += 1
-                self.last_t = float(getattr(msg, "t", self.last_t))
+            if name in SENSOR_PARTS:
+                # a recording made before frames: its four per-sample messages make each frame
+                msg = None if self._frames_seen else self._assembler.add(name, msg)
+                name = "sensors/frame"
+            elif name == "sensors/frame":
+                self._frames_seen = True
+            if msg is None:
+                pass
+            elif name == "sensors/frame":
+                self._frame(msg)
+            elif name == "truth/leg":
+                self.truth_batch.add(msg)
+            elif name == "gait/events":
+                self._event(msg)
+            elif name == "truth/trips":
+                self._trip(msg)
+            self.last_t = max(t, self.last_t) if not math.isnan(self.last_t) else t
             self._pending = next(self.replay, None)
         if self._pending is None and self.state != "done":
+            self.sensor_batch.flush()
+            self.truth_batch.flush()
             self.set_state("done", "replay finished")

@@ -41,6 +41,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer  # recover() only
 
 from schemas.export import schema_name, schema_text
+from schemas import batching
 from schemas.topics import split_key, type_for
 from services.common.errors import UserError
 
@@ -640,6 +641,10 @@ def _file_batches(path, topics: set[str] | None, decode: bool, stats: ReadStats,
     channels: dict[int, tuple[str, str, str, Any]] = {}   # wanted channel id → key, rig, topic, decoder
     keep: set[int] = set()
     prefixes = tuple(t[:-1] for t in topics if t.endswith("*")) if topics else ()
+    # the names :func:`batching.expand` gives (a pattern such as ``sensors/*``: every sample part)
+    want = set(topics) if topics is not None and not prefixes else None
+    if topics is not None:
+        topics = batching.sources(topics)     # a v1 per-sample topic is read from its batch
     n = 0
     undec = stats.undecodable
     errors = (msgspec.DecodeError, msgspec.ValidationError, UnicodeDecodeError)
@@ -671,6 +676,13 @@ def _file_batches(path, topics: set[str] | None, decode: bool, stats: ReadStats,
                     obj = ch[3].decode(data)
                 except errors:
                     undec[ch[0]] = undec.get(ch[0], 0) + 1
+                    continue
+                if batching.is_batch(ch[2]):
+                    # each sample at its own time: the batch was logged when its newest sample was
+                    t_new = obj.t
+                    for name, part in batching.expand(ch[2], obj, want):
+                        add((lt - round((t_new - part.t) * 1e9), i, n, ch[1], name, part))
+                        n += 1
                     continue
             else:
                 obj = bytes(data)

@@ -1,18 +1,14 @@
 """The estimation service: a thin shell around :class:`~services.estimation.runner.EstimationRunner`.
 
-Subscribes to the four sensor topics and ``gait/events``; publishes
-``estimate/leg`` once per completed 1 kHz sample set, stamped with the
-sample's rig time (``t`` = ``sensor_t``).  Every ``ekf.*`` key with
-``tunable=True`` is live-tunable (noises, gates, load thresholds, and
-``ekf.use_lidar`` to switch the LIDAR update off and on).  The heartbeat
-carries the EKF's counters (rejections, gated innovations, divergences,
+Subscribes to ``sensors/frame`` (one tick's IMU, LIDAR, encoders and load cell) and
+``gait/events``; steps the EKF on each frame as it arrives and sends the estimates as
+``estimate/batch``, 10 samples at 100 Hz on the rig's 10 ms grid (the newest sample is the
+tick's own pose, stamped with its rig time, ``t`` = ``sensor_t``), and at each gait event, so
+that the planner and the predictor get a fresh pose at the rate they work at and the
+recorder every sample.  Every ``ekf.*`` key with ``tunable=True`` is live-tunable (noises,
+gates, load thresholds, and ``ekf.use_lidar`` to switch the LIDAR update off and on).  The
+heartbeat carries the EKF's counters (rejections, gated innovations, divergences,
 re-initialisations), the step time p50 / p99 in µs, and the degraded episodes.
-
-Per message the work is one dictionary insert; a sample set is stepped as soon
-as it is complete.  When the bus already holds more input (the service fell
-behind), an incomplete set waits for it instead of being stepped without its
-missing topic, and the sets are then stepped as one batch, every sample in time
-order (``EstimationRunner`` ``hold``).
 
 A diverged EKF makes the state ``degraded`` until it re-initialises at the next
 stance: one *episode*.  Each episode is logged once, with the episode count,
@@ -26,6 +22,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from schemas.messages import EstimateBatch, GaitEvent, SensorFrame
+from services.common.batcher import Batcher
 from services.common.runtime import Node
 from services.estimation.runner import EstimationRunner
 
@@ -38,7 +36,7 @@ class EstimationNode(Node):
 
     def setup(self) -> None:
         self.runner = EstimationRunner(self.cfg)
-        self.pub = self.publisher("estimate/leg")
+        self.batch = Batcher(self.publisher("estimate/batch"), lambda t, ss: EstimateBatch(t=t, samples=ss))
         self.published = 0
         self.degraded_episodes = 0
         self.degraded_samples = 0
@@ -46,21 +44,20 @@ class EstimationNode(Node):
         self._degraded = False
         self._episode_steps0 = 0
         self._last_log_t = -math.inf
-        self._backlog = getattr(self.bus, "backlog", None)
-        for name in ("sensors/imu", "sensors/lidar", "sensors/joints", "sensors/load"):
-            self.subscribe(name, self.on_sensor)
-        self.subscribe("gait/events", self.runner.on_event)
+        self.subscribe("sensors/frame", self.on_frame)
+        self.subscribe("gait/events", self.on_event)
 
-    def on_sensor(self, m) -> None:
-        backlog = self._backlog
-        out = self.runner.on_message(m, hold=backlog is not None and backlog() > 0)
-        if out:
-            put = self.pub.put
-            for e in out:
-                put(e)
-            self.published += len(out)
+    def on_frame(self, f: SensorFrame) -> None:
+        e = self.runner.on_frame(f)
+        if e is not None:
+            self.published += 1
+            self.batch.add(e)
         if self.runner.ekf.diverged != self._degraded:
-            self._episode(m.t)
+            self._episode(f.t)
+
+    def on_event(self, ev: GaitEvent) -> None:
+        self.batch.flush()
+        self.runner.on_event(ev)
 
     def _episode(self, t: float) -> None:
         """A degraded episode starts (the EKF diverged) or ends (it re-initialised)."""
@@ -91,6 +88,7 @@ class EstimationNode(Node):
     def counters(self) -> dict[str, float]:
         c = self.runner.counters()
         c["published.estimate/leg"] = float(self.published)
+        c["published.estimate/batch"] = float(self.batch.sent)
         running = self.runner.ekf.counters["steps"] - self._episode_steps0 if self._degraded else 0
         c["degraded_episodes"] = float(self.degraded_episodes)
         c["degraded_samples"] = float(self.degraded_samples + running)

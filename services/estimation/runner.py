@@ -1,4 +1,8 @@
-"""Message-level driver of :class:`LegEKF`: assembles each 1 kHz sample set and steps the filter.
+"""Message-level driver of :class:`LegEKF`: steps the filter on each 1 kHz sample set.
+
+The live lab sends a tick's sensors as one ``sensors/frame`` (:meth:`EstimationRunner.on_frame`:
+complete by construction, stepped at once).  Recordings made before frames, and anything
+that sends the four v1 sensor topics, go through the set assembly below.
 
 Used by the service (:mod:`services.estimation.node`) and by the offline
 re-estimation (:mod:`services.estimation.offline`), so both treat a recording
@@ -33,7 +37,7 @@ from typing import Mapping
 
 import numpy as np
 
-from schemas.messages import EstimateLeg, GaitEvent, Imu, Joints, Lidar, Load
+from schemas.messages import EstimateLeg, GaitEvent, Imu, Joints, Lidar, Load, SensorFrame
 from services.common.leg_model import LegModel
 from services.estimation.ekf import EKFParams, Estimate, LegEKF, StanceDetector, ekf_leg_params
 
@@ -41,15 +45,16 @@ RAD = math.pi / 180.0
 DEG = 180.0 / math.pi
 
 
-def to_message(e: Estimate, sensor_t: float) -> EstimateLeg:
-    """The ``estimate/leg`` message of one step (degrees, lists)."""
+def to_message(e: Estimate, sensor_t: float, knee_vel_dps: float = 0.0, ankle_vel_dps: float = 0.0) -> EstimateLeg:
+    """The ``estimate/leg`` message of one step (degrees, lists); the encoder velocities pass through."""
     p = e.points
     return EstimateLeg(
         t=sensor_t, q=e.q.tolist(), p=e.p.tolist(), v=e.v.tolist(),
         hip=[*p["hip"]], knee=[*p["knee"]], ankle=[*p["ankle"]], heel=[*p["heel"]], toe=[*p["toe"]],
         thigh_angle_deg=e.thigh_angle * DEG, hip_height_m=e.hip_height, cov_diag=e.cov_diag.tolist(),
         phase="stance" if e.stance else "swing", knee_deg=e.knee * DEG, ankle_deg=e.ankle * DEG,
-        lidar_used=e.lidar_used, sensor_t=sensor_t)
+        lidar_used=e.lidar_used, sensor_t=sensor_t, knee_vel_dps=float(knee_vel_dps),
+        ankle_vel_dps=float(ankle_vel_dps))
 
 
 class _Set:
@@ -114,6 +119,9 @@ class EstimationRunner:
         if slot is None:
             if isinstance(m, GaitEvent):
                 self.on_event(m)
+            elif isinstance(m, SensorFrame):
+                e = self.on_frame(m)
+                return [e] if e is not None else []
             return []
         k = int(round(m.t * 1e6))
         if k <= self.last_key:
@@ -175,32 +183,53 @@ class EstimationRunner:
         return self._drain(flush=True)
 
     # -- one step
+    def on_frame(self, f: SensorFrame) -> EstimateLeg | None:
+        """One tick's sensors, complete by construction (the live path); None for a frame at or
+        before the newest sample already stepped (counted in ``stale_dropped``)."""
+        k = int(round(f.t * 1e6))
+        if k <= self.last_key:
+            self.stale_dropped += 1
+            return None
+        self.last_key = k
+        fz = f.force_n[2] if len(f.force_n) == 3 else math.nan
+        return self._step_values(f.t, f.gyro, f.accel, f.saturated, f.knee_deg, f.knee_vel_dps, f.ankle_deg,
+                                 f.ankle_vel_dps, f.range_m, bool(f.lidar_valid), fz)
+
     def _step(self, s: _Set) -> EstimateLeg:
+        """An assembled v1 sample set: what is missing is counted and stood in for."""
         if s.load is None:
             self.incomplete += 1
-            stance_load = self.detector.stance
+            fz = None
         else:
             f = s.load.force_n
-            stance_load = self.detector.update(float(f[2]) if len(f) == 3 else math.nan)
-        stance = self.event_stance if self.stance_source == "events" else stance_load
+            fz = float(f[2]) if len(f) == 3 else math.nan
         j = s.joints
         if j is None:
             self.missing_joints += 1
             j = self._last_joints
         else:
             self._last_joints = j
-        knee = j.knee_deg * RAD if j is not None else math.nan
-        ankle = j.ankle_deg * RAD if j is not None else math.nan
         if s.lidar is None:
             self.missing_lidar += 1
             rng, valid = None, False
         else:
             rng, valid = s.lidar.range_m, bool(s.lidar.valid)
         imu = s.imu
+        if j is None:
+            return self._step_values(s.t, imu.gyro, imu.accel, imu.saturated, math.nan, 0.0, math.nan, 0.0,
+                                     rng, valid, fz)
+        return self._step_values(s.t, imu.gyro, imu.accel, imu.saturated, j.knee_deg, j.knee_vel_dps,
+                                 j.ankle_deg, j.ankle_vel_dps, rng, valid, fz)
+
+    def _step_values(self, t, gyro, accel, saturated, knee_deg, knee_vel_dps, ankle_deg, ankle_vel_dps,
+                     rng, valid, fz) -> EstimateLeg:
+        """``fz`` None: no load sample (the phase stays)."""
+        stance_load = self.detector.stance if fz is None else self.detector.update(fz)
+        stance = self.event_stance if self.stance_source == "events" else stance_load
         t0 = time.perf_counter()
-        e = self.ekf.step(s.t, imu.gyro, imu.accel, knee, ankle, rng, valid, stance, bool(imu.saturated))
+        e = self.ekf.step(t, gyro, accel, knee_deg * RAD, ankle_deg * RAD, rng, valid, stance, bool(saturated))
         self.step_us.append((time.perf_counter() - t0) * 1e6)
-        return to_message(e, s.t)
+        return to_message(e, t, knee_vel_dps, ankle_vel_dps)
 
     # -- status
     def counters(self) -> dict[str, float]:

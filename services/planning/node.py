@@ -8,8 +8,14 @@ Message-driven, in rig time:
   heel-strike swings (see :meth:`PlanningNode.reactive_duration`); its controller comes with the event (the rig picks
   minjerk / reactive per swing during stance); ``heel_strike`` / ``toe_strike``
   end it.  The minimum-jerk plan is published at once at toe-off.
-* ``sensors/joints`` (1 kHz) is the clock: every 1/``planner.rate_hz`` of rig time
-  in swing, one cycle runs and ``plan/trajectory`` (+ ``plan/bounds``) goes out.
+* the pose stream is the clock: ``estimate/batch`` (or ``truth/batch`` when
+  ``planner.pose_source = truth``) arrives at 100 Hz, its newest sample the pose of
+  the tick it was sent on; every 1/``planner.rate_hz`` of rig time in swing, one cycle
+  runs on it and ``plan/trajectory`` (+ ``plan/bounds``) goes out.  The joint state
+  is the encoders' (the estimate's samples carry them; ``sensors/batch`` too, which is
+  flushed before each gait event, so a toe-off finds the joints of its own tick).
+  While no pose comes (a dead or late estimator), ``sensors/batch`` keeps the clock,
+  so the fallback below still goes out every cycle.
   - controller ``minjerk``: the baseline from toe-off, re-published (status ``minjerk``);
   - controller ``reactive``: the latest pose (``estimate/leg``, or ``truth/leg``
     when ``planner.pose_source = truth``) and hip forecast (``predict/hip``) go
@@ -25,7 +31,7 @@ from collections import deque
 
 import numpy as np
 
-from schemas.messages import EstimateLeg, GaitEvent, Joints, PlanTrajectory, PredictHip, TruthLeg
+from schemas.messages import EstimateBatch, GaitEvent, Joints, PlanTrajectory, PredictHip, SensorBatch, TruthBatch
 from services.common.runtime import Node
 from services.planning.minjerk import MinJerkPlanner, SwingPlan
 from services.planning.planner import SwingPlanner
@@ -41,12 +47,12 @@ class PlanningNode(Node):
         self.pub = self.publisher("plan/trajectory")
         self.bounds_pub = self.publisher("plan/bounds")
         self.subscribe("gait/events", self.on_event)
-        self.subscribe("sensors/joints", self.on_joints)
+        self.subscribe("sensors/batch", self.on_sensors)
         self.subscribe("predict/hip", self.on_forecast)
         if self.cfg["planner.pose_source"] == "truth":
-            self.subscribe("truth/leg", self.on_truth)
+            self.subscribe("truth/batch", self.on_truth)
         else:
-            self.subscribe("estimate/leg", self.on_estimate)
+            self.subscribe("estimate/batch", self.on_estimate)
         self._build()
         # swing bookkeeping
         self.in_swing = False
@@ -95,11 +101,28 @@ class PlanningNode(Node):
                 "planner_errors": self.planner_errors}
 
     # ------------------------------------------------------------ inputs
-    def on_estimate(self, msg: EstimateLeg) -> None:
-        self._pose(msg.t, msg.thigh_angle_deg, msg.hip_height_m)
+    def on_estimate(self, b: EstimateBatch) -> None:
+        for m in b.samples:
+            self._pose(m.t, m.thigh_angle_deg, m.hip_height_m)
+        if b.samples:
+            m = b.samples[-1]
+            self._joints(Joints(t=m.t, knee_deg=m.knee_deg, knee_vel_dps=m.knee_vel_dps, ankle_deg=m.ankle_deg,
+                                ankle_vel_dps=m.ankle_vel_dps))
+            self._clock(b.t)
 
-    def on_truth(self, msg: TruthLeg) -> None:
-        self._pose(msg.t, msg.thigh_angle_deg, msg.hip_height_m)
+    def on_truth(self, b: TruthBatch) -> None:
+        for m in b.samples:
+            self._pose(m.t, m.thigh_angle_deg, m.hip_height_m)
+        if b.samples:
+            self._clock(b.t)
+
+    def on_sensors(self, b: SensorBatch) -> None:
+        if b.frames:
+            f = b.frames[-1]
+            self._joints(Joints(t=f.t, knee_deg=f.knee_deg, knee_vel_dps=f.knee_vel_dps, ankle_deg=f.ankle_deg,
+                                ankle_vel_dps=f.ankle_vel_dps))
+            if b.t - self.pose_t > self.cfg["planner.pose_max_age_s"]:
+                self._clock(b.t)          # no pose stream: cycles go on, and fall back
 
     def _pose(self, t: float, thigh_deg: float, hip_m: float) -> None:
         if math.isfinite(t) and math.isfinite(thigh_deg) and math.isfinite(hip_m) and t >= self.pose_t:
@@ -139,7 +162,8 @@ class PlanningNode(Node):
                 self.planner.start_swing(self.duration, ks + (0.0,), as_ + (0.0,))
             if self.controller != "none":
                 self._publish(ev.t, 0.0, self.baseline.knee, self.baseline.ankle, "minjerk", 0.0)
-                self.last_cycle_t = ev.t
+                # cycles on the poses' 10 ms grid: the first comes with the next batch, within a period
+                self.last_cycle_t = math.floor(ev.t / self.period + 1e-6) * self.period
             self.set_state("ok", "")
         elif ev.kind in ("heel_strike", "toe_strike"):
             if self.in_swing and ev.kind == "heel_strike" and math.isfinite(self.t_toe_off):
@@ -175,14 +199,16 @@ class PlanningNode(Node):
             raise ValueError(f"non-finite joint reading at t = {j.t}")
         return (vals[0], vals[1]), (vals[2], vals[3])
 
-    def on_joints(self, msg: Joints) -> None:
-        if all(math.isfinite(v) for v in (msg.t, msg.knee_deg, msg.knee_vel_dps, msg.ankle_deg, msg.ankle_vel_dps)):
-            self.joints = msg
-        else:
-            return
+    def _joints(self, j: Joints) -> None:
+        """The newest finite encoder reading (from whichever stream has the newer one)."""
+        if (self.joints is None or j.t >= self.joints.t) and all(
+                math.isfinite(v) for v in (j.t, j.knee_deg, j.knee_vel_dps, j.ankle_deg, j.ankle_vel_dps)):
+            self.joints = j
+
+    def _clock(self, t: float) -> None:
+        """Rig time ``t`` has come: one cycle per planner period in swing."""
         if not self.in_swing or self.controller == "none" or self.baseline is None:
             return
-        t = msg.t
         if t - self.last_cycle_t < self.period - 1e-6:
             return
         self.last_cycle_t = t

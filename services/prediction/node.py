@@ -4,7 +4,8 @@ Message-driven, in rig time:
 
 * ``gait/events`` delimit swings (toe-off to strike); the stance before a
   swing sets its expected duration, as the planner computes it;
-* ``estimate/leg`` is the pose.  ``truth/leg`` stands in only while no
+* ``estimate/batch`` brings the poses (``estimate/leg`` samples, 10 per batch
+  at 100 Hz, each taken in turn).  ``truth/batch`` stands in only while no
   estimate has been seen (``gp.pose_source = auto``), or always with
   ``gp.pose_source = truth`` (sim only);
 * in swing, every 10 ms of pose time, ``predict/hip`` goes out (eq. 26 on the
@@ -22,7 +23,7 @@ from collections import deque
 
 import numpy as np
 
-from schemas.messages import EstimateLeg, GaitEvent, PredictHip, TruthLeg
+from schemas.messages import EstimateBatch, EstimateLeg, GaitEvent, PredictHip, TruthBatch, TruthLeg
 from services.common.errors import UserError
 from services.common.runtime import Node
 from services.prediction import model_file
@@ -62,9 +63,9 @@ class PredictionNode(Node):
         self.subscribe("gait/events", self.on_event)
         src = self.cfg["gp.pose_source"]
         if src in ("auto", "estimate"):
-            self.subscribe("estimate/leg", self.on_estimate)
+            self.subscribe("estimate/batch", self.on_estimate_batch)
         if src in ("auto", "truth"):
-            self.subscribe("truth/leg", self.on_truth)
+            self.subscribe("truth/batch", self.on_truth_batch)
 
     def _load_model(self) -> None:
         path = self.cfg["gp.model_path"]
@@ -108,6 +109,14 @@ class PredictionNode(Node):
     def on_event(self, ev: GaitEvent) -> None:
         if self.sched is not None and math.isfinite(ev.t):
             self.sched.event(ev.kind, ev.t, ev.swing)
+
+    def on_estimate_batch(self, b: EstimateBatch) -> None:
+        for m in b.samples:
+            self.on_estimate(m)
+
+    def on_truth_batch(self, b: TruthBatch) -> None:
+        for m in b.samples:
+            self.on_truth(m)
 
     def on_estimate(self, msg: EstimateLeg) -> None:
         if self.sched is None:

@@ -3,8 +3,12 @@
 Rig time only.  A swing starts at ``toe_off`` and ends at ``heel_strike`` /
 ``toe_strike`` (gait events; while none has ever been seen, the pose's
 ``phase`` changes stand in).  In swing, the first pose at or after each 10 ms
-tick from toe-off is a conditioning sample (100 Hz), and each one triggers a
-forecast over the planner's horizon: ``horizon_samples`` times from now to the
+tick of rig time is a conditioning sample (100 Hz), and each one triggers a
+forecast over the planner's horizon.  The ticks lie on the rig's 10 ms grid, not
+counted from toe-off, because the poses arrive in batches on that grid: the
+sample on a tick is then the newest of its batch, and the forecast is conditioned
+on the freshest pose (the GP conditions on the samples' swing times, whatever
+their phase).  Each forecast spans ``horizon_samples`` times from now to the
 expected end of swing, 60 % of the previous stance (the planner's own rule,
 :meth:`MinJerkPlanner.swing_duration`), and at least ``min_horizon_s`` ahead
 once the swing outlasts that.
@@ -92,7 +96,7 @@ class ForecastScheduler:
             self.swing = swing
             self.t_toe_off = t
             self.duration = float(self.swing_duration(prev))
-            self.next_tick = t
+            self.next_tick = math.ceil(t * self.p.rate_hz - 1e-6) / self.p.rate_hz
             self.buf.clear()
         elif kind in ("heel_strike", "toe_strike"):
             if self.in_swing or not math.isfinite(self.t_stance) or t > self.t_stance:
@@ -124,12 +128,12 @@ class ForecastScheduler:
             self.last_phase = phase
         if not self.in_swing or t < self.next_tick - 1e-9:
             return None
-        dt = 1.0 / self.p.rate_hz
-        k = math.floor((t - self.t_toe_off) / dt + 1e-9)
-        skipped = k - round((self.next_tick - self.t_toe_off) / dt)
+        rate = self.p.rate_hz
+        k = math.floor(t * rate + 1e-6)
+        skipped = k - round(self.next_tick * rate)
         if skipped > 0:
             self.missed_ticks += skipped
-        self.next_tick = self.t_toe_off + (k + 1) * dt
+        self.next_tick = (k + 1) / rate
         st = t - self.t_toe_off
         self.buf.append((st, thigh_rad, height_m))
         return self._forecast(t, st, gap, sensor_t)

@@ -1,7 +1,9 @@
 """The recorder service: every topic of one rig (or of all rigs) into MCAP (recordings/README.md).
 
-* Raw subscription on ``swingsafe/{rig}/**`` (``recorder.all_rigs``: ``swingsafe/*/**``); payloads are
-  written as received (no decode, no re-encode), one channel per key, one JSON Schema per type.
+* Raw subscriptions on every recorded topic of ``swingsafe/{rig}`` (``recorder.all_rigs``: of every rig),
+  :func:`schemas.topics.recorded_names`: each group of the topic map whole, but ``sensors/frame``, whose
+  frames ``sensors/batch`` holds; payloads are written as received (no decode, no re-encode), one
+  channel per key, one JSON Schema per type.
 * **Loss bound.** The open chunk is handed to the OS at least every ``recorder.max_loss_s`` (on a
   write, and on the heartbeat when the bus is quiet), so a SIGKILL loses at most the newest
   ``max(recorder.max_loss_s, heartbeat period + 0.05 s)`` of messages; the rest is readable and
@@ -104,7 +106,9 @@ class RecorderNode(Node):
         self._state_pub = self.publisher("recorder/state")
         self._last = ("", True, "")
         self.started_wall = 0.0
-        self.subscribe_raw(self.pattern, self.on_sample)
+        root = f"{topics.ROOT}/*" if self.all_rigs else f"{topics.ROOT}/{self.rig}"
+        for name in topics.recorded_names():
+            self.subscribe_raw(f"{root}/{name}", self.on_sample)
         if c["recorder.autostart"] or c["recorder.out"]:
             self.start(c["recorder.session"], c["recorder.notes"], c["recorder.out"] or None)
 

@@ -35,16 +35,22 @@ def test_simulate_writes_every_rig_topic_at_its_rate(recording):
     events = []
     for rig, topic, msg, lt in mcap_io.read_messages(path):
         counts[topic] += 1
-        if topic in RIG_TOPICS and TOPICS[topic].rate_hz == 1000:
+        if TOPICS[topic].rate_hz == 1000 if topic in TOPICS else False:
             times.setdefault(topic, []).append(msg.t)
         if topic == "gait/events":
             events.append(msg.kind)
     n = round(summary["sim_s"] * 1000)
-    for topic in RIG_TOPICS:
+    # every sample at its rate, read back as the per-sample messages of contract v1 (and as frames)
+    for topic in ("sensors/frame", "sensors/imu", "sensors/lidar", "sensors/joints", "sensors/load", "truth/leg"):
+        assert counts[topic] == n, topic
+        assert np.allclose(np.diff(times[topic]), 1e-3), topic
+    for topic in ("gait/events", "truth/trips"):
         assert counts[topic] == summary["published"][topic], topic      # lossless
-        if TOPICS[topic].rate_hz == 1000:
-            assert counts[topic] == n
-            assert np.allclose(np.diff(times[topic]), 1e-3)
+    # on disk: the batches, and no frames (sensors/batch holds them)
+    on_disk = {k.split("/", 2)[2]: c for k, c in mcap_io.info(path).counts.items()}
+    for topic in ("sensors/batch", "truth/batch"):
+        assert on_disk[topic] == summary["published"][topic] >= n / 10, topic
+    assert "sensors/frame" not in on_disk and summary["published"]["sensors/frame"] == n
     assert {"toe_off", "heel_strike", "stance_anchor"} <= set(events)
     assert counts["plan/trajectory"] > 0 and counts["status/acquisition"] >= 4
     meta = mcap_io.read_metadata(path)
@@ -105,7 +111,7 @@ def test_every_message_encodes_for_the_live_bus():
         kinds[key.split("/", 2)[2]] += 1
 
     run_batch([AcquisitionNode], cfg, until=lambda ns: ns[0].sim.t >= 1.3, on_message=on)
-    assert {"truth/leg", "sensors/imu", "sensors/lidar", "gait/events", "truth/trips"} <= set(kinds)
+    assert {"truth/batch", "sensors/frame", "sensors/batch", "gait/events", "truth/trips"} <= set(kinds)
 
 
 def test_replay_source_republishes_the_recording(recording):

@@ -7,7 +7,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from schemas.messages import EstimateLeg, GaitEvent, Imu, Joints, Lidar, Load, TruthLeg
+from schemas.messages import EstimateLeg, GaitEvent, Imu, Joints, Lidar, Load, SensorFrame, TruthLeg
 from services.common.bus import encode
 from services.common.config import Config
 from services.common.lockstep import LocalBus
@@ -50,36 +50,68 @@ def truth_messages(w, to_world=True):
     return out
 
 
+def sensor_frames(w, stop=None, invalid_lidar=(), load_n=None):
+    """The rig's ``sensors/frame`` per sample (the live path); ``invalid_lidar``: samples whose LIDAR reads nothing."""
+    stop = w.t.size if stop is None else stop
+    return [SensorFrame(t=float(w.t[i]), gyro=w.gyro[i].tolist(), accel=w.accel[i].tolist(),
+                        range_m=0.0 if i in invalid_lidar else float(w.lidar[i]), lidar_valid=i not in invalid_lidar,
+                        knee_deg=float(w.knee[i]) * DEG, knee_vel_dps=0.0, ankle_deg=float(w.ankle[i]) * DEG,
+                        ankle_vel_dps=0.0, force_n=[0.0, 0.0, float(w.fz[i]) if load_n is None else load_n])
+            for i in range(stop)]
+
+
 def _run_node(msgs, cfg=None):
+    """Frames and events through the node; returns it, the estimates (every batch's samples) and the batches."""
     out = []
     bus = LocalBus(on_message=lambda k, m: out.append((k, m)))
     node = EstimationNode(bus, cfg or Config(), strict=True)
     node.setup()
-    pubs = {Imu: "sensors/imu", Lidar: "sensors/lidar", Joints: "sensors/joints", Load: "sensors/load",
-            GaitEvent: "gait/events"}
-    pub = {t: bus.publisher(n) for t, n in pubs.items()}
+    pub = {SensorFrame: bus.publisher("sensors/frame"), GaitEvent: bus.publisher("gait/events")}
     for m in msgs:
         pub[type(m)].put(m)
         bus.drain()
-    return node, [m for k, m in out if k.endswith("estimate/leg")]
+    node.batch.flush()                  # the end of the stream: what waits for the next grid tick
+    bus.drain()
+    batches = [m for k, m in out if k.endswith("estimate/batch")]
+    return node, [e for b in batches for e in b.samples], batches
 
 
-def test_node_publishes_one_estimate_per_sample_at_sensor_time(walk):
-    msgs = sensor_messages(walk, stop=600, drop_lidar={100, 101}, drop_load={200})
-    node, est = _run_node(msgs)
-    # every sample set is published; one missing its load is stepped when the next IMU sample arrives
+def test_node_publishes_one_estimate_per_frame_at_sensor_time_in_batches(walk):
+    node, est, batches = _run_node(sensor_frames(walk, stop=600, invalid_lidar={100, 101}))
     assert len(est) == 600
     ts = [e.t for e in est]
     assert ts == sorted(ts) and ts[0] == pytest.approx(walk.t[0]) and all(e.sensor_t == e.t for e in est)
     assert not est[100].lidar_used and not est[101].lidar_used and est[102].lidar_used
+    # 100 Hz on the rig's 10 ms grid: each batch ends on a grid tick and holds at most 10 samples
+    assert all(round(b.t * 1000) % 10 == 0 for b in batches[:-1])        # the last: flushed at the end
+    assert all(b.t == b.samples[-1].t and 1 <= len(b.samples) <= 10 for b in batches)
+    assert len(batches) == pytest.approx(600 / 10, abs=2)
     c = node.counters()
-    assert c["missing_lidar"] == 2 and c["incomplete_sets"] == 1 and c["published.estimate/leg"] == 600
+    assert c["published.estimate/leg"] == 600 and c["published.estimate/batch"] == len(batches)
     assert c["step_us_p50"] > 0 and c["step_us_p99"] >= c["step_us_p50"]
     assert est[-1].phase == ("stance" if walk.stance[599] else "swing") and len(est[-1].cov_diag) == 10
     for e in est[::97]:                       # the wire takes them (no numpy scalars)
         assert msgspec.json.decode(encode(e), type=EstimateLeg) == e
     st = node.status(1000.0, 0.0)
     assert st.state == "ok" and "ekf.lidar_gated" in st.counters
+
+
+def test_frames_step_like_the_sample_sets_of_contract_v1(walk):
+    """A frame is the four v1 messages of its tick: the same estimates either way."""
+    from services.estimation.runner import EstimationRunner
+
+    a, b = EstimationRunner(Config()), EstimationRunner(Config())
+    via_sets = _estimates_of(a, sensor_messages(walk, stop=300), lambda i: False) + a.flush()
+    via_frames = [b.on_frame(f) for f in sensor_frames(walk, stop=300)]
+    assert via_frames == via_sets
+
+
+def test_a_gait_event_flushes_the_batch_first(walk):
+    frames = sensor_frames(walk, stop=40)
+    ev = GaitEvent(t=frames[24].t, kind="toe_off", swing=1, controller="reactive")
+    node, est, batches = _run_node(frames[:25] + [ev] + frames[25:])
+    assert [b.t for b in batches][:4] == [frames[0].t, frames[10].t, frames[20].t, frames[24].t]
+    assert len(est) == 40
 
 
 def test_live_tuning_switches_the_lidar_off(walk):
@@ -90,11 +122,11 @@ def test_live_tuning_switches_the_lidar_off(walk):
     node.cfg.set("ekf.use_lidar", False)
     node.on_params({"ekf.use_lidar": False})
     assert not node.runner.ekf.params.use_lidar
-    pub = {n: bus.publisher(n) for n in ("sensors/imu", "sensors/lidar", "sensors/joints", "sensors/load")}
+    pub = bus.publisher("sensors/frame")
     seen = []
-    bus.subscribe("estimate/leg", seen.append)
-    for m in sensor_messages(walk, stop=50):
-        pub[{Imu: "sensors/imu", Lidar: "sensors/lidar", Joints: "sensors/joints", Load: "sensors/load"}[type(m)]].put(m)
+    bus.subscribe("estimate/batch", lambda b: seen.extend(b.samples))
+    for f in sensor_frames(walk, stop=50):
+        pub.put(f)
         bus.drain()
     assert seen and not any(e.lidar_used for e in seen)
 
@@ -110,7 +142,7 @@ def test_refused_tuning_value_changes_nothing():
 
 def test_reestimate_equals_the_node_and_rmse_in_the_true_step_frame(walk):
     msgs = sensor_messages(walk)
-    _, est_node = _run_node(msgs)
+    _, est_node, _ = _run_node(sensor_frames(walk))
     est = offline.reestimate([("sim0", "x", m, 0) for m in msgs], Config())
     assert len(est) == walk.t.size                              # flush() steps the last set
     for a, b in zip(est_node[::50], est[::50]):
@@ -146,12 +178,9 @@ def test_rmse_is_frame_invariant_and_detects_an_offset(walk):
 
 def test_stance_from_gait_events(walk):
     cfg = Config({"ekf.stance_source": "events"})
-    msgs = sensor_messages(walk, stop=400)
-    for m in msgs:           # no load: the load cell reads nothing, stance comes from the events
-        if isinstance(m, Load):
-            m.force_n = [0.0, 0.0, 0.0]
-    msgs.insert(0, GaitEvent(t=0.0, kind="heel_strike", swing=0, controller="minjerk"))
-    _, est = _run_node(msgs, cfg)
+    # no load: the load cell reads nothing, stance comes from the events
+    msgs = [GaitEvent(t=0.0, kind="heel_strike", swing=0, controller="minjerk")] + sensor_frames(walk, 400, load_n=0.0)
+    _, est, _ = _run_node(msgs, cfg)
     assert all(e.phase == "stance" for e in est)
     assert est[-1].toe[2] == pytest.approx(0.0, abs=1e-6)        # the stance toe pseudo-measurement ran
 
@@ -210,26 +239,6 @@ def test_hold_is_bounded_by_max_pending(walk):
     assert [e.t for e in got] == sorted(e.t for e in got)
 
 
-def test_node_batches_behind_a_backlog(walk):
-    """In the node: with the bus holding more input (backlog > 0) the late LIDAR samples are waited for."""
-    msgs = sensor_messages(walk, stop=200)
-    lid = [m for m in msgs if isinstance(m, Lidar)]
-    rest = [m for m in msgs if not isinstance(m, Lidar)]
-    out = []
-    bus = LocalBus(on_message=lambda k, m: out.append((k, m)))
-    node = EstimationNode(bus, Config(), strict=True)
-    node.setup()
-    pubs = {Imu: "sensors/imu", Lidar: "sensors/lidar", Joints: "sensors/joints", Load: "sensors/load"}
-    pub = {t: bus.publisher(n) for t, n in pubs.items()}
-    for m in rest + lid:                 # all queued at once: the LIDAR messages 200 sets late
-        pub[type(m)].put(m)
-    bus.drain()
-    est = [m for k, m in out if k.endswith("estimate/leg")]
-    assert len(est) == 200 and all(e.lidar_used for e in est[50:])
-    c = node.counters()
-    assert c["missing_lidar"] == 0 and c["stale_dropped"] == 0 and c["hold_waits"] > 0
-
-
 def test_degraded_episodes_are_logged_once_each_and_counted(caplog):
     """A diverging EKF: one warning per episode (not one per changed reason), rate-limited in rig time,
     counters in the status; the state is ok again after the re-initialisation."""
@@ -247,21 +256,19 @@ def test_degraded_episodes_are_logged_once_each_and_counted(caplog):
         t = float(w.t[i])
         g = w.gyro[i] + ([0.0, 6.0, 0.0] if i in bad else 0.0)
         a = w.accel[i] + ([30.0, 0.0, 0.0] if i in bad else 0.0)
-        msgs += [Imu(t=t, gyro=g.tolist(), accel=a.tolist()), Lidar(t=t, range_m=float(w.lidar[i]), valid=True),
-                 Joints(t=t, knee_deg=float(w.knee[i]) * DEG, knee_vel_dps=0.0, ankle_deg=float(w.ankle[i]) * DEG,
-                        ankle_vel_dps=0.0), Load(t=t, force_n=[0.0, 0.0, float(w.fz[i])])]
+        msgs.append(SensorFrame(t=t, gyro=g.tolist(), accel=a.tolist(), range_m=float(w.lidar[i]), lidar_valid=True,
+                                knee_deg=float(w.knee[i]) * DEG, knee_vel_dps=0.0, ankle_deg=float(w.ankle[i]) * DEG,
+                                ankle_vel_dps=0.0, force_n=[0.0, 0.0, float(w.fz[i])]))
     states = []
     bus = LocalBus()
     node = EstimationNode(bus, Config(), strict=True)
     node.setup()
-    pubs = {Imu: "sensors/imu", Lidar: "sensors/lidar", Joints: "sensors/joints", Load: "sensors/load"}
-    pub = {t: bus.publisher(nm) for t, nm in pubs.items()}
+    pub = bus.publisher("sensors/frame")
     with caplog.at_level(logging.INFO, logger="swingsafe.estimation"):
-        for k, m in enumerate(msgs):
-            pub[type(m)].put(m)
+        for m in msgs:
+            pub.put(m)
             bus.drain()
-            if k % 4 == 3:
-                states.append(node.state)
+            states.append(node.state)
     c = node.counters()
     ekf = node.runner.ekf
     assert ekf.counters["divergences"] == c["degraded_episodes"] == 2 and ekf.counters["reinits"] == 2

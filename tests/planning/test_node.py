@@ -4,7 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from schemas.messages import EstimateLeg, GaitEvent, Joints, PredictHip
+from schemas.messages import EstimateBatch, EstimateLeg, GaitEvent, Joints, PredictHip, SensorBatch, SensorFrame
+from services.common.batcher import Batcher
 from services.common.config import Config
 from services.common.lockstep import LocalBus
 from services.planning.node import PlanningNode
@@ -15,10 +16,19 @@ SW = synthetic_swing(0.05)
 T0 = 20.0
 
 
-def _est(t, i):
+def _est(t, i, j: Joints | None = None):
     z3 = [0.0, 0.0, 0.0]
+    enc = {} if j is None else dict(knee_deg=j.knee_deg, knee_vel_dps=j.knee_vel_dps, ankle_deg=j.ankle_deg,
+                                    ankle_vel_dps=j.ankle_vel_dps)
     return EstimateLeg(t=t, q=[1.0, 0, 0, 0], p=z3, v=z3, hip=z3, knee=z3, ankle=z3, heel=z3, toe=z3,
-                       thigh_angle_deg=math.degrees(SW.thigh[i]), hip_height_m=float(SW.hip[i]), cov_diag=[0.0] * 10)
+                       thigh_angle_deg=math.degrees(SW.thigh[i]), hip_height_m=float(SW.hip[i]), cov_diag=[0.0] * 10,
+                       **enc)
+
+
+def _frame(j: Joints) -> SensorFrame:
+    return SensorFrame(t=j.t, gyro=[0.0] * 3, accel=[0.0, 0.0, 9.81], range_m=0.0, lidar_valid=False,
+                       knee_deg=j.knee_deg, knee_vel_dps=j.knee_vel_dps, ankle_deg=j.ankle_deg,
+                       ankle_vel_dps=j.ankle_vel_dps, force_n=[0.0] * 3)
 
 
 def _forecast(t, i, swing=1, nan=False):
@@ -32,16 +42,22 @@ def _forecast(t, i, swing=1, nan=False):
 
 
 def _run(controller, n_ms=300, pose_gap=(None, None), forecast_nan=False, cfg=None):
+    """A swing as the live lab sends it: the encoders (in ``sensors/batch``) and the poses (in
+    ``estimate/batch``) in 10-sample batches on the 10 ms grid, flushed before the toe-off event."""
     out = []
     bus = LocalBus(on_message=lambda k, m: out.append((k, m)))
     node = PlanningNode(bus, cfg or Config(), strict=True)
     node.setup()
     ev = bus.publisher("gait/events")
-    joints = bus.publisher("sensors/joints")
+    sensors = Batcher(bus.publisher("sensors/batch"), lambda t, fs: SensorBatch(t=t, frames=fs))
+    poses = Batcher(bus.publisher("estimate/batch"), lambda t, ss: EstimateBatch(t=t, samples=ss))
     ev.put(GaitEvent(t=T0 - 0.65, kind="heel_strike", swing=0, controller="minjerk"))
-    joints.put(Joints(t=T0, knee_deg=math.degrees(TOE_OFF_KNEE), knee_vel_dps=250.0,
-                      ankle_deg=math.degrees(TOE_OFF_ANKLE), ankle_vel_dps=60.0))
-    bus.publisher("estimate/leg").put(_est(T0, 0))
+    j = Joints(t=T0, knee_deg=math.degrees(TOE_OFF_KNEE), knee_vel_dps=250.0,
+               ankle_deg=math.degrees(TOE_OFF_ANKLE), ankle_vel_dps=60.0)
+    sensors.add(_frame(j))
+    poses.add(_est(T0, 0, j))
+    sensors.flush()
+    poses.flush()
     ev.put(GaitEvent(t=T0, kind="toe_off", swing=1, controller=controller))
     bus.drain()
     plan = None
@@ -52,11 +68,17 @@ def _run(controller, n_ms=300, pose_gap=(None, None), forecast_nan=False, cfg=No
             st = t - T0
             k = PiecewiseQuintic.from_msg(plan.knee)
             a = PiecewiseQuintic.from_msg(plan.ankle)
-            joints.put(Joints(t=t, knee_deg=math.degrees(k.eval(st)), knee_vel_dps=math.degrees(k.eval(st, 1)),
-                              ankle_deg=math.degrees(a.eval(st)), ankle_vel_dps=math.degrees(a.eval(st, 1))))
+            j = Joints(t=t, knee_deg=math.degrees(k.eval(st)), knee_vel_dps=math.degrees(k.eval(st, 1)),
+                       ankle_deg=math.degrees(a.eval(st)), ankle_vel_dps=math.degrees(a.eval(st, 1)))
+        else:
+            j = Joints(t=t, knee_deg=j.knee_deg, knee_vel_dps=j.knee_vel_dps, ankle_deg=j.ankle_deg,
+                       ankle_vel_dps=j.ankle_vel_dps)
+        sensors.add(_frame(j))
         gap = pose_gap[0] is not None and pose_gap[0] <= i < pose_gap[1]
         if not gap:
-            bus.publisher("estimate/leg").put(_est(t, i))
+            poses.add(_est(t, i, j))
+        elif i % 10 == 0:
+            poses.items.clear()           # the estimator is silent: nothing of this period goes out
         if i % 10 == 5:
             bus.publisher("predict/hip").put(_forecast(t, i, nan=forecast_nan))
         bus.drain()
@@ -117,10 +139,12 @@ def test_stale_pose_sets_fallback_state():
     node = PlanningNode(bus, Config(), strict=True)
     node.setup()
     bus.publisher("gait/events").put(GaitEvent(t=1.0, kind="toe_off", swing=3, controller="reactive"))
-    bus.publisher("estimate/leg").put(_est(1.0, 0))
+    bus.publisher("estimate/batch").put(EstimateBatch(t=1.0, samples=[_est(1.0, 0)]))
+    # the estimator falls silent; the encoders' batches keep the planner's clock
+    sensors = Batcher(bus.publisher("sensors/batch"), lambda t, fs: SensorBatch(t=t, frames=fs))
     for i in range(1, 40):
-        bus.publisher("sensors/joints").put(Joints(t=1.0 + i / 1000, knee_deg=40.0, knee_vel_dps=0.0,
-                                                   ankle_deg=-10.0, ankle_vel_dps=0.0))
+        sensors.add(_frame(Joints(t=1.0 + i / 1000, knee_deg=40.0, knee_vel_dps=0.0, ankle_deg=-10.0,
+                                  ankle_vel_dps=0.0)))
     bus.drain()
     assert node.state == "fallback" and "old" in node.state_why
 
@@ -138,9 +162,9 @@ def test_truth_pose_source_is_opt_in():
     bus = LocalBus()
     node = PlanningNode(bus, cfg, strict=True)
     node.setup()
-    bus.publisher("estimate/leg").put(_est(1.0, 0))
+    bus.publisher("estimate/batch").put(EstimateBatch(t=1.0, samples=[_est(1.0, 0)]))
     bus.drain()
-    assert node.pose_t == -math.inf       # estimate/leg is not listened to in truth mode
+    assert node.pose_t == -math.inf       # the estimates are not listened to in truth mode
 
 
 def test_live_mode_change_keeps_the_swing_and_counters():

@@ -7,7 +7,8 @@ import msgspec
 import numpy as np
 import pytest
 
-from schemas.messages import GaitEvent, PredictHip
+from schemas.messages import EstimateBatch, GaitEvent, PredictHip, TruthBatch
+from services.common.batcher import Batcher
 from services.common.bus import encode
 from services.common.config import Config
 from services.common.lockstep import LocalBus
@@ -33,15 +34,18 @@ def _run(cfg, n_ms=300, gap=None, source="estimate", events=True, sensor_lag_s=0
     node = PredictionNode(bus, cfg, strict=True)
     node.setup()
     ev = bus.publisher("gait/events")
-    est = bus.publisher("estimate/leg")
-    tru = bus.publisher("truth/leg")
+    # the poses as the live lab sends them: 10-sample batches on the 10 ms grid
+    est = Batcher(bus.publisher("estimate/batch"), lambda t, ss: EstimateBatch(t=t, samples=ss))
+    tru = Batcher(bus.publisher("truth/batch"), lambda t, ss: TruthBatch(t=t, samples=ss))
     if events:
         ev.put(GaitEvent(t=T0 - STANCE, kind="heel_strike", swing=0, controller="reactive"))
     # a little stance first (the phase-only mode needs to see the change)
     for i in range(5):
         t = T0 - 0.005 + i / 1000
-        (est if source == "estimate" else tru).put(
+        (est if source == "estimate" else tru).add(
             estimate(t, -0.1, 0.9, "stance") if source == "estimate" else truth(t, -0.1, 0.9, "stance"))
+    est.flush()
+    tru.flush()
     bus.drain()
     if events:
         ev.put(GaitEvent(t=T0, kind="toe_off", swing=1, controller="reactive"))
@@ -54,10 +58,13 @@ def _run(cfg, n_ms=300, gap=None, source="estimate", events=True, sensor_lag_s=0
         if source == "estimate":
             m = estimate(t, aa, h[i], "swing" if phase else "stance")
             m.sensor_t = t - sensor_lag_s
-            est.put(m)
+            est.add(m)
         else:
-            tru.put(truth(t, aa, h[i], "swing"))
+            tru.add(truth(t, aa, h[i], "swing"))
         bus.drain()
+    est.flush()
+    tru.flush()
+    bus.drain()
     return node, [m for k, m in out if k.endswith("predict/hip")]
 
 
