@@ -116,8 +116,8 @@ def run(quick: bool = False) -> dict:
         out["piqp_failures"] = pq.stats.qp_failures
         whitened = [pq.piqp_problem(*p) for p in problems]
 
-        def solve_only(L, Af, ba, Gf, hg):
-            pq.piqp_solver(L.shape[0], Af, ba, Gf, hg).solve()
+        def solve_only(L, prob):
+            pq.pool.solve(prob)
 
         wall, cpu = _timed(solve_only, whitened)
         out.update(_pct(wall, "piqp_solve"))

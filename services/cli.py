@@ -31,8 +31,6 @@ COMMANDS: dict[str, str] = {
     "tune-ekf": "services.estimation.tune_cmd",
     "config": "services.common.config_cmd",
     "service": "services.common.service_cmd",
-    "users": "web.users_cmd",
-    "audit": "services.common.audit_cmd",
 }
 
 FALLBACK_HELP = {
@@ -51,8 +49,6 @@ FALLBACK_HELP = {
     "tune-ekf": "fit the EKF parameters against truth",
     "config": "print the configuration (--defaults: every parameter as TOML)",
     "service": "run one service as a process (used by `up` and the containers)",
-    "users": "clinician accounts of the dashboard: add, list, revoke, role",
-    "audit": "print or filter the audit log",
 }
 
 
@@ -65,8 +61,15 @@ def _load(name: str):
         raise
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line and exit 2, like every other user error (not argparse's usage block)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: {message} (see `{self.prog} --help`)\n")
+
+
 def build_parser() -> tuple[argparse.ArgumentParser, dict]:
-    parser = argparse.ArgumentParser(prog="swingsafe", description="SwingSafe: reactive trip avoidance lab.")
+    parser = _Parser(prog="swingsafe", description="SwingSafe: reactive trip avoidance lab.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     mods = {}
     for name in COMMANDS:

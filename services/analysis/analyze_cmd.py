@@ -34,9 +34,22 @@ def clean(v: Any) -> Any:
     return v
 
 
-def load_sessions(paths, rig: str | None = None) -> list[Session]:
-    out = []
+def check_recordings(paths) -> None:
+    """Refuse, before any work, a file that is missing, empty, not MCAP or cut short (one line each:
+    what was found, and what ``swingsafe recover`` can do), rather than analysing it into zeros."""
+    from services.common.mcap_read import diagnose
+
     for p in paths:
+        why = diagnose(p)
+        if why is not None:
+            raise UserError(why)
+
+
+def load_sessions(paths, rig: str | None = None, progress: bool = False) -> list[Session]:
+    from services.common import progress as bars
+
+    out = []
+    for p in bars.each_file(paths, "reading", enabled=progress):
         if not Path(p).exists():
             raise UserError(f"{p}: no such recording")
         out.append(Session.load(p, rig=rig))
@@ -44,11 +57,16 @@ def load_sessions(paths, rig: str | None = None) -> list[Session]:
 
 
 def analyze_files(paths, cfg, *, plots_dir=None, report=None, rig=None, estimation=True,
-                  extra: dict | None = None, title: str = "SwingSafe session report") -> dict[str, Any]:
+                  extra: dict | None = None, title: str = "SwingSafe session report",
+                  progress: bool = False) -> dict[str, Any]:
     """Metrics of recordings (and figures / report when asked): the ``analyze --json`` document."""
-    sessions = load_sessions(paths, rig)
+    from services.common import progress as bars
+
+    sessions = load_sessions(paths, rig, progress=progress)
     keep: dict = {}
-    doc = metrics.analyze(sessions, cfg, estimation=estimation, keep=keep)
+    with bars.working("metrics" + (" and the EKF re-run without the LIDAR" if estimation else ""),
+                      enabled=progress):
+        doc = metrics.analyze(sessions, cfg, estimation=estimation, keep=keep)
     if extra:
         doc.update(extra)
     doc = clean(doc)
@@ -58,7 +76,8 @@ def analyze_files(paths, cfg, *, plots_dir=None, report=None, rig=None, estimati
 
         ctx = plots.Context(sessions, metrics.swing_records(sessions, cfg), cfg, keep.get("no_lidar", {}),
                             keep.get("with_lidar", {}))
-        drawn = plots.draw_all(ctx, plots_dir)
+        with bars.working("figures", enabled=progress):
+            drawn = plots.draw_all(ctx, plots_dir)
         doc["figures"] = {d.name: ("ok" if d.png else "skipped") + (f": {d.note}" if d.note else "") for d in drawn}
         if report:
             Path(report).parent.mkdir(parents=True, exist_ok=True)
@@ -92,8 +111,9 @@ def format_table(doc: dict[str, Any]) -> str:
 
 
 def run(args, cfg) -> int:
+    check_recordings(args.recordings)
     doc = analyze_files(args.recordings, cfg, plots_dir=args.plots, report=args.report, rig=args.rig,
-                        estimation=not args.no_estimation)
+                        estimation=not args.no_estimation, progress=True)
     if args.json:
         json.dump(doc, sys.stdout, indent=2, sort_keys=False)
         sys.stdout.write("\n")

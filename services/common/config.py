@@ -253,35 +253,41 @@ def read_toml(path: str | Path) -> dict[str, Any]:
 
 
 def to_toml(values: Mapping[str, Any], reg: Mapping[str, Param] | None = None) -> str:
-    """Dotted keys → TOML with one table per section; docs as comments when ``reg`` is given."""
+    """Dotted keys → TOML with one table per section; docs as comments when ``reg`` is given.
+
+    Keys and values are written by ``tomli_w`` (strings with newlines, tabs, quotes or any unicode
+    come out as valid TOML); only the layout — a table per section, a comment line before each key,
+    which tomli_w cannot write — is ours."""
+    import tomli_w
+
     sections: dict[str, list[str]] = {}
-    for key in sorted(values, key=lambda k: (k.rsplit(".", 1)[0], k)):
+    for key in sorted(values, key=lambda k: (k.rsplit(".", 1)[0] if "." in k else "", k)):
         sec, name = key.rsplit(".", 1) if "." in key else ("", key)
         lines = sections.setdefault(sec, [])
         if reg is not None and key in reg:
             p = reg[key]
-            lines.append(f"# {p.doc} [{p.unit or '-'}] allowed: {p.allowed()}"
-                         + ("  (live-tunable)" if p.tunable else ""))
-        lines.append(f"{name} = {_toml_value(values[key])}")
+            doc = f"{p.doc} [{p.unit or '-'}] allowed: {p.allowed()}" + ("  (live-tunable)" if p.tunable else "")
+            lines.extend("# " + part for part in doc.splitlines() or [""])
+        lines.append(tomli_w.dumps({name: _plain(values[key])}).rstrip("\n"))
     out = []
     for sec, lines in sections.items():
         if sec:
-            out.append(f"[{sec}]")
+            out.append("[" + ".".join(_toml_key(part) for part in sec.split(".")) + "]")
         out.extend(lines)
         out.append("")
     return "\n".join(out)
 
 
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, float):
-        return repr(v)
-    return str(v)
+def _toml_key(part: str) -> str:
+    """One key part as tomli_w writes it (bare, or quoted when it must be)."""
+    import tomli_w
+
+    return tomli_w.dumps({part: 0}).split(" = ", 1)[0]
+
+
+def _plain(v: Any) -> Any:
+    # tomli_w writes lists, not tuples
+    return [_plain(x) for x in v] if isinstance(v, (list, tuple)) else v
 
 
 def _suggest(key: str, reg: Mapping[str, Param]) -> str:

@@ -44,8 +44,9 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-import piqp
 from scipy.linalg.lapack import dposv as _dposv
+
+from services.common.qp import Problem, SolverPool
 
 # cons(x) -> (g: list[float], J, n_eq): equalities g[:n_eq] = 0, inequalities g[n_eq:] ≥ 0; J = ∂g/∂x as an
 # (n_eq + n_in, n) array, a flat row-major list, or a function returning either (lazy).
@@ -197,12 +198,14 @@ class Projector:
         # A block of x that must be a unit vector (the quaternion): each iterate is renormalised, the
         # exact Σ⁻¹-nearest fix of eq. 16 when Σ has (almost) no variance along it.
         self.unit_block = unit_block
-        self._solvers: dict[tuple[int, int, int], piqp.DenseSolver] = {}
+        # P = I and c = 0 never change: after a shape's first set-up only A, b, G and h are handed over
+        self.pool = SolverPool(eps=1e-11, max_iter=None, preconditioner_iter=None, reuse="update")
         self.stats = ProjectionStats()
 
     @staticmethod
-    def piqp_problem(x_hat, Sigma, A, b, G, h):
-        """The whitened QP of :meth:`_piqp`: (L, A L, b − A x̂, G L, h − G x̂), rows equilibrated."""
+    def piqp_problem(x_hat, Sigma, A, b, G, h) -> tuple[np.ndarray, Problem]:
+        """The whitened QP of :meth:`_piqp`, rows equilibrated: L (Σ = L Lᵀ) and
+        min ½‖y‖² s.t. (A L) y = b − A x̂, (G L) y ≤ h − G x̂."""
         L = np.linalg.cholesky(Sigma)
         Aw, bw = A @ L, b - A @ x_hat
         Gw, hw = G @ L, h - G @ x_hat
@@ -210,34 +213,19 @@ class Projector:
         # whitened rows differ in scale by 1e6 and piqp reports them infeasible unless scaled.
         sa = 1.0 / np.linalg.norm(Aw, axis=1)
         sg = 1.0 / np.linalg.norm(Gw, axis=1)
-        return L, np.asfortranarray(Aw * sa[:, None]), bw * sa, np.asfortranarray(Gw * sg[:, None]), hw * sg
-
-    def piqp_solver(self, n: int, Af, ba, Gf, hg):
-        """The piqp solver for these dimensions, set up (first use) or updated with this problem."""
-        dims = (n, Af.shape[0], Gf.shape[0])
-        solver = self._solvers.get(dims)
-        # h_u by keyword: the sixth positional argument is the lower bound (NOTES.md).
-        if solver is None:
-            solver = piqp.DenseSolver()
-            solver.settings.eps_abs = 1e-11
-            solver.settings.eps_rel = 1e-11
-            solver.setup(_EYE[n], np.zeros(n), Af, ba, Gf, h_u=hg)
-            self._solvers[dims] = solver
-        else:
-            # same dimensions: update() skips the allocation of setup() (piqp has no warm start)
-            solver.update(A=Af, b=ba, G=Gf, h_u=hg)
-        return solver
+        n = x_hat.size
+        return L, Problem(_EYE[n], np.zeros(n), np.asfortranarray(Aw * sa[:, None]), bw * sa,
+                          np.asfortranarray(Gw * sg[:, None]), None, hw * sg)
 
     def _piqp(self, x_hat, Sigma, A, b, G, h):
         """min ‖y‖² s.t. A(x̂ + L y) = b, G(x̂ + L y) ≤ h, x = x̂ + L y; returns x or None."""
-        L, Af, ba, Gf, hg = self.piqp_problem(x_hat, Sigma, A, b, G, h)
-        solver = self.piqp_solver(x_hat.size, Af, ba, Gf, hg)
-        status = solver.solve()
+        L, prob = self.piqp_problem(x_hat, Sigma, A, b, G, h)
+        sol = self.pool.solve(prob)
         self.stats.qp_calls += 1
-        if status != piqp.PIQP_SOLVED:
+        if not sol.ok:
             self.stats.qp_failures += 1
             return None
-        return x_hat + L @ np.asarray(solver.result.x)
+        return x_hat + L @ sol.x
 
     def _active_set(self, x_hat, SJt, JSJ, g, n_eq, lin):
         """Exact solution of the linearised QP by active-set enumeration (two inequalities: at most

@@ -113,8 +113,10 @@ def load(paths, seconds: float):
     from services.common import mcap_io
     from services.estimation.offline import INPUT_TOPICS, extract_samples
 
+    from services.common import progress
+
     recs = []
-    for path in paths:
+    for path in progress.each_file(paths, "reading recordings"):
         if not Path(path).exists():
             raise UserError(f"{path}: no such recording")
         try:
@@ -147,11 +149,22 @@ def run(args, cfg) -> int:
           f"(heel/toe RMSE in swing before: {before:.1f} mm)", file=sys.stderr)
     opts = {"maxfev": args.max_evals, "xtol": 1e-2, "ftol": 1e-3} if args.method == "Powell" else \
         {"maxfev": args.max_evals, "xatol": 1e-2, "fatol": 1e-2}
-    minimize(prob, x0, method=args.method, options=opts)
+    from services.common import progress
+
+    # the bar counts EKF runs against --max-evals, the optimiser's budget (it may stop earlier)
+    with progress.bar(total=args.max_evals, desc="fitting the EKF", unit="EKF run") as b:
+        def objective(x):
+            v = prob(x)
+            b.update(1)
+            b.set_postfix_str(f"best {prob.best[0]:.1f} mm", refresh=False)
+            return v
+
+        minimize(objective, x0, method=args.method, options=opts)
     after, xb = prob.best
     fitted = prob.config(xb)
-    full_before = prob.rmse(cfg, full=True)
-    full_after = prob.rmse(fitted, full=True)
+    with progress.working("whole recordings, before and after"):
+        full_before = prob.rmse(cfg, full=True)
+        full_after = prob.rmse(fitted, full=True)
     keys = sorted({k for k, _ in prob.names})
     values = {k: fitted[k] for k in keys}
     print(f"heel/toe RMSE in swing, fit window: {before:.1f} -> {after:.1f} mm; whole recordings: "

@@ -40,7 +40,9 @@ from services.planning.minjerk import MinJerkParams, MinJerkPlanner, SwingPlan
 from services.planning.regions import RegionPath, apply_buffer, choose_path
 from services.planning.safety import JointLimits, limits_from_config
 from services.planning.spline import PiecewiseQuintic
-from services.planning.spline_qp import CycleQP, JointVar, SolverPool
+from services.common.qp import SolverPool
+from services.planning.spline_qp import (SLACK_TOL, AngleBounds, BoundaryConditions, HeelFirst, LinearClearance,
+                                         SplineBasis, SplineCost, VelocityLimits, solve, stack)
 
 MODES = ("alternating", "joint")
 
@@ -229,6 +231,7 @@ class SwingPlanner:
         self.ankle: PiecewiseQuintic | None = None
         self._last_t = -math.inf
         self._duration = float("nan")
+        self._needs_slack: dict[str, bool] = {}     # per joint (or "both"): the last solve needed slack
 
     def start_swing(self, swing_duration_s: float, knee_state, ankle_state, swing_time_s: float = 0.0) -> SwingPlan:
         """Begin a swing: the minimum-jerk plan is the reference and the first 'previous' trajectory."""
@@ -388,15 +391,38 @@ class SwingPlanner:
             return np.zeros_like(thigh)
         return self.p.uncertainty_k * self._sigma_z(thigh, zh, sth, szh, knee, ankle)
 
+    # ------------------------------------------------------------ one QP
+    def _solve(self, basis: SplineBasis, cost: SplineCost, bc: BoundaryConditions, hard, soft, key: str):
+        """Solve eqs. 34–47 with the constraints ``hard`` (a list, or None: no hard problem) or, with soft
+        fallback, ``soft`` (the same with the clearance / region rows on exact-penalty slacks).
+
+        The soft problem returns the hard solution whenever there is one (spline_qp's docstring), so
+        it alone would do; it is the larger QP, though, so it is solved first only where the hard
+        problem is likely infeasible: when this joint's (``key``) previous solve of the swing needed
+        slack.  Otherwise the hard problem goes first, and the soft one only if it fails.
+        Returns (solution or None, QPs solved, ms in piqp).
+        """
+        sol, n_qp, ms = None, 0, 0.0
+        if hard is not None and not (soft is not None and self._needs_slack.get(key, False)):
+            sol = solve(self._pool, basis, stack(basis, cost, bc, hard, soft=False))
+            n_qp, ms = 1, sol.solve_ms
+            if sol.ok or soft is None:
+                self._needs_slack[key] = False
+                return sol, n_qp, ms
+        if soft is not None:
+            sol = solve(self._pool, basis, stack(basis, cost, bc, soft, soft=True))
+            n_qp, ms = n_qp + 1, ms + sol.solve_ms
+            self._needs_slack[key] = sol.ok and sol.slack_max > SLACK_TOL
+        return sol, n_qp, ms
+
     # ------------------------------------------------------------ one joint (alternating)
-    def _solve_joint(self, joint: str, t0, tf, ts, ground, cq: CycleQP, thigh, zh, other_vals, margin,
+    def _solve_joint(self, joint: str, t0, tf, ts, ground, basis: SplineBasis, thigh, zh, other_vals, margin,
                      state, final, ref: PiecewiseQuintic, last: PiecewiseQuintic, hf=None, tq=None):
         """One joint's IK bounds (eqs. 27–28), regions and path (eq. 29) and spline QP (eqs. 30–47).
 
-        ``cq`` holds the cycle's QP blocks (shared by both joints); ``tq``: the samples followed by
+        ``basis`` holds the cycle's QP blocks (shared by both joints); ``tq``: the samples followed by
         the cost's Gauss–Legendre nodes, where the reference is evaluated in one go.
         """
-        var = cq.var
         lim = self.knee_lim if joint == "knee" else self.ankle_lim
         bset = joint_bounds(self.leg, joint, thigh, zh, other_vals, lim.lo, lim.hi, ground, margin)
         if hf is not None and hf.any():
@@ -411,7 +437,7 @@ class SwingPlanner:
         ref_gl = None
         if self.p.angle_reference == "minjerk":
             if tq is None:
-                tq = np.concatenate([ts, var.gl_times()])
+                tq = np.concatenate([ts, basis.gl_times])
             rv = ref.eval_array(tq)
             ref_vals, ref_gl = rv[:n], rv[n:]
         else:
@@ -419,30 +445,27 @@ class SwingPlanner:
         path = choose_path(ts, bset.intervals_lo, bset.intervals_hi, state[0], final, ref_vals, t0, tf,
                            self.p.buffer, self.p.region_volume_weight)
         # eq. 34 (angle about the reference + jerk), eqs. 39–47, bounds eqs. 35–38 at the samples
-        c = cq.linear(ref_gl)
-        qp_ms, n_qp, status = 0.0, 0, "ok"
+        cost = SplineCost([ref_gl])
+        bc = BoundaryConditions([state], [final])
         lower, upper = path.lower, path.upper
-        sol = None
-        if path.ok:
-            sol = cq.solve_joint(c, state, final, lower, upper, lim.vel)
-            qp_ms += sol.qp_ms
-            n_qp += 1
-        if (sol is None or not sol.ok) and self.p.soft_fallback:
+        hard = [AngleBounds(0, lower, upper), VelocityLimits(0, lim.vel)] if path.ok else None
+        soft = None
+        if self.p.soft_fallback:
             if not path.ok:
                 lower, upper = self._soft_targets(joint, bset, ts, thigh, zh, other_vals, margin, ref_vals, lim,
                                                   t0, tf)
-            # the path's bounds on penalised slacks, the joint and velocity limits hard
-            sol = cq.solve_joint_soft(c, state, final, lower, upper, lim.lo, lim.hi, lim.vel)
-            qp_ms += sol.qp_ms
-            n_qp += 1
-            status = "soft" if sol.ok else status
+            # the path's bounds on exact-penalty slacks, the joint and velocity limits hard
+            soft = [AngleBounds(0, lim.lo, lim.hi), VelocityLimits(0, lim.vel), AngleBounds(0, lower, upper, soft=True)]
+        sol, n_qp, qp_ms = self._solve(basis, SplineCost([ref_gl]), BoundaryConditions([state], [final]),
+                                       hard, soft, joint)
+        status = "soft" if sol is not None and sol.ok and (not path.ok or sol.slack_max > SLACK_TOL) else "ok"
         if sol is None or not sol.ok:
             self.qp_failures += 1
             spline, status = last, "reused"
             vals = last.eval_array(ts)
         else:
-            spline = var.spline_of(sol.x)
-            vals = cq.R0 @ sol.x                      # θ at the samples, from the cached rows
+            spline = basis.spline(sol.x)
+            vals = basis.R0 @ sol.x                      # θ at the samples, from the cached rows
         info = JointPlanBounds(bset, path, lower, upper)
         return spline, status, info, qp_ms, n_qp, path.reason, vals
 
@@ -486,13 +509,12 @@ class SwingPlanner:
         if self.p.alternating_clearance_m > 0:
             margin = margin + self.p.alternating_clearance_m * self._clearance_profile(ts, t0, tf)
         # one coefficient layout for both joints: the sample rows are built once per cycle
-        var = JointVar("joint", knots)
-        cq = CycleQP(var, ts, tf, self.p.jerk_weight, self._pool)
-        tq = np.concatenate([ts, var.gl_times()])   # where both references are evaluated
+        basis = SplineBasis(knots, ts, tf, self.p.jerk_weight)
+        tq = np.concatenate([ts, basis.gl_times])   # where both references are evaluated
         ankle, st_a, info_a, qa, na, why_a, ankle_vals = self._solve_joint(
-            "ankle", t0, tf, ts, ground, cq, thigh, zh, knee_prev, margin, as_, aF, ref.ankle, self.ankle, hf, tq)
+            "ankle", t0, tf, ts, ground, basis, thigh, zh, knee_prev, margin, as_, aF, ref.ankle, self.ankle, hf, tq)
         knee, st_k, info_k, qk, nk, why_k, knee_vals = self._solve_joint(
-            "knee", t0, tf, ts, ground, cq, thigh, zh, ankle_vals, margin, ks, kF, ref.knee, self.knee, hf, tq)
+            "knee", t0, tf, ts, ground, basis, thigh, zh, ankle_vals, margin, ks, kF, ref.knee, self.knee, hf, tq)
         statuses = (st_a, st_k)
         status = "reused" if "reused" in statuses else ("soft" if "soft" in statuses else "ok")
         if st_a != "reused":
@@ -509,21 +531,18 @@ class SwingPlanner:
         p = self.p
         kF, aF = self.p_final
         ref = self.reference
-        kv = JointVar("knee", knots, 0)    # the ankle's 18 coefficients follow on the same knots
         use_ref = p.angle_reference == "minjerk"
-        # one 36-variable QP per SQP iterate (PairQP): eq. 34 for both joints, eqs. 39–47 each,
-        # velocity limits, heel first, the trust region and the linearised toe/heel clearance
-        cq = CycleQP(kv, ts, tf, p.jerk_weight, self._pool)
-        gl = kv.gl_times()               # the same nodes for both joints (one knot vector)
-        ck = cq.linear(ref.knee.eval_array(gl) if use_ref else None)
-        ca = cq.linear(ref.ankle.eval_array(gl) if use_ref else None)
+        # one 36-variable QP per SQP iterate: eq. 34 for both joints, eqs. 39–47 each, velocity
+        # limits, heel first, the trust region and the linearised toe/heel clearance
+        basis = SplineBasis(knots, ts, tf, p.jerk_weight, joints=2)     # knee = 0, ankle = 1
+        gl = basis.gl_times              # the same nodes for both joints (one knot vector)
+        cost = SplineCost([ref.knee.eval_array(gl) if use_ref else None,
+                           ref.ankle.eval_array(gl) if use_ref else None])
+        bc = BoundaryConditions([ks, as_], [kF, aF])
         # heel first: −θk + θa ≥ φ_min − θh (linear, exact)
-        hf_rhs = self.p.heel_first_pitch - thigh[hf] if hf.any() else None
+        heel_first = [HeelFirst(hf, self.p.heel_first_pitch - thigh[hf])] if hf.any() else []
         shape = self._clearance_profile(ts, t0, tf)
-        tg = ts[ground]
         thg, zhg = thigh[ground], zh[ground]
-        pq = cq.pair(ts[hf] if hf_rhs is not None else None, tg if tg.size else None)
-        vk, va = self.knee_lim.vel, self.ankle_lim.vel
         knee_lin, ankle_lin = PiecewiseQuintic.eval_pair(self.knee, self.ankle, ts)
         qp_ms, n_qp, soft_used, best = 0.0, 0, False, None
         best_splines = None
@@ -533,32 +552,25 @@ class SwingPlanner:
             # margin does not need it, as the forecast std is itself ≈ 0 now and grows with horizon
             margin = p.clearance_buffer_m * shape + self._margin(thigh, zh, sth, szh, knee_lin, ankle_lin)
             mg = margin[ground]
-            trust = []
-            for lin, lim in ((knee_lin, self.knee_lim), (ankle_lin, self.ankle_lim)):
-                # np.clip as maximum-then-minimum: the same values
-                trust += [np.minimum(np.maximum(lin - p.trust_region, lim.lo), lim.hi),
-                          np.minimum(np.maximum(lin + p.trust_region, lim.lo), lim.hi)]
-            rows = []
-            if tg.size:
+            cons = [VelocityLimits(0, self.knee_lim.vel), VelocityLimits(1, self.ankle_lim.vel)] + heel_first
+            for j, (lin, lim) in enumerate(((knee_lin, self.knee_lim), (ankle_lin, self.ankle_lim))):
+                # the trust region, inside the joint limits
+                cons.append(AngleBounds(j, np.minimum(np.maximum(lin - p.trust_region, lim.lo), lim.hi),
+                                        np.minimum(np.maximum(lin + p.trust_region, lim.lo), lim.hi)))
+            if ground.any():
                 kg, ag = knee_lin[ground], ankle_lin[ground]
                 for z, gk, ga in foot_heights_grads(self.leg, thg, zhg, kg, ag):      # toe, heel
-                    rows.append((gk, ga, mg - z + gk * kg + ga * ag))
-            args = (ck, ca, ks, kF, as_, aF, vk, va, hf_rhs, tuple(trust), rows)
-            # once the hard problem was infeasible, later iterations go straight to the soft one
-            sol = pq.solve(*args, soft=soft_used)
-            qp_ms += sol.qp_ms
-            n_qp += 1
-            if not sol.ok and p.soft_fallback and not soft_used:
-                sol = pq.solve(*args, soft=True)
-                qp_ms += sol.qp_ms
-                n_qp += 1
-                soft_used = sol.ok
-            if not sol.ok:
+                    cons.append(LinearClearance(ground, gk, ga, mg - z + gk * kg + ga * ag))
+            sol, k, ms = self._solve(basis, cost, bc, cons, cons if p.soft_fallback else None, "both")
+            qp_ms += ms
+            n_qp += k
+            if sol is None or not sol.ok:
                 break
+            soft_used = soft_used or sol.slack_max > SLACK_TOL
             best = sol
-            best_splines = kv.spline_of(sol.x[:18]), kv.spline_of(sol.x[18:])
+            best_splines = basis.spline(sol.x, 0), basis.spline(sol.x, 1)
             knee_lin, ankle_lin = PiecewiseQuintic.eval_pair(*best_splines, ts)
-            if tg.size:
+            if ground.any():
                 kg, ag = knee_lin[ground], ankle_lin[ground]
                 z = np.minimum(*foot_heights(self.leg, thg, zhg, kg, ag))
                 violation = float(np.max(mg - z))

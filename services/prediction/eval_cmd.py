@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 
+from services.common import progress
 from services.common.errors import UserError
 from services.prediction import model_file
 from services.prediction.dataset import SOURCES, load_swings
@@ -40,12 +41,14 @@ def run(args, cfg) -> int:
     # the service's measurement-noise floor, so the figures are what the service would forecast
     pred = model_file.load(args.model).with_white_floor(math.radians(cfg["gp.min_white_std_deg"]),
                                                         cfg["gp.min_white_std_mm"] / 1e3)
-    swings = load_swings(args.recordings, args.source or cfg["gp.pose_source"], cfg["gp.min_swing_samples"])
+    swings = [s for p in progress.each_file(args.recordings, "reading swings")
+              for s in load_swings([p], args.source or cfg["gp.pose_source"], cfg["gp.min_swing_samples"])]
     if not swings:
         raise UserError(f"{', '.join(map(str, args.recordings))}: no complete swings with pose samples")
     flags = [s.trip for s in swings]
-    rep = evaluate(pred, [s.as_tuple() for s in swings], horizons, cfg["gp.condition_rate_hz"],
-                   cfg["gp.max_conditioning"], trip_flags=flags if any(flags) else None)
+    with progress.working(f"forecasting {len(swings)} swings"):
+        rep = evaluate(pred, [s.as_tuple() for s in swings], horizons, cfg["gp.condition_rate_hz"],
+                       cfg["gp.max_conditioning"], trip_flags=flags if any(flags) else None)
     rep = {"model": str(args.model), "recordings": [str(r) for r in args.recordings], "swings": len(swings),
            "trip_swings": int(sum(flags)), "source": swings[0].source, **rep}
     if args.json:

@@ -5,6 +5,7 @@ import json
 import time
 from pathlib import Path
 
+from services.common import progress
 from services.common.errors import UserError
 from services.prediction import model_file
 from services.prediction.dataset import SOURCES, load_swings
@@ -26,17 +27,19 @@ def run(args, cfg) -> int:
     if not out.parent.exists():
         raise UserError(f"--out {out}: directory {out.parent} does not exist")
     source = args.source or cfg["gp.pose_source"]
-    swings = load_swings(args.recordings, source, cfg["gp.min_swing_samples"])
+    swings = [s for p in progress.each_file(args.recordings, "reading swings")
+              for s in load_swings([p], source, cfg["gp.min_swing_samples"])]
     if len(swings) < 2:
         raise UserError(f"{', '.join(map(str, args.recordings))}: found {len(swings)} complete swing(s) "
                         f"(toe_off → heel_strike/toe_strike with ≥ {cfg['gp.min_swing_samples']} pose samples); "
                         "need at least 2")
     t0 = time.perf_counter()
     try:
-        pred = HipPredictor.fit([s.as_tuple() for s in swings], n_inducing=cfg["gp.n_inducing"],
-                                optimize_inducing=cfg["gp.optimize_inducing"],
-                                rate_hz=cfg["gp.condition_rate_hz"], seed=cfg["gp.seed"],
-                                maxiter=cfg["gp.maxiter"], max_opt_points=cfg["gp.max_opt_points"] or None)
+        with progress.working(f"fitting the GP on {len(swings)} swings"):
+            pred = HipPredictor.fit([s.as_tuple() for s in swings], n_inducing=cfg["gp.n_inducing"],
+                                    optimize_inducing=cfg["gp.optimize_inducing"],
+                                    rate_hz=cfg["gp.condition_rate_hz"], seed=cfg["gp.seed"],
+                                    maxiter=cfg["gp.maxiter"], max_opt_points=cfg["gp.max_opt_points"] or None)
     except ValueError as e:
         raise UserError(f"training failed: {e}") from None
     elapsed = time.perf_counter() - t0

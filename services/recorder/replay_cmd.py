@@ -42,7 +42,12 @@ def run(args, cfg) -> int:
     if args.rerun:
         if not args.out:
             raise UserError("--rerun needs --out FILE")
-        res = rp.rerun([src], [s.strip() for s in args.rerun.split(",") if s.strip()], cfg, args.out)
+        from services.common import progress
+
+        # no total: the recording's message count is not the count of samples once batches expand
+        with progress.bar(desc="re-running", unit="msg") as b:
+            res = rp.rerun([src], [s.strip() for s in args.rerun.split(",") if s.strip()], cfg, args.out,
+                           progress=lambda n: b.update(n - b.n))
         print(json.dumps(res, indent=2))
         return 0
     from services.common.bus import Bus, Publisher

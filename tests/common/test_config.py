@@ -75,3 +75,39 @@ def test_help_lists_the_contract_commands():
     for cmd in ["up", "simulate", "train-gp", "analyze", "experiment", "bench", "record", "replay", "recover",
                 "eval-gp", "tune-ekf", "config"]:
         assert cmd in r.stdout
+
+
+AWKWARD = ["line one\nline two", "tab\there", 'say "hi"', "back\\slash \\n not a newline", "ünïcødé ✓ 日本",
+           "it's 'single'", "trailing space ", "#not a comment", "= [not] {toml}", "\x7f\x01 control", ""]
+
+
+@pytest.mark.parametrize("text", AWKWARD, ids=range(len(AWKWARD)))
+def test_to_toml_round_trips_awkward_strings_through_tomllib(tmp_path, text):
+    """The hand-written writer produced invalid TOML for \\n and \\t; tomli-w writes every string."""
+    cfg = Config()
+    cfg.set("recorder.notes", text)
+    cfg.set("gait.user_gait_csv", text)
+    out = cfg.to_toml()
+    data = tomllib.loads(out)
+    assert data["recorder"]["notes"] == text and data["gait"]["user_gait_csv"] == text
+    f = tmp_path / "c.toml"
+    f.write_text(out, encoding="utf-8")
+    assert Config.load(f).as_dict() == cfg.as_dict()
+
+
+def test_config_defaults_cli_output_round_trips_with_awkward_set(tmp_path):
+    text = "multi\nline\t\"quoted\" ü"
+    f = tmp_path / "in.toml"
+    import tomli_w
+
+    f.write_text(tomli_w.dumps({"recorder": {"notes": text}}))
+    r = subprocess.run([sys.executable, "-m", "services.cli", "config", "--config", str(f)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert tomllib.loads(r.stdout)["recorder"]["notes"] == text
+    flat = {}
+    for sec, vals in tomllib.loads(r.stdout).items():
+        for k, v in (vals.items() if isinstance(vals, dict) else []):
+            if not isinstance(v, dict):
+                flat[f"{sec}.{k}"] = v
+    assert Config.load(f).as_dict().items() >= {k: v for k, v in flat.items()}.items()

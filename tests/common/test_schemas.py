@@ -6,12 +6,12 @@ import pytest
 
 from schemas import messages as m
 from schemas import topics
-from schemas.export import EXPORTED, OUT, schema_text
+from schemas.export import EXPORTED, OUT, file_name, schema_text
 
 
 @pytest.mark.parametrize("tp", EXPORTED, ids=lambda t: t.__name__)
 def test_exported_schema_in_sync(tp):
-    f = OUT / f"{tp.__name__}.json"
+    f = OUT / file_name(tp)
     assert f.exists(), f"run `make schemas`: {f.name} missing"
     assert f.read_text() == schema_text(tp), f"run `make schemas`: {f.name} is out of date"
 
@@ -19,7 +19,7 @@ def test_exported_schema_in_sync(tp):
 def test_every_topic_has_an_exported_type_with_units():
     for name, t in topics.TOPICS.items():
         assert t.type in EXPORTED
-        schema = json.loads((OUT / f"{t.type.__name__}.json").read_text())
+        schema = json.loads((OUT / file_name(t.type)).read_text())
         assert "t" in schema["properties"], name
         assert "description" in schema["properties"]["t"]
 

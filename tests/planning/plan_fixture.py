@@ -267,6 +267,63 @@ def expected(index: dict, arrays: dict, name: str) -> dict:
     return out
 
 
+def replay_cases(index: dict, arrays: dict, name: str):
+    """Replay one recorded case on a fresh planner: yields (cycle, outputs now, outputs recorded), then the
+    planner (its counters) as the last item."""
+    entry = index[name]
+    want = expected(index, arrays, name)
+    sp = replay(entry["setup"])
+    c = 0
+    for si, swing in enumerate(entry["swings"]):
+        arr = {k: arrays[f"{name}/swing{si}/{k}"] for k in ("t", "thigh", "hip", "nominal", "rate", "duration")}
+        if swing["reset"]:
+            sp.reset()
+            sp.start_swing(float(arr["duration"]), START_KNEE, START_ANKLE)
+        for cyc in swing["cycles"]:
+            res = sp.plan(**plan_kwargs(arr, cyc, entry["opt"]))
+            yield c, outputs(res, cyc["t"], cyc["bounds"]), want[c]
+            c += 1
+    yield sp
+
+
+def largest_difference(got: dict, rec: dict) -> tuple[float, str]:
+    """The largest absolute difference over the compared fields (scalars: clearance and SQP violation),
+    inf where shapes or NaN/inf patterns differ, and the field it is in."""
+    worst, where = 0.0, ""
+    for key in sorted(rec):
+        g, w = np.asarray(got.get(key, np.zeros(0)), float), rec[key]
+        if key == "scalars":
+            g, w = g[2:4], w[2:4]
+        if g.shape != w.shape or not np.array_equal(np.isfinite(g), np.isfinite(w)) \
+                or not np.array_equal(g[np.isinf(w)], w[np.isinf(w)]):
+            return math.inf, key
+        fin = np.isfinite(w)
+        e = float(np.max(np.abs(g[fin] - w[fin]), initial=0.0))
+        if e > worst:
+            worst, where = e, key
+    return worst, where
+
+
+def compare(path: Path) -> dict:
+    """Replay the fixture at ``path`` with the planner as it is: per case the cycles that differ by more
+    than 1e-9, the largest difference, status and QP-count changes (for a closing note)."""
+    index, arrays = load(path)
+    out = {}
+    for name in sorted(index):
+        *cycles, _ = replay_cases(index, arrays, name)
+        row = {"cycles": len(cycles), "differ": 0, "max": 0.0, "status": {}, "qps": [0, 0]}
+        for _, got, rec in cycles:
+            e, _ = largest_difference(got, rec)
+            row["differ"] += e > 1e-9
+            row["max"] = max(row["max"], e)
+            tr = f"{STATUS[int(rec['scalars'][0])]}->{STATUS[int(got['scalars'][0])]}"
+            row["status"][tr] = row["status"].get(tr, 0) + 1
+            row["qps"][0] += int(rec["scalars"][1])
+            row["qps"][1] += int(got["scalars"][1])
+        out[name] = row
+    return out
+
+
 def _use_reference(ref_dir: str) -> None:
     """Record with a reference copy of the planning package (``<ref_dir>/planning_ref``, imports
     renamed): the planner logic to be reproduced, on the modules before the speed work."""
@@ -287,7 +344,14 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser()
     ap.add_argument("--ref", help="directory holding a reference package planning_ref to record with")
     ap.add_argument("--only", help="record only the cases whose name contains this, merged into the file")
+    ap.add_argument("--compare", metavar="NPZ", help="replay a recorded fixture and print how the planner differs")
     a = ap.parse_args()
+    if a.compare:
+        rows = compare(Path(a.compare))
+        for name, r in rows.items():
+            print(f"{name:24s} {r['cycles']:4d} cycles, {r['differ']:4d} differ > 1e-9 (max {r['max']:.2g}); "
+                  f"QPs {r['qps'][0]} -> {r['qps'][1]}; {r['status']}")
+        raise SystemExit(0)
     if a.ref:
         _use_reference(a.ref)
     chosen = [n for n in CASES if a.only in n] if a.only else None

@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 
 from services.planning.planner import SwingPlanner
-from tests.planning.plan_fixture import (CASES, START_ANKLE, START_KNEE, STATUS, expected, load, outputs,
-                                         plan_kwargs, replay)
+from tests.planning.plan_fixture import CASES, STATUS, expected, load, replay_cases
 
 TOL = 1e-9
 INDEX, ARRAYS = load()
@@ -44,26 +43,14 @@ def test_fixture_covers_both_modes_and_every_status():
 
 @pytest.mark.parametrize("name", sorted(INDEX))
 def test_replayed_cycles_match_the_recording(name):
-    entry = INDEX[name]
-    want = expected(INDEX, ARRAYS, name)
-    sp = replay(entry["setup"])
+    *cycles, sp = replay_cases(INDEX, ARRAYS, name)
     assert isinstance(sp, SwingPlanner)
-    c = 0
-    for si, swing in enumerate(entry["swings"]):
-        arr = {k: ARRAYS[f"{name}/swing{si}/{k}"] for k in ("t", "thigh", "hip", "nominal", "rate", "duration")}
-        if swing["reset"]:
-            sp.reset()
-            sp.start_swing(float(arr["duration"]), START_KNEE, START_ANKLE)
-        for cyc in swing["cycles"]:
-            res = sp.plan(**plan_kwargs(arr, cyc, entry["opt"]))
-            got = outputs(res, cyc["t"], cyc["bounds"])
-            rec = want[c]
-            assert sorted(got) == sorted(rec), f"{name} cycle {c}: recorded fields {sorted(rec)}, got {sorted(got)}"
-            g, w = got["scalars"], rec["scalars"]
-            assert STATUS[int(g[0])] == STATUS[int(w[0])], f"{name} cycle {c}: status"
-            assert int(g[1]) == int(w[1]), f"{name} cycle {c}: QPs {int(g[1])} != recorded {int(w[1])}"
-            for key in sorted(rec):
-                _close(name, c, key, got[key], rec[key])
-            c += 1
-    assert c == len(want)
-    assert {"qp_failures": sp.qp_failures, "soft_count": sp.soft_count, "cycles": sp.cycles} == entry["end"]
+    for c, got, rec in cycles:
+        assert sorted(got) == sorted(rec), f"{name} cycle {c}: recorded fields {sorted(rec)}, got {sorted(got)}"
+        g, w = got["scalars"], rec["scalars"]
+        assert STATUS[int(g[0])] == STATUS[int(w[0])], f"{name} cycle {c}: status"
+        assert int(g[1]) == int(w[1]), f"{name} cycle {c}: QPs {int(g[1])} != recorded {int(w[1])}"
+        for key in sorted(rec):
+            _close(name, c, key, got[key], rec[key])
+    assert len(cycles) == len(expected(INDEX, ARRAYS, name))
+    assert {"qp_failures": sp.qp_failures, "soft_count": sp.soft_count, "cycles": sp.cycles} == INDEX[name]["end"]

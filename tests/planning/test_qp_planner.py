@@ -9,18 +9,29 @@ from services.planning.minjerk import MinJerkPlanner
 from services.planning.planner import PlannerParams, SwingPlanner
 from services.planning.scenarios import (TOE_OFF_ANKLE, TOE_OFF_ANKLE_VEL, TOE_OFF_KNEE, TOE_OFF_KNEE_VEL,
                                          follow, synthetic_swing)
-from services.planning.spline_qp import (AngleBounds, AngleCost, Continuity, FinalState, InitialState, JerkCost,
-                                         JointVar, SplineQP, VelocityLimits)
+from services.common.qp import SolverPool
+from services.planning.spline_qp import (AngleBounds, BoundaryConditions, SplineBasis, SplineCost, VelocityLimits,
+                                         solve, stack)
 
 D = math.radians
 
 
+class _OneJointQP:
+    """One joint's spline QP (eqs. 34–47) with angle bounds and velocity limits at the samples."""
+
+    def __init__(self, lo, hi, ts, state, final, vmax, t0, tf, ref):
+        self.basis = b = SplineBasis(np.linspace(t0, tf, 4), ts, 0.4, PlannerParams().jerk_weight)
+        self.cost = SplineCost([ref(b.gl_times) if ref is not None else None])
+        self.bc = BoundaryConditions([state], [final])
+        self.inequalities = [AngleBounds(0, lo, hi), VelocityLimits(0, vmax)]
+
+    def solve(self, soft: bool = False):
+        return solve(SolverPool(), self.basis, stack(self.basis, self.cost, self.bc, self.inequalities, soft))
+
+
 def _qp(lo, hi, ts, state=(D(30), D(200), D(-500)), final=D(2), vmax=D(600), t0=0.1, tf=0.4, ref=None):
-    var = JointVar("knee", np.linspace(t0, tf, 4))
-    costs = [AngleCost(var, 0.4, ref), JerkCost(var, 0.4, PlannerParams().jerk_weight)]
-    eqs = [InitialState(var, state), FinalState(var, final), Continuity(var)]
-    ineqs = [AngleBounds(var, ts, lo, hi), VelocityLimits(var, ts, vmax)]
-    return var, SplineQP(18, costs, eqs, ineqs)
+    qp = _OneJointQP(lo, hi, ts, state, final, vmax, t0, tf, ref)
+    return qp.basis, qp
 
 
 @pytest.mark.parametrize("seed", range(4))

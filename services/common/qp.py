@@ -1,0 +1,171 @@
+"""One QP layer for the whole project: one :class:`Problem`, one :class:`Solution`, one piqp backend.
+
+    min ½ xᵀ P x + cᵀ x   s.t.   A x = b,   h_l ≤ G x ≤ h_u,   x_l ≤ x
+
+The planner's spline QPs (paper eqs. 34–47, :mod:`services.planning.spline_qp`) and the
+EKF's constraint projection (eqs. 21–23, :mod:`services.estimation.projection`) are both
+built as a :class:`Problem` and solved through a :class:`SolverPool`, in the manner of
+qpsolvers (one problem type, one solution type, one file per backend; piqp is the only one).
+
+piqp's pitfalls, handled here once:
+
+* the sixth positional argument of ``setup`` is the *lower* bound ``h_l``: bounds are always
+  passed by keyword;
+* dense matrices must be float64 and Fortran-ordered, or piqp copies them (or refuses them).
+
+A pool keeps one dense solver per problem shape.  Two ways to reuse it:
+
+* ``"setup"`` (the planner): ``setup`` on a reused solver gives piqp's answer bit for bit as on a
+  new one, at half the set-up cost.  piqp's dense ``update`` un-scales and re-scales the stored
+  problem, which is not exact: its solutions differ from a fresh setup's by up to ~1e-6 on the
+  planner's soft problems;
+* ``"update"`` (the projection, whose P and c never change): ``update`` with the new A, b, G and
+  bounds, which skips the allocation.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import piqp
+
+
+@dataclass
+class Problem:
+    """The arrays of one QP; P, A and G are float64 and Fortran-ordered (piqp's layout).
+
+    ``h_l`` / ``x_l`` may be None (−∞).  ``n_soft``: the last ``n_soft`` variables are slacks
+    (see :func:`services.planning.spline_qp.stack`), so :attr:`Solution.slack_max` can be read.
+    """
+
+    P: np.ndarray
+    c: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    G: np.ndarray
+    h_l: np.ndarray | None
+    h_u: np.ndarray
+    x_l: np.ndarray | None = None
+    n_soft: int = 0
+
+    @property
+    def shape(self) -> tuple[int, int, int, bool]:
+        """(variables, equalities, inequalities, has a box bound): the pool's key."""
+        return self.P.shape[0], self.A.shape[0], self.G.shape[0], self.x_l is not None
+
+    def defect(self) -> str | None:
+        """Why piqp must not see this problem, or None.
+
+        The matrices are finite by construction (constants times finite powers of a span, or
+        Jacobians already checked by their callers); what can carry a NaN in from outside is
+        b, c and the bounds.  ``h_l <= h_u`` everywhere rules out NaN bounds and crossed ones
+        in one pass.
+        """
+        hl = self.h_l
+        ok_bounds = (hl <= self.h_u).all() if hl is not None else not np.isnan(self.h_u).any()
+        if ok_bounds and np.isfinite(self.c).all() and np.isfinite(self.b).all():
+            return None
+        if not (np.isfinite(self.c).all() and np.isfinite(self.b).all() and not np.isnan(self.h_u).any()
+                and (hl is None or not np.isnan(hl).any())):
+            return "non-finite problem data"
+        return "crossed bounds"
+
+
+@dataclass
+class Solution:
+    """``x`` is None unless solved; ``solve_ms`` is the time inside piqp (setup or update + solve)."""
+
+    x: np.ndarray | None
+    status: str                 # "solved", or why not (piqp's status name, or Problem.defect)
+    solve_ms: float = 0.0
+    iterations: int = 0
+    slack_max: float = 0.0      # largest slack (the last Problem.n_soft variables), 0 without
+    eq_residual: float = float("nan")
+
+    @property
+    def ok(self) -> bool:
+        return self.x is not None
+
+
+def new_solver(eps: float, max_iter: int | None, preconditioner_iter: int | None = None) -> "piqp.DenseSolver":
+    """A dense piqp solver; None leaves piqp's own default."""
+    solver = piqp.DenseSolver()
+    solver.settings.eps_abs = eps
+    solver.settings.eps_rel = eps
+    if max_iter is not None:
+        solver.settings.max_iter = max_iter
+    if preconditioner_iter is not None:
+        solver.settings.preconditioner_iter = preconditioner_iter
+    return solver
+
+
+class SolverPool:
+    """Persistent piqp dense solvers, one per :attr:`Problem.shape`, and the one place piqp is called.
+
+    ``reuse``: ``"setup"`` (every solve sets the solver up afresh: exact, bit for bit a new
+    solver's answer) or ``"update"`` (after the first solve of a shape, only A, b, G and the
+    bounds are handed over; for problems whose P and c never change).
+    """
+
+    def __init__(self, eps: float = 1e-8, max_iter: int | None = 60, preconditioner_iter: int | None = 2,
+                 reuse: str = "setup"):
+        if reuse not in ("setup", "update"):
+            raise ValueError(f"SolverPool reuse {reuse!r}: expected 'setup' or 'update'")
+        self.eps = eps
+        self.max_iter = max_iter
+        self.preconditioner_iter = preconditioner_iter
+        self.reuse = reuse
+        self._solvers: dict = {}
+        self._set_up: set = set()
+
+    def get(self, shape) -> "piqp.DenseSolver":
+        s = self._solvers.get(shape)
+        if s is None:
+            if len(self._solvers) > 64:
+                self._solvers.clear()
+                self._set_up.clear()
+            s = self._solvers[shape] = new_solver(self.eps, self.max_iter, self.preconditioner_iter)
+        return s
+
+    def solve(self, prob: Problem) -> Solution:
+        why = prob.defect()
+        if why is not None:
+            return Solution(None, why)
+        shape = prob.shape
+        solver = self.get(shape)
+        kw = {"h_u": prob.h_u}
+        if prob.h_l is not None:
+            kw["h_l"] = prob.h_l
+        if prob.x_l is not None:
+            kw["x_l"] = prob.x_l
+        t = time.perf_counter()
+        if self.reuse == "update" and shape in self._set_up:
+            solver.update(A=prob.A, b=prob.b, G=prob.G, **kw)
+        else:
+            solver.setup(prob.P, prob.c, prob.A, prob.b, prob.G, **kw)
+            self._set_up.add(shape)
+        status = solver.solve()
+        ms = (time.perf_counter() - t) * 1e3
+        res = solver.result
+        if status != piqp.PIQP_SOLVED:
+            return Solution(None, getattr(status, "name", str(status)), ms, int(res.info.iter))
+        x = np.array(res.x, dtype=float)
+        slack = float(x[-prob.n_soft:].max()) if prob.n_soft else 0.0
+        return Solution(x, "solved", ms, int(res.info.iter), slack)
+
+
+def project_onto_equalities(x: np.ndarray, A: np.ndarray, b: np.ndarray, AAT: np.ndarray | None = None,
+                            tol: float = 1e-12) -> tuple[np.ndarray, float]:
+    """The minimum-norm correction of ``x`` onto A x = b (A of full row rank), and the residual after it.
+
+    A solver meets equalities to its tolerance; this meets them to round-off (the planner's start
+    and landing states and the C² joins, eqs. 39–47).  ``AAT``: A Aᵀ, when the caller has it.
+    """
+    if not A.shape[0]:
+        return x, 0.0
+    r = A @ x - b
+    if np.abs(r).max() > tol:
+        x = x - A.T @ np.linalg.solve(A @ A.T if AAT is None else AAT, r)
+        r = A @ x - b
+    return x, float(np.abs(r).max())
