@@ -24,6 +24,7 @@ def sd_notify(message: str) -> bool:
         addr = "\0" + addr[1:]
     try:
         with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as s:
+            s.setblocking(False)             # a listener that stopped reading must not hold up the lab
             s.sendto(message.encode(), addr)
         return True
     except OSError:
