@@ -24,6 +24,7 @@ import argparse
 import os
 import secrets
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -40,11 +41,17 @@ class ProvisionError(RuntimeError):
     pass
 
 
+def _dies_with_us():
+    from services.lab.child import dies_with_parent
+
+    return dies_with_parent(signal.SIGKILL)
+
+
 def _openssl(*args: str, cwd: Path) -> None:
     exe = shutil.which("openssl")
     if exe is None:
         raise ProvisionError("the openssl command is needed to make the lab certificates")
-    r = subprocess.run([exe, *args], cwd=cwd, capture_output=True, text=True, timeout=60)
+    r = subprocess.run([exe, *args], cwd=cwd, capture_output=True, text=True, timeout=60, preexec_fn=_dies_with_us())
     if r.returncode != 0:
         raise ProvisionError(f"openssl {args[0]} failed: {r.stderr.strip()[:400]}")
 
@@ -94,7 +101,7 @@ def htpasswd_line(user: str, password: str) -> str:
     if exe is None:
         raise ProvisionError("the openssl command is needed to hash the proxy password")
     r = subprocess.run([exe, "passwd", "-apr1", "-stdin"], input=password, capture_output=True,
-                       text=True, timeout=30)
+                       text=True, timeout=30, preexec_fn=_dies_with_us())
     if r.returncode != 0:
         raise ProvisionError(f"openssl passwd failed: {r.stderr.strip()[:200]}")
     return f"{user}:{r.stdout.strip()}\n"
