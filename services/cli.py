@@ -31,6 +31,8 @@ COMMANDS: dict[str, str] = {
     "tune-ekf": "services.estimation.tune_cmd",
     "config": "services.common.config_cmd",
     "service": "services.common.service_cmd",
+    "users": "web.users_cmd",
+    "audit": "services.common.audit_cmd",
 }
 
 FALLBACK_HELP = {
@@ -49,6 +51,8 @@ FALLBACK_HELP = {
     "tune-ekf": "fit the EKF parameters against truth",
     "config": "print the configuration (--defaults: every parameter as TOML)",
     "service": "run one service as a process (used by `up` and the containers)",
+    "users": "clinician accounts of the dashboard: add, list, revoke, role",
+    "audit": "print or filter the audit log",
 }
 
 
