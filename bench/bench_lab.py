@@ -99,7 +99,10 @@ class _Plan(msgspec.Struct):
     sensor_t: float = 0.0
 
 
-TAPPED = ("sensors/imu", "sensors/joints", "estimate/leg", "predict/hip")
+# The tap reads the 100 Hz streams only, so that it adds no 1 kHz subscriber to the router.  A
+# sensors/batch goes out in the tick of its newest frame, right after that frame (a few µs later),
+# so its publish time stands for that frame's; an estimate/batch's newest sample is that tick's pose.
+TAPPED = ("sensors/batch", "estimate/batch", "predict/hip")
 
 
 class Tap:
@@ -115,7 +118,7 @@ class Tap:
 
         self.rec = False
         self.cols = {n: {"t": array.array("d"), "sensor_t": array.array("d"), "pub": array.array("q")} for n in TAPPED}
-        self.decoders = {n: msgspec.json.Decoder(_T if n.startswith("sensors/") else _Est) for n in TAPPED}
+        self.decoders = {n: msgspec.json.Decoder(_Est if n == "predict/hip" else _T) for n in TAPPED}
         self.subs = {n: session.declare_subscriber(f"swingsafe/{rig}/{n}", zenoh.handlers.FifoChannel(1 << 20))
                      for n in TAPPED}
         self.unstamped = 0
@@ -223,7 +226,7 @@ def watch_main(endpoint: str, out: str) -> int:
             sub.undeclare()
     with open(out, "w") as f:
         json.dump({"plans": [[a, p, b.decode()] for a, p, b in watch.plans], "status": watch.status,
-                   "unstamped": watch.unstamped}, f)
+                   "status0": watch.status0, "backlog_max": watch.backlog_max, "unstamped": watch.unstamped}, f)
     print("done", flush=True)
     return 0
 
@@ -235,6 +238,8 @@ class PlanWatch:
         self.rec = False
         self.plans: list[tuple[int, int, bytes]] = []        # (arrival, publish, payload)
         self.status: dict[str, dict] = {}
+        self.status0: dict[str, dict] = {}       # each service's first heartbeat while recording
+        self.backlog_max: dict[str, float] = {}  # the largest input backlog a heartbeat showed while recording
         self.unstamped = 0
 
     def attach(self, session, rig: str = "sim0") -> list:
@@ -256,7 +261,12 @@ class PlanWatch:
             except msgspec.DecodeError:
                 return
             if isinstance(d, dict) and isinstance(d.get("service"), str):
-                self.status[d["service"]] = d
+                svc = d["service"]
+                self.status[svc] = d
+                if self.rec:
+                    self.status0.setdefault(svc, d)
+                    b = (d.get("counters") or {}).get("backlog", 0.0)
+                    self.backlog_max[svc] = max(self.backlog_max.get(svc, 0.0), float(b))
         return [session.declare_subscriber(f"swingsafe/{rig}/plan/trajectory", on_plan),
                 session.declare_subscriber(f"swingsafe/{rig}/status/*", on_status)]
 
@@ -297,13 +307,13 @@ def _by_t(cols: dict[str, np.ndarray], key: str = "t") -> dict[float, int]:
 
 
 def analyse(cols: dict[str, dict[str, np.ndarray]], plans: list[tuple], duration_s: float) -> dict:
-    imu, joints, est, pred = (cols[n] for n in TAPPED)
-    out: dict = {"sensor_samples": int(imu["t"].size), "sensor_rate_hz": round(imu["t"].size / duration_s, 1),
-                 "estimates": int(est["t"].size), "estimate_rate_hz": round(est["t"].size / duration_s, 1)}
+    sens, est, pred = (cols[n] for n in TAPPED)
+    imu = joints = sens          # the frame of each batch's newest tick (see TAPPED)
+    out: dict = {"sensor_batches": int(sens["t"].size), "estimate_batches": int(est["t"].size)}
     imu_i, joints_i, est_i = _by_t(imu), _by_t(joints), _by_t(est, "sensor_t")
     ms = 1e-6
 
-    # estimation hop
+    # estimation hop: the newest frame of a tick published → its estimate published (in that tick's batch)
     hop = [(est["pub"][i] - imu["pub"][imu_i[s]]) * ms for s, i in est_i.items() if s in imu_i]
     out.update(_stats("estimation_hop", hop))
     # prediction hop (first forecast built on each pose)
@@ -507,6 +517,8 @@ def measure(duration_s: float, warmup_s: float = 10.0, extra_sets: list[str] = (
     out: dict = {"duration_s": round(took, 1), "controller": controller, "services": services, "sets": list(extra_sets),
                  "loadavg_before": [round(x, 2) for x in load0], "loadavg_after": [round(x, 2) for x in os.getloadavg()]}
     out.update(analyse(cols, PlanWatch.decoded((a, p, b.encode()) for a, p, b in w["plans"]), took))
+    out.update(_rates(w["status0"], status))
+    out["backlog_max"] = w["backlog_max"]
     out["unstamped_samples"] = unstamped + w["unstamped"]
     out["rig_priority"] = rig.describe()
     out["cpu_percent"] = cpu
@@ -516,6 +528,20 @@ def measure(duration_s: float, warmup_s: float = 10.0, extra_sets: list[str] = (
                                                    "stale_pose", "plans", "step_p50_us", "step_p99_us")}
         if keep:
             out[f"status_{svc}"] = keep
+    return out
+
+
+def _rates(first: dict, last: dict) -> dict:
+    """Sample rates from the services' own counters between two heartbeats (every sample, not the tap's)."""
+    out = {}
+    for name, svc, counter in (("sensor", "acquisition", "published.sensors/frame"),
+                               ("estimate", "estimation", "published.estimate/leg")):
+        a, b = first.get(svc), last.get(svc)
+        if not a or not b or b["wall_time"] <= a["wall_time"]:
+            continue
+        n = b["counters"].get(counter, 0.0) - a["counters"].get(counter, 0.0)
+        out[f"{name}_samples"] = int(n)
+        out[f"{name}_rate_hz"] = round(n / (b["wall_time"] - a["wall_time"]), 1)
     return out
 
 

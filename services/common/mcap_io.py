@@ -636,14 +636,15 @@ def _chunk_records(data: bytes, path, stats: ReadStats, keep: set[int] | None = 
         yield ("messages", msgs)
 
 
-def _file_batches(path, topics: set[str] | None, decode: bool, stats: ReadStats, i: int = 0) -> Iterator[list]:
+def _file_batches(path, topics: set[str] | None, decode: bool, stats: ReadStats, i: int = 0,
+                  samples: bool = True) -> Iterator[list]:
     """Lists of (log_time, i, seq, rig, topic, msg) of one file, one per chunk, each sorted by log time."""
     channels: dict[int, tuple[str, str, str, Any]] = {}   # wanted channel id → key, rig, topic, decoder
     keep: set[int] = set()
     prefixes = tuple(t[:-1] for t in topics if t.endswith("*")) if topics else ()
     # the names :func:`batching.expand` gives (a pattern such as ``sensors/*``: every sample part)
     want = set(topics) if topics is not None and not prefixes else None
-    if topics is not None:
+    if topics is not None and samples:
         topics = batching.sources(topics)     # a v1 per-sample topic is read from its batch
     n = 0
     undec = stats.undecodable
@@ -677,7 +678,7 @@ def _file_batches(path, topics: set[str] | None, decode: bool, stats: ReadStats,
                 except errors:
                     undec[ch[0]] = undec.get(ch[0], 0) + 1
                     continue
-                if batching.is_batch(ch[2]):
+                if samples and batching.is_batch(ch[2]):
                     # each sample at its own time: the batch was logged when its newest sample was
                     t_new = obj.t
                     for name, part in batching.expand(ch[2], obj, want):
@@ -702,7 +703,8 @@ _SORT_KEY = _sort_key
 
 
 def read_messages(paths: str | os.PathLike | Iterable[str | os.PathLike], topics: Iterable[str] | None = None,
-                  decode: bool = True, stats: ReadStats | None = None) -> Iterator[tuple[str, str, Any, int]]:
+                  decode: bool = True, stats: ReadStats | None = None,
+                  samples: bool = True) -> Iterator[tuple[str, str, Any, int]]:
     """``(rig, topic_name, msg, log_time_ns)`` from one or more recordings, in log-time order.
 
     ``topics``: topic names (``sensors/imu``) or full key expressions to keep (default: all); an
@@ -711,6 +713,9 @@ def read_messages(paths: str | os.PathLike | Iterable[str | os.PathLike], topics
     ``decode=False`` the raw JSON bytes.  Keys that are not ``swingsafe/...`` come with rig ``""``
     and the whole key as topic name.  Undecodable payloads and truncations are noted in ``stats``.
     A missing or non-MCAP file raises :class:`UserError` before anything is yielded.
+    ``samples`` (with ``decode``): the live path's batches come as the per-sample messages they
+    carry (:func:`schemas.batching.expand`: ``sensors/imu`` … ``estimate/leg``, and ``sensors/frame``),
+    each logged at its own time; ``samples=False``: as recorded.
     """
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
@@ -720,12 +725,13 @@ def read_messages(paths: str | os.PathLike | Iterable[str | os.PathLike], topics
     st = stats if stats is not None else ReadStats()
     tset = set(topics) if topics is not None else None
     if len(paths) == 1:
-        for batch in _file_batches(paths[0], tset, decode, st):
+        for batch in _file_batches(paths[0], tset, decode, st, samples=samples):
             st.messages += len(batch)
             for lt, _i, _n, rig, topic, msg in batch:
                 yield rig, topic, msg, lt
         return
-    gens = [(x for batch in _file_batches(p, tset, decode, st, i) for x in batch) for i, p in enumerate(paths)]
+    gens = [(x for batch in _file_batches(p, tset, decode, st, i, samples) for x in batch)
+            for i, p in enumerate(paths)]
     for lt, _i, _n, rig, topic, msg in heapq.merge(*gens, key=_MERGE_KEY):
         st.messages += 1
         yield rig, topic, msg, lt
