@@ -30,20 +30,14 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping, Protocol
+from typing import Protocol
 
 import numpy as np
 
+from services.common.knobs import Configurable, knob
+
 DEFAULT_GAIT_PATH = Path(__file__).with_name("default_gait.json")
 RIG_HZ = 1000.0
-
-
-def cfg_get(cfg: Mapping[str, object], key: str, default):
-    """``cfg[key]`` or ``default``: works for plain dicts and for Config (which raises on unknown keys)."""
-    try:
-        return cfg[key]
-    except (KeyError, ValueError):
-        return default
 
 
 def smoothstep(u: np.ndarray | float) -> np.ndarray:
@@ -100,16 +94,10 @@ def fourier_eval(c, phase: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class GaitParams:
-    speed_m_s: float = 1.25
-    variability: float = 1.0       # multiplies every calibrated standard deviation
-    path: str = ""                 # coefficients file; empty = the committed default
-
-    @classmethod
-    def from_config(cls, cfg: Mapping[str, object]) -> "GaitParams":
-        return cls(speed_m_s=float(cfg_get(cfg, "gait.speed_m_s", 1.25)),
-                   variability=float(cfg_get(cfg, "gait.variability", 1.0)),
-                   path=str(cfg_get(cfg, "gait.coefficients_file", "")))
+class GaitParams(Configurable):
+    speed_m_s: float = knob("gait.speed_m_s")
+    variability: float = knob("gait.variability")    # multiplies every calibrated standard deviation
+    path: str = knob("gait.coefficients_file")       # coefficients file; empty = the committed default
 
 
 class GaitModel:

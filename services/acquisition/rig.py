@@ -86,13 +86,13 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass, field
-from typing import Mapping
 
 import numpy as np
 import pybullet as pb
 
-from services.acquisition.gait_model import RIG_HZ, Stride, StrideSource, cfg_get, smoothstep
+from services.acquisition.gait_model import RIG_HZ, Stride, StrideSource, smoothstep
 from services.acquisition.trip_elicitation import NO_DROP, HipDrop, TripElicitation
+from services.common.knobs import Configurable, knob
 from services.common.leg_model import LegModel, LegParams
 from services.common.urdf import link_indices, write_leg_urdf
 from services.planning.safety import CommandLimiter
@@ -103,46 +103,35 @@ CONTROLLERS = ("minjerk", "reactive", "ab")
 
 
 @dataclass(frozen=True)
-class RigParams:
-    knee_kp: float = 300.0           # N·m/rad
-    knee_kd: float = 6.0             # N·m·s/rad
-    ankle_kp: float = 250.0
-    ankle_kd: float = 4.0
-    knee_torque_nm: float = 120.0
-    ankle_torque_nm: float = 150.0
-    knee_vel_rad_s: float = 12.0
-    ankle_vel_rad_s: float = 8.0
-    body_mass_kg: float = 75.0
-    friction: float = 0.8
-    landing_window_frac: float = 0.75
-    heel_preload_m: float = 0.008
-    impact_s: float = 0.06
-    midstance_knee_deg: float = 5.0
-    terminal_swing_frac: float = 0.4
-    loading_s: float = 0.15
-    loading_knee_deg: float = 12.0
-    loading_knee_s: float = 0.20
-    stance_knee_reg_m_per_rad: float = 0.3
-    toeoff_ankle_deg: float = -10.0
-    heel_rise_frac: float = 0.40
-    double_support_s: float = 0.10
-    contact_force_n: float = 1.0
-    catch_s: float = 0.04
-    walking_speed_m_s: float = 1.25
-    controller: str = "minjerk"
+class RigParams(Configurable):
+    """The simulated rig (keys ``rig.*``; the walking speed is ``gait.speed_m_s``)."""
 
-    @classmethod
-    def from_config(cls, cfg: Mapping[str, object]) -> "RigParams":
-        d = cls()
-        kw = {}
-        for name in d.__dataclass_fields__:
-            v = cfg_get(cfg, f"rig.{name}", None)
-            if v is not None:
-                kw[name] = type(getattr(d, name))(v)
-        v = cfg_get(cfg, "gait.speed_m_s", None)
-        if v is not None:
-            kw["walking_speed_m_s"] = float(v)
-        return cls(**kw)
+    knee_kp: float = knob("rig.knee_kp")     # N·m/rad
+    knee_kd: float = knob("rig.knee_kd")     # N·m·s/rad
+    ankle_kp: float = knob("rig.ankle_kp")
+    ankle_kd: float = knob("rig.ankle_kd")
+    knee_torque_nm: float = knob("rig.knee_torque_nm")
+    ankle_torque_nm: float = knob("rig.ankle_torque_nm")
+    knee_vel_rad_s: float = knob("rig.knee_vel_rad_s")
+    ankle_vel_rad_s: float = knob("rig.ankle_vel_rad_s")
+    body_mass_kg: float = knob("rig.body_mass_kg")
+    friction: float = knob("rig.friction")
+    landing_window_frac: float = knob("rig.landing_window_frac")
+    heel_preload_m: float = knob("rig.heel_preload_m")
+    impact_s: float = knob("rig.impact_s")
+    midstance_knee_deg: float = knob("rig.midstance_knee_deg")
+    terminal_swing_frac: float = knob("rig.terminal_swing_frac")
+    loading_s: float = knob("rig.loading_s")
+    loading_knee_deg: float = knob("rig.loading_knee_deg")
+    loading_knee_s: float = knob("rig.loading_knee_s")
+    stance_knee_reg_m_per_rad: float = knob("rig.stance_knee_reg_m_per_rad")
+    toeoff_ankle_deg: float = knob("rig.toeoff_ankle_deg")
+    heel_rise_frac: float = knob("rig.heel_rise_frac")
+    double_support_s: float = knob("rig.double_support_s")
+    contact_force_n: float = knob("rig.contact_force_n")
+    catch_s: float = knob("rig.catch_s")
+    walking_speed_m_s: float = knob("gait.speed_m_s")
+    controller: str = knob("rig.controller")
 
 
 @dataclass

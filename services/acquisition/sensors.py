@@ -27,10 +27,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Mapping
 
 import numpy as np
 
+from services.common.knobs import Configurable, knob
 from services.common.leg_model import LegModel
 
 G = 9.81
@@ -40,46 +40,27 @@ _R2D = 180.0 / math.pi
 
 
 @dataclass(frozen=True)
-class SensorParams:
-    gyro_noise_dps: float = 0.5
-    gyro_bias_init_dps: float = 0.2
-    gyro_bias_rw_dps_sqrt_s: float = 0.01
-    gyro_range_dps: float = 2000.0
-    accel_noise_m_s2: float = 0.08
-    accel_bias_init_m_s2: float = 0.02
-    accel_bias_rw_m_s2_sqrt_s: float = 0.001
-    accel_range_g: float = 8.0
-    lidar_noise_m: float = 0.002
-    lidar_min_m: float = 0.05
-    lidar_max_m: float = 6.0
-    lidar_dropout: float = 0.002
-    knee_encoder_bits: int = 19
-    ankle_encoder_bits: int = 17
-    velocity_cutoff_hz: float = 150.0
-    load_noise_n: float = 1.5
-    load_range_n: float = 3000.0
-    nan_rate: float = 0.0            # fault: probability per sample and stream of a NaN reading
+class SensorParams(Configurable):
+    """Sensor models (keys ``sensors.*``, configuration units)."""
 
-    @classmethod
-    def from_config(cls, cfg: Mapping[str, object]) -> "SensorParams":
-        d = cls()
-        keys = {
-            "gyro_noise_dps": "sensors.imu.gyro_noise_dps", "gyro_bias_init_dps": "sensors.imu.gyro_bias_init_dps",
-            "gyro_bias_rw_dps_sqrt_s": "sensors.imu.gyro_bias_rw_dps_sqrt_s",
-            "gyro_range_dps": "sensors.imu.gyro_range_dps", "accel_noise_m_s2": "sensors.imu.accel_noise_m_s2",
-            "accel_bias_init_m_s2": "sensors.imu.accel_bias_init_m_s2",
-            "accel_bias_rw_m_s2_sqrt_s": "sensors.imu.accel_bias_rw_m_s2_sqrt_s",
-            "accel_range_g": "sensors.imu.accel_range_g", "lidar_noise_m": "sensors.lidar.noise_m",
-            "lidar_min_m": "sensors.lidar.min_m", "lidar_max_m": "sensors.lidar.max_m",
-            "lidar_dropout": "sensors.lidar.dropout", "knee_encoder_bits": "sensors.encoder.knee_bits",
-            "ankle_encoder_bits": "sensors.encoder.ankle_bits",
-            "velocity_cutoff_hz": "sensors.encoder.velocity_cutoff_hz",
-            "load_noise_n": "sensors.load.noise_n", "load_range_n": "sensors.load.range_n",
-            "nan_rate": "sensors.fault.nan_rate",
-        }
-        from services.acquisition.gait_model import cfg_get
-        kw = {f: type(getattr(d, f))(cfg_get(cfg, k, getattr(d, f))) for f, k in keys.items()}
-        return cls(**kw)
+    gyro_noise_dps: float = knob("sensors.imu.gyro_noise_dps")
+    gyro_bias_init_dps: float = knob("sensors.imu.gyro_bias_init_dps")
+    gyro_bias_rw_dps_sqrt_s: float = knob("sensors.imu.gyro_bias_rw_dps_sqrt_s")
+    gyro_range_dps: float = knob("sensors.imu.gyro_range_dps")
+    accel_noise_m_s2: float = knob("sensors.imu.accel_noise_m_s2")
+    accel_bias_init_m_s2: float = knob("sensors.imu.accel_bias_init_m_s2")
+    accel_bias_rw_m_s2_sqrt_s: float = knob("sensors.imu.accel_bias_rw_m_s2_sqrt_s")
+    accel_range_g: float = knob("sensors.imu.accel_range_g")
+    lidar_noise_m: float = knob("sensors.lidar.noise_m")
+    lidar_min_m: float = knob("sensors.lidar.min_m")
+    lidar_max_m: float = knob("sensors.lidar.max_m")
+    lidar_dropout: float = knob("sensors.lidar.dropout")
+    knee_encoder_bits: int = knob("sensors.encoder.knee_bits")
+    ankle_encoder_bits: int = knob("sensors.encoder.ankle_bits")
+    velocity_cutoff_hz: float = knob("sensors.encoder.velocity_cutoff_hz")
+    load_noise_n: float = knob("sensors.load.noise_n")
+    load_range_n: float = knob("sensors.load.range_n")
+    nan_rate: float = knob("sensors.fault.nan_rate")   # fault: probability per sample and stream of a NaN reading
 
 
 class _Noise:

@@ -22,34 +22,24 @@ into the landing, which gives toe strikes with a flexed knee as well as scuffs.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Mapping
 
 import numpy as np
 
-from services.acquisition.gait_model import cfg_get, smoothstep
+from services.acquisition.gait_model import smoothstep
+from services.common.knobs import Configurable, knob
 
 
 @dataclass(frozen=True)
-class ElicitationParams:
-    depth_mean_m: float = 0.030
-    depth_sd_m: float = 0.010
-    depth_max_m: float = 0.08
-    onset_frac: tuple[float, float] = (0.10, 0.45)
-    fall_s: tuple[float, float] = (0.06, 0.12)
-    hold_frac: tuple[float, float] = (0.15, 0.60)
-    recovery_s: tuple[float, float] = (0.08, 0.20)
+class ElicitationParams(Configurable):
+    """Hip drops (keys ``trip.*``): depth in m, times in s or fractions of the swing, ranges as (lo, hi)."""
 
-    @classmethod
-    def from_config(cls, cfg: Mapping[str, object]) -> "ElicitationParams":
-        d = cls()
-        g = lambda k, v: cfg_get(cfg, k, v)  # noqa: E731
-        return cls(depth_mean_m=float(g("trip.depth_mean_m", d.depth_mean_m)),
-                   depth_sd_m=float(g("trip.depth_sd_m", d.depth_sd_m)),
-                   depth_max_m=float(g("trip.depth_max_m", d.depth_max_m)),
-                   onset_frac=tuple(g("trip.onset_frac", list(d.onset_frac))),
-                   fall_s=tuple(g("trip.fall_s", list(d.fall_s))),
-                   hold_frac=tuple(g("trip.hold_frac", list(d.hold_frac))),
-                   recovery_s=tuple(g("trip.recovery_s", list(d.recovery_s))))
+    depth_mean_m: float = knob("trip.depth_mean_m")
+    depth_sd_m: float = knob("trip.depth_sd_m")
+    depth_max_m: float = knob("trip.depth_max_m")
+    onset_frac: tuple[float, float] = knob("trip.onset_frac")
+    fall_s: tuple[float, float] = knob("trip.fall_s")
+    hold_frac: tuple[float, float] = knob("trip.hold_frac")
+    recovery_s: tuple[float, float] = knob("trip.recovery_s")
 
 
 @dataclass(frozen=True)

@@ -27,40 +27,31 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
-from typing import Mapping
 
 import numpy as np
+
+from services.common.knobs import Configurable, knob
 
 POINTS = ("hip", "knee", "ankle", "heel", "toe", "imu", "lidar")
 
 
 @dataclass(frozen=True)
-class LegParams:
-    """Segment lengths and sensor mountings, SI units (metres, degrees for mountings)."""
+class LegParams(Configurable):
+    """Segment lengths and sensor mountings, SI units (metres, degrees for mountings); keys ``leg.<field>``
+    (``services/common/params.py``)."""
 
-    thigh_length_m: float = 0.43
-    shank_length_m: float = 0.43
-    ankle_height_m: float = 0.08
-    heel_back_m: float = 0.06
-    toe_forward_m: float = 0.17
+    thigh_length_m: float = knob("leg.thigh_length_m")
+    shank_length_m: float = knob("leg.shank_length_m")
+    ankle_height_m: float = knob("leg.ankle_height_m")
+    heel_back_m: float = knob("leg.heel_back_m")
+    toe_forward_m: float = knob("leg.toe_forward_m")
     # IMU on the front of the prosthesis' thigh socket, in the thigh frame.
-    imu_offset_m: tuple[float, float, float] = (0.05, 0.0, -0.15)
-    imu_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    imu_offset_m: tuple[float, float, float] = knob("leg.imu_offset_m")
+    imu_rpy_deg: tuple[float, float, float] = knob("leg.imu_rpy_deg")
     # LIDAR origin Lid0 on the thigh, and its mounting rotation; its beam is the
     # LIDAR frame's −z axis (a positive pitch here tilts the beam forward).
-    lidar_offset_m: tuple[float, float, float] = (0.07, 0.0, -0.30)
-    lidar_rpy_deg: tuple[float, float, float] = (0.0, -15.0, 0.0)
-
-    @classmethod
-    def from_config(cls, cfg: Mapping[str, object]) -> "LegParams":
-        """Build from configuration keys ``leg.<field>``."""
-        kw = {}
-        for f in fields(cls):
-            key = f"leg.{f.name}"
-            if key in cfg:
-                v = cfg[key]
-                kw[f.name] = tuple(float(x) for x in v) if isinstance(v, (list, tuple)) else float(v)
-        return cls(**kw)
+    lidar_offset_m: tuple[float, float, float] = knob("leg.lidar_offset_m")
+    lidar_rpy_deg: tuple[float, float, float] = knob("leg.lidar_rpy_deg")
 
     def replace(self, **kw) -> "LegParams":
         d = {f.name: getattr(self, f.name) for f in fields(self)}

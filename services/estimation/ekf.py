@@ -52,11 +52,12 @@ a handful of numpy calls on preallocated buffers: the prediction is one product
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Mapping
 
 import numpy as np
 
+from services.common.knobs import Configurable, fixed, knob
 from services.common.leg_model import (LegModel, LegParams, drot_vec_dq_rows, drot_vec_dq_z, gravity_direction_rows,
                                        quat_to_rot, quat_to_rot9, rot9_apply, rot_to_quat, rpy_matrix)
 from services.estimation.projection import Projector, spd_solve
@@ -68,54 +69,36 @@ E_Z = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass(frozen=True)
-class EKFParams:
-    """Tuning of :class:`LegEKF`, SI units and radians (see ``services/estimation/params.py``)."""
+class EKFParams(Configurable):
+    """Tuning of :class:`LegEKF`, SI units and radians; keys, defaults and units in
+    ``services/estimation/params.py``."""
 
-    sigma_gyro: float = 0.054
-    sigma_accel: float = 0.15
-    sigma_lidar: float = 0.0054
-    sigma_foot: float = 0.001
-    accel_dyn_gain: float = 2.0
-    accel_gyro_gain: float = 1.0
-    accel_corr_time_s: float = 0.05
-    use_lidar: bool = True
-    lidar_min_m: float = 0.05
-    lidar_max_m: float = 3.0
-    gyro_range: float = math.radians(2000.0)
-    accel_range: float = 156.9
-    toe_delay_s: float = 0.2
-    min_swing_s: float = 0.1
-    projection_solver: str = "kkt"
-    impact_sigma_v: float = 0.5
-    gate_accel: float = 21.1
-    gate_lidar: float = 15.1
-    gate_toe: float = 60.0
-    max_pos_std_m: float = 1.0
-    max_consecutive_rejections: int = 300
-    init_sigma_tilt: float = math.radians(5.0)
-    init_sigma_pos: float = 0.05
-    init_sigma_vel: float = 0.2
-    dt: float = 1e-3
-    gravity: float = G
-
-    @classmethod
-    def from_config(cls, cfg: Mapping[str, object]) -> "EKFParams":
-        c = cfg
-        return cls(
-            sigma_gyro=float(c["ekf.sigma_gyro_rps"]), sigma_accel=float(c["ekf.sigma_accel_mps2"]),
-            sigma_lidar=float(c["ekf.sigma_lidar_m"]), sigma_foot=float(c["ekf.sigma_foot_m"]),
-            accel_dyn_gain=float(c["ekf.accel_dyn_gain"]), accel_gyro_gain=float(c["ekf.accel_gyro_gain"]),
-            accel_corr_time_s=float(c["ekf.accel_corr_time_s"]),
-            use_lidar=bool(c["ekf.use_lidar"]), lidar_min_m=float(c["ekf.lidar_min_m"]),
-            lidar_max_m=float(c["ekf.lidar_max_m"]), gyro_range=math.radians(float(c["ekf.gyro_range_dps"])),
-            accel_range=float(c["ekf.accel_range_mps2"]), toe_delay_s=float(c["ekf.toe_delay_s"]),
-            min_swing_s=float(c["ekf.min_swing_s"]), projection_solver=str(c["ekf.projection_solver"]),
-            impact_sigma_v=float(c["ekf.impact_sigma_v_mps"]),
-            gate_accel=float(c["ekf.gate_accel"]), gate_lidar=float(c["ekf.gate_lidar"]),
-            gate_toe=float(c["ekf.gate_toe"]), max_pos_std_m=float(c["ekf.max_pos_std_m"]),
-            max_consecutive_rejections=int(c["ekf.max_consecutive_rejections"]),
-            init_sigma_tilt=math.radians(float(c["ekf.init_sigma_tilt_deg"])),
-            init_sigma_pos=float(c["ekf.init_sigma_pos_m"]), init_sigma_vel=float(c["ekf.init_sigma_vel_mps"]))
+    sigma_gyro: float = knob("ekf.sigma_gyro_rps")        # σ_ω (eq. 2)
+    sigma_accel: float = knob("ekf.sigma_accel_mps2")     # σ_a (eqs. 2, 8)
+    sigma_lidar: float = knob("ekf.sigma_lidar_m")        # σ_ℓ (eqs. 14-15)
+    sigma_foot: float = knob("ekf.sigma_foot_m")          # σ_f (eq. 15)
+    accel_dyn_gain: float = knob("ekf.accel_dyn_gain")
+    accel_gyro_gain: float = knob("ekf.accel_gyro_gain")
+    accel_corr_time_s: float = knob("ekf.accel_corr_time_s")
+    use_lidar: bool = knob("ekf.use_lidar")
+    lidar_min_m: float = knob("ekf.lidar_min_m")
+    lidar_max_m: float = knob("ekf.lidar_max_m")
+    gyro_range: float = knob("ekf.gyro_range_dps", math.radians)
+    accel_range: float = knob("ekf.accel_range_mps2")
+    toe_delay_s: float = knob("ekf.toe_delay_s")
+    min_swing_s: float = knob("ekf.min_swing_s")
+    projection_solver: str = knob("ekf.projection_solver")
+    impact_sigma_v: float = knob("ekf.impact_sigma_v_mps")
+    gate_accel: float = knob("ekf.gate_accel")
+    gate_lidar: float = knob("ekf.gate_lidar")
+    gate_toe: float = knob("ekf.gate_toe")
+    max_pos_std_m: float = knob("ekf.max_pos_std_m")
+    max_consecutive_rejections: int = knob("ekf.max_consecutive_rejections")
+    init_sigma_tilt: float = knob("ekf.init_sigma_tilt_deg", math.radians)
+    init_sigma_pos: float = knob("ekf.init_sigma_pos_m")
+    init_sigma_vel: float = knob("ekf.init_sigma_vel_mps")
+    dt: float = fixed(1e-3, "the sensors' 1 kHz sample period, not a tuning choice")
+    gravity: float = fixed(G, "physics")
 
     def replace(self, **kw) -> "EKFParams":
         d = dict(self.__dict__)

@@ -19,42 +19,26 @@ from typing import Mapping
 
 import numpy as np
 
+from services.common.knobs import Configurable, knob
 from services.planning.spline import PiecewiseQuintic
 
 
 @dataclass(frozen=True)
-class MinJerkParams:
-    """Baseline shape; angles in radians, times as fractions of the swing."""
+class MinJerkParams(Configurable):
+    """Baseline shape; angles in radians, times as fractions of the swing (keys: ``minjerk.*``)."""
 
-    swing_fraction: float = 0.6            # swing duration / previous stance duration
-    default_swing_s: float = 0.40          # before any stance has been measured
-    min_swing_s: float = 0.20
-    max_swing_s: float = 0.80
-    knee_peak: float = math.radians(65.0)
-    knee_peak_frac: float = 0.25
-    knee_final: float = math.radians(2.0)
-    ankle_peak: float = math.radians(2.0)
-    ankle_peak_frac: float = 0.50
-    ankle_final: float = math.radians(-5.0)
+    swing_fraction: float = knob("minjerk.swing_fraction")     # swing duration / previous stance duration
+    default_swing_s: float = knob("minjerk.default_swing_s")   # before any stance has been measured
+    min_swing_s: float = knob("minjerk.min_swing_s")
+    max_swing_s: float = knob("minjerk.max_swing_s")
+    knee_peak: float = knob("minjerk.knee_peak_deg", math.radians)
+    knee_peak_frac: float = knob("minjerk.knee_peak_frac")
+    knee_final: float = knob("minjerk.knee_final_deg", math.radians)
+    ankle_peak: float = knob("minjerk.ankle_peak_deg", math.radians)
+    ankle_peak_frac: float = knob("minjerk.ankle_peak_frac")
+    ankle_final: float = knob("minjerk.ankle_final_deg", math.radians)
     # A via point closer than this is dropped: reaching it would need huge accelerations.
-    min_segment_s: float = 0.03
-
-    @classmethod
-    def from_config(cls, cfg: Mapping[str, object]) -> "MinJerkParams":
-        g = lambda k, d: cfg[k] if k in cfg else d  # noqa: E731
-        d = cls()
-        return cls(
-            swing_fraction=float(g("minjerk.swing_fraction", d.swing_fraction)),
-            default_swing_s=float(g("minjerk.default_swing_s", d.default_swing_s)),
-            min_swing_s=float(g("minjerk.min_swing_s", d.min_swing_s)),
-            max_swing_s=float(g("minjerk.max_swing_s", d.max_swing_s)),
-            knee_peak=math.radians(float(g("minjerk.knee_peak_deg", 65.0))),
-            knee_peak_frac=float(g("minjerk.knee_peak_frac", d.knee_peak_frac)),
-            knee_final=math.radians(float(g("minjerk.knee_final_deg", 2.0))),
-            ankle_peak=math.radians(float(g("minjerk.ankle_peak_deg", 2.0))),
-            ankle_peak_frac=float(g("minjerk.ankle_peak_frac", d.ankle_peak_frac)),
-            ankle_final=math.radians(float(g("minjerk.ankle_final_deg", -5.0))),
-        )
+    min_segment_s: float = knob("minjerk.min_segment_s")
 
 
 @dataclass

@@ -20,6 +20,8 @@ PARAMS = [
     Param("minjerk.knee_final_deg", 2.0, "deg", "knee angle at heel strike (target landing angle)", -5.0, 20.0, service="planning"),
     Param("minjerk.ankle_peak_deg", 2.0, "deg", "ankle dorsiflexion peak in swing", -10.0, 20.0, service="planning"),
     Param("minjerk.ankle_peak_frac", 0.50, "", "time of the ankle peak, fraction of swing", 0.1, 0.9, service="planning"),
+    Param("minjerk.min_segment_s", 0.03, "s", "a via point (peak) closer than this to the start is skipped: "
+          "reaching it would need huge accelerations", 0.005, 0.1, service="planning"),
     Param("minjerk.ankle_final_deg", -5.0, "deg", "ankle angle at heel strike (plantarflexion negative)", -20.0, 10.0, service="planning"),
     # command limits, applied to every command (safety.py)
     Param("planner.limits.knee_min_deg", 0.0, "deg", "knee range of motion, lower end", -10.0, 30.0, service="planning"),
@@ -62,6 +64,8 @@ PARAMS = [
     Param("planner.min_horizon_s", 0.04, "s", "below this remaining swing time the last plan is held", 0.01, 0.2,
           service="planning"),
     Param("planner.sqp_iters", 3, "", "joint mode: SQP iterations at most", 1, 10, service="planning"),
+    Param("planner.sqp_tol_m", 0.002, "m", "joint mode: an SQP iterate is accepted once the true (nonlinear) "
+          "toe/heel clearance is within this of the required one", 1e-4, 0.02, service="planning"),
     Param("planner.trust_region_deg", 30.0, "deg", "joint mode: SQP step bound per sample", 5.0, 90.0,
           service="planning"),
     Param("planner.initial_state", "plan", "",

@@ -33,6 +33,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from schemas.messages import JointBounds, PlanBounds
+from services.common.knobs import Configurable, knob
 from services.common.leg_model import LegParams
 from services.planning.ik_bounds import (JointBoundSet, clip_intervals, foot_heights, foot_heights_grads,
                                          foot_thigh_grads, joint_bounds)
@@ -48,30 +49,33 @@ MODES = ("alternating", "joint")
 
 
 @dataclass(frozen=True)
-class PlannerParams:
-    mode: str = "alternating"
-    n_samples: int = 20                  # sample times over the remaining swing
-    ground_fraction: float = 0.5         # ground constraints over this share of the remaining swing
-    buffer: float = math.radians(5.0)    # eq. 29 θ⁰_buf
-    jerk_weight: float = 1e-7            # w of eq. 34 (dimensionless, see spline_qp.JerkCost)
-    angle_reference: str = "minjerk"     # "zero": the paper's ∫θ²; "minjerk": ∫(θ − θ_minjerk)²
-    region_volume_weight: float = 1.0
-    soft_fallback: bool = True
-    uncertainty_margin: str = "off"      # auto = on in joint mode; off by default (closed loop: more trips)
-    uncertainty_k: float = 1.0           # margin = k σ_z
-    clearance_buffer_m: float = 0.01     # joint mode: required clearance (eq. 29's sine profile)
-    alternating_clearance_m: float = 0.015  # alternating: the same, on the IK bounds (0 = the paper)
-    clearance_ramp_s: float = 0.03       # clearance profile: 0 = eq. 29 sine, else ramp over this then hold
-    min_horizon_s: float = 0.04          # below this remaining time the last plan is held
-    sqp_iters: int = 3
-    sqp_tol_m: float = 0.002             # accept the SQP iterate once true clearance is within this
-    trust_region: float = math.radians(30.0)
-    initial_state: str = "plan"          # "plan": continue the plan in force; "measured": the paper
-    hip_persistence: bool = True         # a hip below its GP prior stays that far below (see plan())
-    drop_extrapolation_s: float = 0.05   # … and keeps falling at its current rate for this long
-    heel_first_frac: float = 0.7         # from this fraction of the swing on, the foot pitch is kept ≥ …
-    heel_first_pitch: float = math.radians(2.0)   # … this, so a landing is on the heel (0 frac = off)
-    reseed: float = math.radians(10.0)   # "plan": re-seed from the measurement beyond this deviation
+class PlannerParams(Configurable):
+    """The reactive planner's knobs; each field's key, default and unit are the registry's
+    (``services/planning/params.py``), angles converted to radians."""
+
+    mode: str = knob("planner.mode")
+    n_samples: int = knob("planner.n_samples")               # sample times over the remaining swing
+    ground_fraction: float = knob("planner.ground_fraction")  # ground rows over this share of it
+    buffer: float = knob("planner.buffer_deg", math.radians)  # eq. 29 θ⁰_buf
+    jerk_weight: float = knob("planner.jerk_weight")          # w of eq. 34 (dimensionless, spline_qp.SplineCost)
+    angle_reference: str = knob("planner.angle_reference")    # "zero": the paper's ∫θ²; "minjerk": ∫(θ − θ_mj)²
+    region_volume_weight: float = knob("planner.region_volume_weight")
+    soft_fallback: bool = knob("planner.soft_fallback")
+    uncertainty_margin: str = knob("planner.uncertainty_margin")   # auto = on in joint mode
+    uncertainty_k: float = knob("planner.uncertainty_k")      # margin = k σ_z
+    clearance_buffer_m: float = knob("planner.clearance_buffer_m")          # joint mode
+    alternating_clearance_m: float = knob("planner.alternating_clearance_m")  # alternating, on the IK bounds
+    clearance_ramp_s: float = knob("planner.clearance_ramp_s")  # 0 = eq. 29 sine, else ramp, then hold
+    min_horizon_s: float = knob("planner.min_horizon_s")      # below this remaining time the last plan is held
+    sqp_iters: int = knob("planner.sqp_iters")
+    sqp_tol_m: float = knob("planner.sqp_tol_m")              # accept the SQP iterate once within this
+    trust_region: float = knob("planner.trust_region_deg", math.radians)
+    initial_state: str = knob("planner.initial_state")        # "plan": the plan in force; "measured": the paper
+    hip_persistence: bool = knob("planner.hip_persistence")   # a hip below its GP prior stays below (plan())
+    drop_extrapolation_s: float = knob("planner.drop_extrapolation_s")   # … and keeps falling this long
+    heel_first_frac: float = knob("planner.heel_first_frac")  # from this fraction of the swing on, pitch ≥ …
+    heel_first_pitch: float = knob("planner.heel_first_pitch_deg", math.radians)   # … this (0 frac = off)
+    reseed: float = knob("planner.reseed_deg", math.radians)  # "plan": re-seed beyond this deviation
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -90,35 +94,6 @@ class PlannerParams:
         if self.uncertainty_margin == "auto":
             return self.mode == "joint"
         return self.uncertainty_margin == "on"
-
-    @classmethod
-    def from_config(cls, cfg: Mapping[str, object]) -> "PlannerParams":
-        d = cls()
-        g = lambda k, v: cfg[f"planner.{k}"] if f"planner.{k}" in cfg else v  # noqa: E731
-        return cls(
-            mode=str(g("mode", d.mode)),
-            n_samples=int(g("n_samples", d.n_samples)),
-            ground_fraction=float(g("ground_fraction", d.ground_fraction)),
-            buffer=math.radians(float(g("buffer_deg", 5.0))),
-            jerk_weight=float(g("jerk_weight", d.jerk_weight)),
-            angle_reference=str(g("angle_reference", d.angle_reference)),
-            region_volume_weight=float(g("region_volume_weight", d.region_volume_weight)),
-            soft_fallback=bool(g("soft_fallback", d.soft_fallback)),
-            uncertainty_margin=str(g("uncertainty_margin", d.uncertainty_margin)),
-            uncertainty_k=float(g("uncertainty_k", d.uncertainty_k)),
-            clearance_buffer_m=float(g("clearance_buffer_m", d.clearance_buffer_m)),
-            alternating_clearance_m=float(g("alternating_clearance_m", d.alternating_clearance_m)),
-            clearance_ramp_s=float(g("clearance_ramp_s", d.clearance_ramp_s)),
-            min_horizon_s=float(g("min_horizon_s", d.min_horizon_s)),
-            sqp_iters=int(g("sqp_iters", d.sqp_iters)),
-            trust_region=math.radians(float(g("trust_region_deg", 30.0))),
-            initial_state=str(g("initial_state", d.initial_state)),
-            hip_persistence=bool(g("hip_persistence", d.hip_persistence)),
-            drop_extrapolation_s=float(g("drop_extrapolation_s", d.drop_extrapolation_s)),
-            heel_first_frac=float(g("heel_first_frac", d.heel_first_frac)),
-            heel_first_pitch=math.radians(float(g("heel_first_pitch_deg", 2.0))),
-            reseed=math.radians(float(g("reseed_deg", 10.0))),
-        )
 
 
 @dataclass

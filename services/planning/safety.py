@@ -18,6 +18,8 @@ import math
 from dataclasses import dataclass
 from typing import Mapping, NamedTuple
 
+from services.common.config import registry
+
 
 @dataclass(frozen=True)
 class JointLimits:
@@ -34,22 +36,19 @@ class JointLimits:
             raise ValueError(f"JointLimits: velocity limit must be positive, got {self.vel}")
 
 
-# Defaults (degrees in configuration; see params.py for the rationale).
-KNEE_DEG = (0.0, 120.0, 600.0)
-ANKLE_DEG = (-30.0, 25.0, 400.0)
 
 
 def limits_from_config(cfg: Mapping[str, object] | None = None) -> tuple[JointLimits, JointLimits]:
-    """(knee, ankle) limits from the ``planner.limits.*`` keys (degrees), radians out."""
+    """(knee, ankle) limits from the ``planner.limits.*`` keys (degrees; the registry's defaults where
+    ``cfg`` has none; see params.py for the rationale), radians out."""
     cfg = cfg or {}
-    g = lambda k, d: float(cfg[k]) if k in cfg else d  # noqa: E731
-    knee = JointLimits(math.radians(g("planner.limits.knee_min_deg", KNEE_DEG[0])),
-                       math.radians(g("planner.limits.knee_max_deg", KNEE_DEG[1])),
-                       math.radians(g("planner.limits.knee_vel_dps", KNEE_DEG[2])))
-    ankle = JointLimits(math.radians(g("planner.limits.ankle_min_deg", ANKLE_DEG[0])),
-                        math.radians(g("planner.limits.ankle_max_deg", ANKLE_DEG[1])),
-                        math.radians(g("planner.limits.ankle_vel_dps", ANKLE_DEG[2])))
-    return knee, ankle
+    reg = registry()
+
+    def deg(key: str) -> float:
+        return math.radians(float(cfg[key] if key in cfg else reg[key].default))
+
+    return tuple(JointLimits(deg(f"planner.limits.{j}_min_deg"), deg(f"planner.limits.{j}_max_deg"),
+                             deg(f"planner.limits.{j}_vel_dps")) for j in ("knee", "ankle"))
 
 
 class Command(NamedTuple):

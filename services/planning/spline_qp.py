@@ -157,6 +157,7 @@ class SplineBasis:
                 self.P[c, c] = P1
                 self.A[12 * j:12 * j + 12, c] = A1
         self.AAT = self.A @ self.A.T
+        self.Af = np.asfortranarray(self.A)
 
     def cols(self, joint: int) -> slice:
         return slice(NX * joint, NX * joint + NX)
@@ -238,9 +239,15 @@ class AngleBounds:
     soft: bool = False
 
     def rows(self, b: SplineBasis) -> Constraint:
-        lo = np.broadcast_to(np.asarray(self.lo, float), (b.n,))
-        hi = np.broadcast_to(np.asarray(self.hi, float), (b.n,))
-        return Constraint(b.rows(self.joint, b.R0), lo, hi, self.soft, ANGLE_PENALTY, ANGLE_PENALTY_L1)
+        return Constraint(b.rows(self.joint, b.R0), _per_sample(self.lo, b.n), _per_sample(self.hi, b.n),
+                          self.soft, ANGLE_PENALTY, ANGLE_PENALTY_L1)
+
+
+def _per_sample(v, n: int) -> np.ndarray:
+    """A bound per sample from an array or a scalar."""
+    if isinstance(v, np.ndarray) and v.shape == (n,):
+        return v
+    return np.full(n, float(v)) if np.ndim(v) == 0 else np.asarray(v, float).reshape(n)
 
 
 @dataclass
@@ -302,49 +309,51 @@ def stack(b: SplineBasis, cost: SplineCost, equalities: BoundaryConditions, cons
     lo − s ≤ G x (and, where hi is finite, G x − s ≤ hi) with one slack s ≥ 0 per row: one slack
     relaxes whichever side is violated.  Without ``soft`` every constraint is hard."""
     nx = b.nx
-    cons = [c.rows(b) for c in constraints]
-    hard = [c for c in cons if not (soft and c.soft)]
-    relaxed = [c for c in cons if soft and c.soft]
-    upper = [np.isfinite(c.hi) for c in relaxed]
-    n_slack = sum(c.lo.size for c in relaxed)
-    m = sum(c.lo.size for c in hard) + n_slack + sum(int(u.sum()) for u in upper)
+    hard, relaxed = [], []
+    for con in constraints:
+        r = con.rows(b)
+        (relaxed if soft and r.soft else hard).append(r)
+    P0, c0 = cost.terms(b)
+    A0, rhs = equalities.terms(b)
+    upper = [np.isfinite(r.hi) for r in relaxed]
+    n_slack = sum(r.lo.size for r in relaxed)
+    m_hard = sum(r.lo.size for r in hard)
+    m = m_hard + n_slack + sum(int(u.sum()) for u in upper)
     N = nx + n_slack
     G = np.zeros((m, N), order="F")
     hl = np.empty(m)
     hu = np.empty(m)
-    r = 0
-    for c in hard:
-        k = c.lo.size
-        G[r:r + k, :nx] = c.G
-        hl[r:r + k] = c.lo
-        hu[r:r + k] = c.hi
-        r += k
-    P0, c0 = cost.terms(b)
-    A0, rhs = equalities.terms(b)
+    k0 = 0
+    for r in hard:
+        k1 = k0 + r.lo.size
+        G[k0:k1, :nx] = r.G
+        hl[k0:k1] = r.lo
+        hu[k0:k1] = r.hi
+        k0 = k1
     if not relaxed:
-        return Problem(P0, c0, np.asfortranarray(A0), rhs, G, None if not m else hl, hu)
+        return Problem(P0, c0, b.Af if A0 is b.A else np.asfortranarray(A0), rhs, G, hl, hu)
     P = np.zeros((N, N), order="F")
     P[:nx, :nx] = P0
     c = np.empty(N)
     c[:nx] = c0
     s = nx
-    for con, up in zip(relaxed, upper):
-        k = con.lo.size
+    for r, up in zip(relaxed, upper):
+        k = r.lo.size
         idx = np.arange(k)
-        G[r:r + k, :nx] = con.G
-        G[r + idx, s + idx] = 1.0
-        hl[r:r + k] = con.lo
-        hu[r:r + k] = np.inf
-        r += k
+        G[k0:k0 + k, :nx] = r.G
+        G[k0 + idx, s + idx] = 1.0
+        hl[k0:k0 + k] = r.lo
+        hu[k0:k0 + k] = np.inf
+        k0 += k
         n_up = int(up.sum())
         if n_up:
-            G[r:r + n_up, :nx] = con.G[up]
-            G[r + np.arange(n_up), s + idx[up]] = -1.0
-            hl[r:r + n_up] = -np.inf
-            hu[r:r + n_up] = con.hi[up]
-            r += n_up
-        P[s + idx, s + idx] = 2 * con.penalty
-        c[s:s + k] = con.penalty_l1
+            G[k0:k0 + n_up, :nx] = r.G[up]
+            G[k0 + np.arange(n_up), s + idx[up]] = -1.0
+            hl[k0:k0 + n_up] = -np.inf
+            hu[k0:k0 + n_up] = r.hi[up]
+            k0 += n_up
+        P[s + idx, s + idx] = 2 * r.penalty
+        c[s:s + k] = r.penalty_l1
         s += k
     A = np.zeros((A0.shape[0], N), order="F")
     A[:, :nx] = A0
