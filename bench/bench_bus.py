@@ -8,11 +8,14 @@ can be chosen from figures:
   (median of 2000; p99 beside it);
 * over a real router (``services.lab.router`` in a child process) with one publisher process
   and ``subscribers`` typed subscriber processes (``Bus.subscribe`` + ``Bus.poll``, as a
-  service runs), a ``sensors/frame``-sized payload at 1 kHz for ``seconds``:
-  ``put_cpu_us`` (publisher CPU per message, encode included), ``deliver_cpu_us`` (each
-  subscriber's CPU per message: zenoh's thread, the hand-off to the service's thread,
-  dispatch and decode) and ``route_cpu_us`` (router CPU per message per subscriber), each the
-  process CPU time over the message count, from ``/proc``.
+  service runs), side by side: one frame per message at 1 kHz (what a tick-per-message
+  layout costs) and 10 frames per message at 100 Hz (``sensors/batch``, the live layout),
+  for ``seconds`` each: ``put_cpu_us`` (publisher CPU per message, encode and its 1 kHz /
+  100 Hz pacing loop included), ``deliver_cpu_us`` (each subscriber's CPU per message:
+  zenoh's thread, the hand-off to the service's thread, dispatch and decode) and
+  ``route_cpu_us`` (router CPU per message per subscriber), each the process CPU time over
+  the message count, from ``/proc``; and ``cpu_percent_at_rate``: what that stream costs each
+  process, in % of one core.
 
 ``python -m bench.bench_bus [--seconds S]`` runs it alone.
 """
@@ -90,11 +93,19 @@ def _session(endpoint: str):
     return Bus(zenoh.open(conf))
 
 
-def pub_main(endpoint: str, seconds: float, rate_hz: float) -> int:
-    """Publish ``sensors/frame`` at ``rate_hz`` for ``seconds`` after ``go`` on stdin; print the count."""
-    msg = _sample_messages()["sensors/frame"]
+KINDS = {"frame": (1000.0, "sensors/frame"), "batch": (100.0, "sensors/batch")}   # rate, sample message
+
+
+def _payload_type(kind: str):
+    return type(_sample_messages()[KINDS[kind][1]])
+
+
+def pub_main(endpoint: str, seconds: float, kind: str) -> int:
+    """Publish ``bench/{kind}`` at its rate for ``seconds`` after ``go`` on stdin; print the count."""
+    rate_hz, sample = KINDS[kind]
+    msg = _sample_messages()[sample]
     with _session(endpoint) as bus:
-        pub = bus.publisher("sensors/frame")
+        pub = bus.publisher(f"bench/{kind}")
         print("ready", flush=True)
         sys.stdin.readline()
         period = 1.0 / rate_hz
@@ -114,7 +125,7 @@ def pub_main(endpoint: str, seconds: float, rate_hz: float) -> int:
     return 0
 
 
-def sub_main(endpoint: str) -> int:
+def sub_main(endpoint: str, kind: str) -> int:
     """A typed subscriber run like a service: ``Bus.subscribe`` + ``Bus.poll``; prints its count at ``stop``."""
     import threading
 
@@ -123,7 +134,7 @@ def sub_main(endpoint: str) -> int:
 
         def on(_m):
             n[0] += 1
-        bus.subscribe("sensors/frame", on)
+        bus.subscribe(f"bench/{kind}", on, msg_type=_payload_type(kind))
         stop = threading.Event()
         threading.Thread(target=lambda: (sys.stdin.readline(), stop.set(), bus.wake()), daemon=True).start()
         print("ready", flush=True)
@@ -141,7 +152,8 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def measure_transport(seconds: float = 10.0, subscribers: int = 1, rate_hz: float = 1000.0) -> dict:
+def measure_transport(kind: str, seconds: float = 10.0, subscribers: int = 1) -> dict:
+    rate_hz = KINDS[kind][0]
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -152,11 +164,10 @@ def measure_transport(seconds: float = 10.0, subscribers: int = 1, rate_hz: floa
         procs.append(router)
         if "ready" not in router.stdout.readline():
             raise RuntimeError("the router did not start")
-        subs = [subprocess.Popen([sys.executable, "-m", "bench.bench_bus", "--sub", endpoint], **kw)
+        subs = [subprocess.Popen([sys.executable, "-m", "bench.bench_bus", "--sub", endpoint, kind], **kw)
                 for _ in range(subscribers)]
         procs += subs
-        pub = subprocess.Popen([sys.executable, "-m", "bench.bench_bus", "--pub", endpoint, str(seconds), str(rate_hz)],
-                               **kw)
+        pub = subprocess.Popen([sys.executable, "-m", "bench.bench_bus", "--pub", endpoint, str(seconds), kind], **kw)
         procs.append(pub)
         for p in subs + [pub]:
             if p.stdout.readline().strip() != "ready":
@@ -183,7 +194,7 @@ def measure_transport(seconds: float = 10.0, subscribers: int = 1, rate_hz: floa
                     p.wait(5)
                 except subprocess.TimeoutExpired:
                     p.kill()
-    return {"rate_hz": rate_hz, "seconds": seconds, "subscribers": subscribers, "sent": sent, "received": got,
+    return {"kind": kind, "rate_hz": rate_hz, "seconds": seconds, "subscribers": subscribers, "sent": sent, "received": got,
             "put_cpu_us": round(1e6 * c_pub / sent, 1),
             "deliver_cpu_us": [round(1e6 * c / max(g, 1), 1) for c, g in zip(c_sub, got)],
             "route_cpu_us_per_subscriber": round(1e6 * c_router / max(sum(got), 1), 1),
@@ -196,8 +207,9 @@ def run(quick: bool) -> dict:
     load0 = os.getloadavg()
     out = {"codec": codec_costs(500 if quick else 2000)}
     secs = 3.0 if quick else 10.0
-    out["transport_1_subscriber"] = measure_transport(secs, 1)
-    out["transport_2_subscribers"] = measure_transport(secs, 2)
+    for kind in KINDS:
+        for n in (1, 2):
+            out[f"transport_{kind}_{n}_subscriber{'s' if n > 1 else ''}"] = measure_transport(kind, secs, n)
     out["loadavg_before"] = [round(x, 2) for x in load0]
     out["loadavg_after"] = [round(x, 2) for x in os.getloadavg()]
     return out
@@ -205,14 +217,14 @@ def run(quick: bool) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.bench_bus")
-    ap.add_argument("--pub", nargs=3, metavar=("ENDPOINT", "SECONDS", "RATE_HZ"))
-    ap.add_argument("--sub", metavar="ENDPOINT")
+    ap.add_argument("--pub", nargs=3, metavar=("ENDPOINT", "SECONDS", "KIND"))
+    ap.add_argument("--sub", nargs=2, metavar=("ENDPOINT", "KIND"))
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args(argv)
     if a.pub:
-        return pub_main(a.pub[0], float(a.pub[1]), float(a.pub[2]))
+        return pub_main(a.pub[0], float(a.pub[1]), a.pub[2])
     if a.sub:
-        return sub_main(a.sub)
+        return sub_main(*a.sub)
     print(json.dumps(run(a.quick), indent=2))
     return 0
 

@@ -99,9 +99,8 @@ class _Plan(msgspec.Struct):
     sensor_t: float = 0.0
 
 
-# The tap reads the 100 Hz streams only, so that it adds no 1 kHz subscriber to the router.  A
-# sensors/batch goes out in the tick of its newest frame, right after that frame (a few µs later),
-# so its publish time stands for that frame's; an estimate/batch's newest sample is that tick's pose.
+# A sensors/batch goes out on the tick of its newest frame, an estimate/batch with that tick's pose
+# as its newest sample: each batch's publish time is its newest sample's.
 TAPPED = ("sensors/batch", "estimate/batch", "predict/hip")
 
 

@@ -1,18 +1,20 @@
 """The topic map as code: the one place that builds key expressions ``swingsafe/{rig}/{group}/{name}``.
 
 Contract v1 (ARCHITECTURE.md) extended for the live path.  The per-sample topics of v1 keep
-their names, types and meaning; in the live lab and in recordings they travel as
+their names, types and meaning; in the live lab and in recordings the 1 kHz streams travel as
+10-sample batches at 100 Hz (``sensors/batch``, ``truth/batch``, ``estimate/batch``), each sent on
+the tick of its newest sample (on the rig's 10 ms grid, and before each gait event):
 
-* ``sensors/frame`` (1 kHz): one tick's IMU, LIDAR, encoders and load cell in one message, for
-  the estimator, the only consumer that needs each sample within a millisecond;
-* 10-sample batches at 100 Hz (``sensors/batch``, ``truth/batch``, ``estimate/batch``) for
-  everyone else: the planner and the predictor (the newest sample is the tick's), the
-  dashboard and the recorder.
+* a message costs each process on its path a fixed ~0.1 ms of CPU to put, route and deliver,
+  whatever it carries (``bench/bench_bus.py``), so ten samples in one message cost a tenth;
+* nobody needs each sample within a millisecond: the planner and the predictor work at 100 Hz
+  and get the tick's pose as the newest sample of its batch; the dashboard draws at 40 Hz.
 
-``CARRIED_BY`` says which message carries a v1 topic; :func:`schemas.batching.expand` turns a
-recorded batch back into the v1 per-sample messages, each with its own ``t``, so readers of
-recordings see ``sensors/imu`` … ``estimate/leg`` as before.  ``sensors/frame`` itself is not
-recorded (``recorded=False``): ``sensors/batch`` holds the same frames.
+The sensors of one tick are one :class:`~schemas.messages.SensorFrame` (IMU, LIDAR, encoders and
+load cell, sampled together, as a prosthesis controller reads them).  ``CARRIED_BY`` says which
+message carries a v1 topic; :func:`schemas.batching.expand` turns a recorded batch back into the
+v1 per-sample messages (and frames), each with its own ``t``, so readers of recordings see
+``sensors/imu`` … ``estimate/leg`` as before.
 """
 from __future__ import annotations
 
@@ -30,7 +32,6 @@ class Topic:
     type: type         # the msgspec Struct it carries
     rate_hz: float     # nominal rate; 0 = on event
     reliable: bool     # control topics: reliable, blocking congestion control
-    recorded: bool = True   # the recorder subscribes to it (False: another topic carries the same data)
 
     def key(self, rig: str = DEFAULT_RIG) -> str:
         return key(rig, self.name)
@@ -41,7 +42,6 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
     Topic("sensors/lidar", m.Lidar, 1000, True),
     Topic("sensors/joints", m.Joints, 1000, True),
     Topic("sensors/load", m.Load, 1000, True),
-    Topic("sensors/frame", m.SensorFrame, 1000, True, recorded=False),
     Topic("sensors/batch", m.SensorBatch, 100, True),
     Topic("gait/events", m.GaitEvent, 0, True),
     Topic("truth/leg", m.TruthLeg, 1000, True),
@@ -61,9 +61,6 @@ CARRIED_BY: dict[str, str] = {
     "truth/leg": "truth/batch", "estimate/leg": "estimate/batch",
 }
 BATCH_SAMPLES = 10          # samples per batch: 1 kHz streams go out at 100 Hz
-
-# what the recorder takes besides the recorded topics of the map
-RECORDED_PATTERNS = ("status/*", "params/**", "recorder/**", "audit/*")
 
 SERVICES = ("acquisition", "estimation", "prediction", "planning", "recorder", "dashboard")
 
@@ -102,31 +99,6 @@ def split_key(k: str) -> tuple[str, str]:
     if len(parts) < 3 or parts[0] != ROOT:
         raise ValueError(f"not a swingsafe key: {k!r}")
     return parts[1], parts[2]
-
-
-def recorded_names() -> list[str]:
-    """Names and patterns (after ``swingsafe/{rig}/``) that the recorder subscribes to: ``group/**`` for
-    each group of the map (so a key added to a group is recorded too), except that a group holding
-    a topic that is not recorded (``sensors``) is taken topic by topic, which spares the recorder
-    the 1 kHz ``sensors/frame`` that ``sensors/batch`` already holds."""
-    groups: dict[str, list[Topic]] = {}
-    for t in TOPICS.values():
-        groups.setdefault(t.name.split("/", 1)[0], []).append(t)
-    out = []
-    for g, ts in groups.items():
-        if all(t.recorded for t in ts):
-            out.append(f"{g}/**")
-        else:
-            out += [t.name for t in ts if t.recorded]
-    return out + [p for p in RECORDED_PATTERNS if p.split("/", 1)[0] not in groups]
-
-
-def is_recorded(key_or_name: str) -> bool:
-    """Whether the recorder keeps this key (``swingsafe/sim0/sensors/frame``) or name: everything
-    but the topics another message carries the same data in (``recorded=False``)."""
-    name = split_key(key_or_name)[1] if key_or_name.startswith(ROOT + "/") else key_or_name
-    t = TOPICS.get(name)
-    return t is None or t.recorded
 
 
 def type_for(name: str) -> type:

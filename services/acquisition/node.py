@@ -1,13 +1,15 @@
 """The acquisition service: the simulated rig (or a recording) on the bus.
 
 Each tick (1 ms of rig time) it advances :class:`RigSimulator` with the swing
-command and publishes the tick's sensors as one ``sensors/frame`` (for the
-estimator), and every 10 ms the ticks' frames and ground truth as
-``sensors/batch`` and ``truth/batch``; ``gait/events`` and ``truth/trips`` go
-out as they happen, each event after a flush of both batches, so that every
-sample before an event reaches its consumers first.  The controller of each
-swing (``rig.controller``; ``ab`` draws it during stance) travels in the
-``toe_off`` event, so the planner knows it.
+command and reads the tick's sensors as one frame; every 10 ms of rig time the
+frames and the ground truth go out as ``sensors/batch`` and ``truth/batch``
+(``schemas/topics.py``: one message per 10 ms costs the bus a tenth of one per
+tick, and the estimator's batch of poses then follows on the same tick).
+``gait/events`` and ``truth/trips`` go out as they happen, each event after a
+flush of both batches, so that every sample before an event reaches its
+consumers first.  The controller of each swing (``rig.controller``; ``ab``
+draws it during stance) travels in the ``toe_off`` event, so the planner knows
+it.
 
 Commands come from ``plan/trajectory`` for the current swing.  Until the
 first plan of a swing arrives, and whenever a plan is missing for longer than
@@ -44,7 +46,7 @@ from services.planning.minjerk import MinJerkPlanner
 from services.planning.safety import CommandLimiter
 from services.planning.spline import PiecewiseQuintic
 
-RIG_TOPICS = ("sensors/frame", "sensors/batch", "truth/batch", "gait/events", "truth/trips")
+RIG_TOPICS = ("sensors/batch", "truth/batch", "gait/events", "truth/trips")
 # what a replay reads: frames, truth samples (the batches' contents) and events; the v1 sensor topics
 # of recordings made before frames
 REPLAY_TOPICS = ("sensors/frame", "truth/leg", "gait/events", "truth/trips") + SENSOR_PARTS
@@ -89,6 +91,7 @@ class AcquisitionNode(Node):
     def setup(self) -> None:
         self.pubs = {t: self.publisher(t) for t in RIG_TOPICS}
         self.published = {t: 0 for t in RIG_TOPICS}
+        self.published["sensors/frame"] = 0          # frames, in their batches
         self.sensor_batch = Batcher(self.pubs["sensors/batch"], lambda t, fs: SensorBatch(t=t, frames=fs))
         self.truth_batch = Batcher(self.pubs["truth/batch"], lambda t, ss: TruthBatch(t=t, samples=ss))
         self.replay = None
@@ -226,7 +229,6 @@ class AcquisitionNode(Node):
 
     # ------------------------------------------------------------ what goes out
     def _frame(self, f: SensorFrame) -> None:
-        self.pubs["sensors/frame"].put(f)
         self.published["sensors/frame"] += 1
         self.sensor_batch.add(f)
 

@@ -56,7 +56,6 @@ def simulate(cfg, minutes: float, out: str | Path, progress: bool = True, on_ste
 
     ``on_step(nodes)`` is called after each step, once its messages are written (the bench times steps);
     ``on_second()`` once per simulated second (progress from worker processes)."""
-    from schemas import topics
     from services.common import mcap_io
     from services.common.lockstep import run_batch
 
@@ -81,12 +80,10 @@ def simulate(cfg, minutes: float, out: str | Path, progress: bool = True, on_ste
         bar = tqdm(total=round(t_end), unit="sim s", file=sys.stderr, leave=False, dynamic_ncols=True)
 
     write = writer.write_rig_time
-    recorded: dict[str, bool] = {}      # key → kept, as the recorder would (no sensors/frame: its batch holds it)
 
     def on_messages(nodes, items):
         # once per step: the step's messages, logged at their rig time (no t: this step's)
-        keep = [it for it in items if recorded.get(it[0]) or recorded.setdefault(it[0], topics.is_recorded(it[0]))]
-        write(keep, round(nodes[0].sim.t * 1e9))
+        write(items, round(nodes[0].sim.t * 1e9))
 
     def until(nodes):
         sim = nodes[0].sim

@@ -1,11 +1,11 @@
 """The estimation service: a thin shell around :class:`~services.estimation.runner.EstimationRunner`.
 
-Subscribes to ``sensors/frame`` (one tick's IMU, LIDAR, encoders and load cell) and
-``gait/events``; steps the EKF on each frame as it arrives and sends the estimates as
-``estimate/batch``, 10 samples at 100 Hz on the rig's 10 ms grid (the newest sample is the
-tick's own pose, stamped with its rig time, ``t`` = ``sensor_t``), and at each gait event, so
-that the planner and the predictor get a fresh pose at the rate they work at and the
-recorder every sample.  Every ``ekf.*`` key with ``tunable=True`` is live-tunable (noises,
+Subscribes to ``sensors/batch`` (each tick's IMU, LIDAR, encoders and load cell as one
+frame, 10 frames at 100 Hz) and ``gait/events``; steps the EKF on each frame in turn and
+sends their estimates as one ``estimate/batch`` (one batch out per batch in, so the newest
+sample is the pose of the tick the rig sent the batch on, stamped with its rig time, ``t`` =
+``sensor_t``): the planner and the predictor get a fresh pose at the rate they work at, and
+the recorder every sample.  Every ``ekf.*`` key with ``tunable=True`` is live-tunable (noises,
 gates, load thresholds, and ``ekf.use_lidar`` to switch the LIDAR update off and on).  The
 heartbeat carries the EKF's counters (rejections, gated innovations, divergences,
 re-initialisations), the step time p50 / p99 in µs, and the degraded episodes.
@@ -22,8 +22,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from schemas.messages import EstimateBatch, GaitEvent, SensorFrame
-from services.common.batcher import Batcher
+from schemas.messages import EstimateBatch, SensorBatch
 from services.common.runtime import Node
 from services.estimation.runner import EstimationRunner
 
@@ -36,7 +35,8 @@ class EstimationNode(Node):
 
     def setup(self) -> None:
         self.runner = EstimationRunner(self.cfg)
-        self.batch = Batcher(self.publisher("estimate/batch"), lambda t, ss: EstimateBatch(t=t, samples=ss))
+        self.pub = self.publisher("estimate/batch")
+        self.batches = 0
         self.published = 0
         self.degraded_episodes = 0
         self.degraded_samples = 0
@@ -44,20 +44,21 @@ class EstimationNode(Node):
         self._degraded = False
         self._episode_steps0 = 0
         self._last_log_t = -math.inf
-        self.subscribe("sensors/frame", self.on_frame)
-        self.subscribe("gait/events", self.on_event)
+        self.subscribe("sensors/batch", self.on_sensors)
+        self.subscribe("gait/events", self.runner.on_event)
 
-    def on_frame(self, f: SensorFrame) -> None:
-        e = self.runner.on_frame(f)
-        if e is not None:
-            self.published += 1
-            self.batch.add(e)
-        if self.runner.ekf.diverged != self._degraded:
-            self._episode(f.t)
-
-    def on_event(self, ev: GaitEvent) -> None:
-        self.batch.flush()
-        self.runner.on_event(ev)
+    def on_sensors(self, b: SensorBatch) -> None:
+        out = []
+        for f in b.frames:
+            e = self.runner.on_frame(f)
+            if e is not None:
+                out.append(e)
+            if self.runner.ekf.diverged != self._degraded:
+                self._episode(f.t)
+        if out:
+            self.pub.put(EstimateBatch(t=out[-1].t, samples=out))
+            self.published += len(out)
+            self.batches += 1
 
     def _episode(self, t: float) -> None:
         """A degraded episode starts (the EKF diverged) or ends (it re-initialised)."""
@@ -88,7 +89,7 @@ class EstimationNode(Node):
     def counters(self) -> dict[str, float]:
         c = self.runner.counters()
         c["published.estimate/leg"] = float(self.published)
-        c["published.estimate/batch"] = float(self.batch.sent)
+        c["published.estimate/batch"] = float(self.batches)
         running = self.runner.ekf.counters["steps"] - self._episode_steps0 if self._degraded else 0
         c["degraded_episodes"] = float(self.degraded_episodes)
         c["degraded_samples"] = float(self.degraded_samples + running)

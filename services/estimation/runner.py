@@ -1,6 +1,6 @@
 """Message-level driver of :class:`LegEKF`: steps the filter on each 1 kHz sample set.
 
-The live lab sends a tick's sensors as one ``sensors/frame`` (:meth:`EstimationRunner.on_frame`:
+The live lab sends a tick's sensors as one frame (in ``sensors/batch``; :meth:`EstimationRunner.on_frame`:
 complete by construction, stepped at once).  Recordings made before frames, and anything
 that sends the four v1 sensor topics, go through the set assembly below.
 

@@ -1,9 +1,8 @@
 """The recorder service: every topic of one rig (or of all rigs) into MCAP (recordings/README.md).
 
-* Raw subscriptions on every recorded topic of ``swingsafe/{rig}`` (``recorder.all_rigs``: of every rig),
-  :func:`schemas.topics.recorded_names`: each group of the topic map whole, but ``sensors/frame``, whose
-  frames ``sensors/batch`` holds; payloads are written as received (no decode, no re-encode), one
-  channel per key, one JSON Schema per type.
+* Raw subscription on ``swingsafe/{rig}/**`` (``recorder.all_rigs``: ``swingsafe/*/**``); payloads are
+  written as received (no decode, no re-encode), one channel per key, one JSON Schema per type.  The
+  1 kHz streams arrive as 10-sample batches at 100 Hz (``schemas/topics.py``).
 * **Loss bound.** The open chunk is handed to the OS at least every ``recorder.max_loss_s`` (on a
   write, and on the heartbeat when the bus is quiet), so a SIGKILL loses at most the newest
   ``max(recorder.max_loss_s, heartbeat period + 0.05 s)`` of messages; the rest is readable and
@@ -106,9 +105,7 @@ class RecorderNode(Node):
         self._state_pub = self.publisher("recorder/state")
         self._last = ("", True, "")
         self.started_wall = 0.0
-        root = f"{topics.ROOT}/*" if self.all_rigs else f"{topics.ROOT}/{self.rig}"
-        for name in topics.recorded_names():
-            self.subscribe_raw(f"{root}/{name}", self.on_sample)
+        self.subscribe_raw(self.pattern, self.on_sample)
         if c["recorder.autostart"] or c["recorder.out"]:
             self.start(c["recorder.session"], c["recorder.notes"], c["recorder.out"] or None)
 

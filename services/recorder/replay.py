@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
-import msgspec
 import numpy as np
 
 from schemas import topics
@@ -47,28 +46,12 @@ class ReplayStats:
 
 
 def replay_items(path: str | Path, *, rig: str | None = None, all_topics: bool = False) -> Iterator[tuple[int, str, bytes]]:
-    """(log_time_ns, key, payload) of a recording, payloads as recorded, keys optionally moved to ``rig``.
-
-    As the live lab sends them: each ``sensors/batch`` is preceded by its frames on ``sensors/frame``,
-    each at its own time (an estimator listening to the replay gets its 1 kHz input)."""
-    from schemas.messages import SensorBatch
-    from services.common.bus import encode
-
-    dec = msgspec.json.Decoder(SensorBatch)
+    """(log_time_ns, key, payload) of a recording, payloads as recorded, keys optionally moved to ``rig``."""
     for rg, name, payload, lt in mcap_io.read_messages(path, decode=False):
         if not rg:
             continue  # not a swingsafe key
         if not all_topics and name.startswith(SKIP_PREFIXES):
             continue
-        if name == "sensors/batch":
-            try:
-                b = dec.decode(payload)
-            except (msgspec.DecodeError, msgspec.ValidationError):
-                b = None
-            if b is not None:
-                fkey = topics.key(rig or rg, "sensors/frame")
-                for f in b.frames:
-                    yield lt - round((b.t - f.t) * 1e9), fkey, encode(f)
         yield lt, topics.key(rig or rg, name), payload
 
 
@@ -138,14 +121,13 @@ def rerun(paths, services: list[str], cfg, out: str | Path, *, node_classes: dic
     with mcap_io.McapWriter(out, metadata={**metas, "rerun": {"services": ",".join(services),
                                                               "sources": ",".join(map(str, paths))}}) as w:
         def on_message(key: str, msg: Any) -> None:
-            if topics.is_recorded(key):          # the frames given to the estimator: their batch is kept
-                w.write(key, msg, cur_lt[0])
-                counts[key] = counts.get(key, 0) + 1
+            w.write(key, msg, cur_lt[0])
+            counts[key] = counts.get(key, 0) + 1
 
         bus = None
         nodes = []
         n = 0
-        # as recorded (batches whole), each sensors/batch delivered after its frames, as live
+        # as recorded: the batches whole, as the live lab sends them
         for rg, name, msg, lt in mcap_io.read_messages(paths, samples=False):
             if bus is None:
                 rig_seen.append(rg or topics.DEFAULT_RIG)
@@ -157,12 +139,6 @@ def rerun(paths, services: list[str], cfg, out: str | Path, *, node_classes: dic
                 continue
             cur_lt[0] = lt
             if rg == bus.rig and not isinstance(msg, (dict, list)):
-                if name == "sensors/batch":
-                    for f in msg.frames:
-                        cur_lt[0] = lt - round((msg.t - f.t) * 1e9)
-                        bus._queue.append((topics.key(rg, "sensors/frame"), f))
-                        bus.drain()
-                    cur_lt[0] = lt
                 bus._queue.append((topics.key(rg, name), msg))   # delivered to the nodes, then written
                 bus.drain()
             else:

@@ -7,7 +7,6 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from schemas.topics import TOPICS
 from services.acquisition.node import RIG_TOPICS, AcquisitionNode
 from services.acquisition.simulate_cmd import simulate
 from services.common import mcap_io
@@ -29,28 +28,31 @@ def recording(tmp_path_factory):
     return out, summary, cfg
 
 
+FULL_RATE = ("sensors/frame", "sensors/imu", "sensors/lidar", "sensors/joints", "sensors/load", "truth/leg")
+
+
 def test_simulate_writes_every_rig_topic_at_its_rate(recording):
     path, summary, _ = recording
     counts, times = Counter(), {}
     events = []
     for rig, topic, msg, lt in mcap_io.read_messages(path):
         counts[topic] += 1
-        if TOPICS[topic].rate_hz == 1000 if topic in TOPICS else False:
+        if topic in FULL_RATE:
             times.setdefault(topic, []).append(msg.t)
         if topic == "gait/events":
             events.append(msg.kind)
     n = round(summary["sim_s"] * 1000)
     # every sample at its rate, read back as the per-sample messages of contract v1 (and as frames)
-    for topic in ("sensors/frame", "sensors/imu", "sensors/lidar", "sensors/joints", "sensors/load", "truth/leg"):
+    for topic in FULL_RATE:
         assert counts[topic] == n, topic
         assert np.allclose(np.diff(times[topic]), 1e-3), topic
     for topic in ("gait/events", "truth/trips"):
         assert counts[topic] == summary["published"][topic], topic      # lossless
-    # on disk: the batches, and no frames (sensors/batch holds them)
+    # on disk: the batches, about one per 10 ms (more: flushed before each gait event)
     on_disk = {k.split("/", 2)[2]: c for k, c in mcap_io.info(path).counts.items()}
     for topic in ("sensors/batch", "truth/batch"):
         assert on_disk[topic] == summary["published"][topic] >= n / 10, topic
-    assert "sensors/frame" not in on_disk and summary["published"]["sensors/frame"] == n
+    assert summary["published"]["sensors/frame"] == n
     assert {"toe_off", "heel_strike", "stance_anchor"} <= set(events)
     assert counts["plan/trajectory"] > 0 and counts["status/acquisition"] >= 4
     meta = mcap_io.read_metadata(path)
@@ -110,8 +112,21 @@ def test_every_message_encodes_for_the_live_bus():
         encode(msg)
         kinds[key.split("/", 2)[2]] += 1
 
-    run_batch([AcquisitionNode], cfg, until=lambda ns: ns[0].sim.t >= 1.3, on_message=on)
-    assert {"truth/batch", "sensors/frame", "sensors/batch", "gait/events", "truth/trips"} <= set(kinds)
+    order = []
+
+    def on_ordered(key, msg):
+        on(key, msg)
+        order.append((key.split("/", 2)[2], msg))
+
+    run_batch([AcquisitionNode], cfg, until=lambda ns: ns[0].sim.t >= 1.3, on_message=on_ordered)
+    assert {"truth/batch", "sensors/batch", "gait/events", "truth/trips"} <= set(kinds)
+    # every sample before an event reaches its consumers first: the batches are flushed up to its tick
+    newest = {}
+    for name, msg in order:
+        if name in ("sensors/batch", "truth/batch"):
+            newest[name] = msg.t
+        elif name == "gait/events":
+            assert newest["sensors/batch"] >= msg.t - 1e-9 and newest["truth/batch"] >= msg.t - 1e-9, msg
 
 
 def test_replay_source_republishes_the_recording(recording):

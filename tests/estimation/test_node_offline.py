@@ -7,7 +7,8 @@ import msgspec
 import numpy as np
 import pytest
 
-from schemas.messages import EstimateLeg, GaitEvent, Imu, Joints, Lidar, Load, SensorFrame, TruthLeg
+from schemas.messages import EstimateLeg, GaitEvent, Imu, Joints, Lidar, Load, SensorBatch, SensorFrame, TruthLeg
+from services.common.batcher import Batcher
 from services.common.bus import encode
 from services.common.config import Config
 from services.common.lockstep import LocalBus
@@ -51,7 +52,7 @@ def truth_messages(w, to_world=True):
 
 
 def sensor_frames(w, stop=None, invalid_lidar=(), load_n=None):
-    """The rig's ``sensors/frame`` per sample (the live path); ``invalid_lidar``: samples whose LIDAR reads nothing."""
+    """The rig's frame per sample (the live path); ``invalid_lidar``: samples whose LIDAR reads nothing."""
     stop = w.t.size if stop is None else stop
     return [SensorFrame(t=float(w.t[i]), gyro=w.gyro[i].tolist(), accel=w.accel[i].tolist(),
                         range_m=0.0 if i in invalid_lidar else float(w.lidar[i]), lidar_valid=i not in invalid_lidar,
@@ -61,16 +62,22 @@ def sensor_frames(w, stop=None, invalid_lidar=(), load_n=None):
 
 
 def _run_node(msgs, cfg=None):
-    """Frames and events through the node; returns it, the estimates (every batch's samples) and the batches."""
+    """Frames (in 10-frame batches on the 10 ms grid, as the rig sends them, flushed before each event)
+    and events through the node; returns it, the estimates (every batch's samples) and the batches."""
     out = []
     bus = LocalBus(on_message=lambda k, m: out.append((k, m)))
     node = EstimationNode(bus, cfg or Config(), strict=True)
     node.setup()
-    pub = {SensorFrame: bus.publisher("sensors/frame"), GaitEvent: bus.publisher("gait/events")}
+    frames = Batcher(bus.publisher("sensors/batch"), lambda t, fs: SensorBatch(t=t, frames=fs))
+    events = bus.publisher("gait/events")
     for m in msgs:
-        pub[type(m)].put(m)
+        if isinstance(m, GaitEvent):
+            frames.flush()
+            events.put(m)
+        else:
+            frames.add(m)
         bus.drain()
-    node.batch.flush()                  # the end of the stream: what waits for the next grid tick
+    frames.flush()
     bus.drain()
     batches = [m for k, m in out if k.endswith("estimate/batch")]
     return node, [e for b in batches for e in b.samples], batches
@@ -106,7 +113,8 @@ def test_frames_step_like_the_sample_sets_of_contract_v1(walk):
     assert via_frames == via_sets
 
 
-def test_a_gait_event_flushes_the_batch_first(walk):
+def test_one_estimate_batch_per_sensor_batch(walk):
+    """The estimator mirrors the rig's batches: an event's early flush gives an early estimate batch too."""
     frames = sensor_frames(walk, stop=40)
     ev = GaitEvent(t=frames[24].t, kind="toe_off", swing=1, controller="reactive")
     node, est, batches = _run_node(frames[:25] + [ev] + frames[25:])
@@ -122,11 +130,11 @@ def test_live_tuning_switches_the_lidar_off(walk):
     node.cfg.set("ekf.use_lidar", False)
     node.on_params({"ekf.use_lidar": False})
     assert not node.runner.ekf.params.use_lidar
-    pub = bus.publisher("sensors/frame")
+    pub = bus.publisher("sensors/batch")
     seen = []
     bus.subscribe("estimate/batch", lambda b: seen.extend(b.samples))
     for f in sensor_frames(walk, stop=50):
-        pub.put(f)
+        pub.put(SensorBatch(t=f.t, frames=[f]))
         bus.drain()
     assert seen and not any(e.lidar_used for e in seen)
 
@@ -263,10 +271,10 @@ def test_degraded_episodes_are_logged_once_each_and_counted(caplog):
     bus = LocalBus()
     node = EstimationNode(bus, Config(), strict=True)
     node.setup()
-    pub = bus.publisher("sensors/frame")
+    pub = bus.publisher("sensors/batch")
     with caplog.at_level(logging.INFO, logger="swingsafe.estimation"):
         for m in msgs:
-            pub.put(m)
+            pub.put(SensorBatch(t=m.t, frames=[m]))
             bus.drain()
             states.append(node.state)
     c = node.counters()

@@ -1,7 +1,8 @@
 """A rig-side observer of a live lab, in-process or as a subprocess (inside a network namespace).
 
-It watches heartbeats (``status/*``), plans (``plan/trajectory``), poses (``estimate/leg``)
-and the measured joints (``sensors/joints``, checked for NaN and range at every sample).
+It watches heartbeats (``status/*``), plans (``plan/trajectory``), poses (``estimate/batch``: the
+newest pose of each batch) and the measured joints (every frame of ``sensors/batch``, checked for
+NaN and range).
 
 ``python -m tests.lab.observer --zenoh-config F [--connect E] [--seconds S] [--topics st,plan,j]``
 prints one JSON object per line: ``{"k": "st"|"plan"|"est"|"j", ...}`` with the observer's wall time
@@ -44,7 +45,7 @@ class Observer:
     def attach(self, session, rig: str = "sim0", topics=("st", "plan", "est", "j")) -> None:
         p = f"swingsafe/{rig}/"
         subs = {"st": ("status/*", self._on_status), "plan": ("plan/trajectory", self._on_plan),
-                "est": ("estimate/leg", self._on_est), "j": ("sensors/joints", self._on_joints)}
+                "est": ("estimate/batch", self._on_est), "j": ("sensors/batch", self._on_joints)}
         self._subs = [session.declare_subscriber(p + subs[k][0], subs[k][1]) for k in topics]
 
     def detach(self) -> None:
@@ -93,7 +94,7 @@ class Observer:
     def _on_est(self, smp) -> None:
         w = time.time()
         try:
-            t = msgspec.json.decode(smp.payload.to_bytes()).get("t")
+            t = msgspec.json.decode(smp.payload.to_bytes()).get("t")      # the batch's newest pose
         except (msgspec.DecodeError, AttributeError):
             return
         if not isinstance(t, float) or not math.isfinite(t):
@@ -102,7 +103,7 @@ class Observer:
             self.est_t.append((t, w))
             if len(self.est_t) > 200_000:
                 del self.est_t[:100_000]
-        if self.emit is not None and len(self.est_t) % 10 == 0:
+        if self.emit is not None:
             self._out({"k": "est", "t": t, "w": w})
 
     def _on_joints(self, smp) -> None:
@@ -110,19 +111,24 @@ class Observer:
             d = msgspec.json.decode(smp.payload.to_bytes())
         except msgspec.DecodeError:
             return
-        if not (isinstance(d, dict) and isinstance(d.get("t"), float) and {"knee_deg", "ankle_deg"} <= set(d)):
-            return                      # not a joints sample (fuzzing)
-        k, a = d.get("knee_deg"), d.get("ankle_deg")
-        ok = (isinstance(k, (int, float)) and isinstance(a, (int, float)) and math.isfinite(k) and math.isfinite(a)
-              and KNEE[0] <= k <= KNEE[1] and ANKLE[0] <= a <= ANKLE[1])
-        with self.lock:
-            self.joints_n += 1
+        frames = d.get("frames") if isinstance(d, dict) else None
+        if not isinstance(frames, list):
+            return                      # not a sensor batch (fuzzing)
+        for f in frames:
+            if not (isinstance(f, dict) and isinstance(f.get("t"), float) and {"knee_deg", "ankle_deg"} <= set(f)):
+                return
+            k, a = f.get("knee_deg"), f.get("ankle_deg")
+            ok = (isinstance(k, (int, float)) and isinstance(a, (int, float)) and math.isfinite(k) and math.isfinite(a)
+                  and KNEE[0] <= k <= KNEE[1] and ANKLE[0] <= a <= ANKLE[1])
+            with self.lock:
+                self.joints_n += 1
+                if not ok:
+                    self.joints_bad.append({"t": f.get("t"), "knee": k, "ankle": a})
             if not ok:
-                self.joints_bad.append({"t": d.get("t"), "knee": k, "ankle": a})
-        if not ok:
-            self._out({"k": "jbad", "t": d.get("t"), "knee": k, "ankle": a, "w": time.time()})
-        elif self.emit is not None and self.joints_n % 500 == 0:
-            self._out({"k": "j", "n": self.joints_n, "bad": len(self.joints_bad), "t": d.get("t"), "w": time.time()})
+                self._out({"k": "jbad", "t": f.get("t"), "knee": k, "ankle": a, "w": time.time()})
+            elif self.emit is not None and self.joints_n % 500 == 0:
+                self._out({"k": "j", "n": self.joints_n, "bad": len(self.joints_bad), "t": f.get("t"),
+                           "w": time.time()})
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -4,8 +4,7 @@ The tests share the lab and run in this order (each leaves it running for the ne
 
 1. **fuzz**: 10,000 hypothesis payloads, each made so that it does NOT decode as its topic's
    type, onto every topic, one topic at a time; after each topic every service's drop counter
-   must have grown by a whole multiple (0, 1, 2 subscriptions) of what was sent there (the
-   dashboard, which decodes only the newest sample of a 1 kHz topic, by at most that).
+   must have grown by a whole multiple (0, 1, 2 subscriptions) of what was sent there.
    No service may crash or restart.
 2. **estimator kill**: SIGKILL the estimator in mid-swing. No plan uses a pose older than
    20 ms of rig time: from then on every plan is a flagged fallback (stale pose, minimum jerk
@@ -38,7 +37,6 @@ pytestmark = [pytest.mark.fault, pytest.mark.integration]
 
 TOTAL = 10_000
 BATCH = 10
-DECIMATING = {"dashboard"}     # keeps the newest 1 kHz pose only (web/dashboard.py), decodes at 30 Hz
 GOOD = ("ok", "soft", "reused")
 FALLBACK = ("stale_pose", "fallback_minjerk")
 MINJERK = FALLBACK + ("minjerk",)     # "minjerk": the baseline the planner publishes at each toe-off
@@ -160,15 +158,11 @@ def test_ten_thousand_fuzzed_payloads_crash_nothing_and_drops_match(live):
     assert sum(sent.values()) >= 0.95 * TOTAL, sent
     for name, d in deltas.items():
         for svc, delta in d.items():
-            if svc in DECIMATING and name in topics.TOPICS and topics.TOPICS[name].rate_hz >= 1000:
-                # decodes only the newest sample of a 1 kHz topic at its display rate
-                assert 0 <= delta <= sent[name], f"{svc} counted {delta} drops for {sent[name]} on {name}"
-                continue
             assert delta in (0, sent[name], 2 * sent[name]), (
                 f"{svc} counted {delta} drops for {sent[name]} bad payloads on {name}")
     # the subscribers we know must have counted them
-    expect = {"planning": ["estimate/leg"], "estimation": ["sensors/imu", "sensors/joints"],
-              "prediction": ["estimate/leg"]}
+    expect = {"planning": ["estimate/batch", "sensors/batch"], "estimation": ["sensors/batch"],
+              "prediction": ["estimate/batch"], "dashboard": ["estimate/batch", "truth/batch"]}
     for svc, tops in expect.items():
         if svc in names:
             for t in tops:
