@@ -9,8 +9,9 @@ and Origin (:mod:`web.origin`).  Text rendering is in :mod:`web.render`.
 
 Lean by construction:
 
-* zenoh callbacks only queue bytes; 1 kHz pose topics keep their newest payload and queue samples
-  at ``dashboard.history_hz`` (wall clock) for traces and angle histories;
+* zenoh callbacks only queue bytes; the pose streams (``estimate/batch``, ``truth/batch``: 1 kHz
+  samples in 10-sample batches at 100 Hz) keep their newest batch, and their samples are kept
+  at ``dashboard.history_hz`` of rig time for traces and angle histories;
 * :meth:`DashboardNode.tick` (``dashboard.scene_hz``, 40 Hz) decodes, updates the scene only when
   something changed, the panels at most at ``dashboard.panel_hz``, the status text at
   ``dashboard.status_hz``, batches each round in ``server.atomic()`` and flushes it at once.
@@ -36,8 +37,8 @@ import zenoh
 
 from schemas import topics
 from schemas.messages import AuditEntry
-from schemas.messages import (EstimateLeg, GaitEvent, ParamState, PlanBounds, PlanTrajectory, PredictHip, Status,
-                              TruthLeg, TruthTrip)
+from schemas.messages import (EstimateBatch, EstimateLeg, GaitEvent, ParamState, PlanBounds, PlanTrajectory, PredictHip, Status,
+                              TruthBatch, TruthLeg, TruthTrip)
 from services.common.audit import AuditLog
 from services.common.auth import Signer, lab_secret, state_dir
 from services.common.leg_model import LegModel, LegParams
@@ -54,11 +55,13 @@ from web.state import LabView
 from web.tuning import Tuning
 
 POSE = ("estimate/leg", "truth/leg")
+POSE_BATCH = {"estimate/leg": "estimate/batch", "truth/leg": "truth/batch"}   # what carries each, live
 EVENTS = ("gait/events", "truth/trips", "predict/hip", "plan/trajectory", "plan/bounds")
 DECODERS = {n: msgspec.json.Decoder(t) for n, t in {
     "estimate/leg": EstimateLeg, "truth/leg": TruthLeg, "gait/events": GaitEvent, "truth/trips": TruthTrip,
     "predict/hip": PredictHip, "plan/trajectory": PlanTrajectory, "plan/bounds": PlanBounds,
-    "params": ParamState, "recorder": RecorderState}.items()}
+    "params": ParamState, "recorder": RecorderState, "estimate/batch": EstimateBatch,
+    "truth/batch": TruthBatch}.items()}
 
 
 DECODERS["audit"] = msgspec.json.Decoder(AuditEntry)
@@ -152,6 +155,8 @@ class DashboardNode(Node):
         self.est_rate = 0.0
         self._rate_n, self._rate_t = 0, time.monotonic()
         self._scene_gap = 0.5 / float(cfg["dashboard.scene_hz"])
+        self._history_gap = 1.0 / float(cfg["dashboard.history_hz"]) - 1e-9
+        self._kept_t: dict[str, float] = {}
         self._scene_at = -math.inf
 
         self.guard = HandshakeGuard(cfg["dashboard.allowed_hosts"], cfg["dashboard.allowed_origins"],
@@ -188,19 +193,15 @@ class DashboardNode(Node):
     def _subscribe(self, rig: str) -> None:
         s = self.bus.session
         q = self.q
-        period = 1.0 / float(self.cfg["dashboard.history_hz"])
         for name in POSE:
             lat = self.latest[name]
 
-            def on_pose(sample, _n=name, _l=lat, _p=period):
+            def on_pose(sample, _n=name, _l=lat):
                 _l.seq += 1
                 _l.payload = sample.payload.to_bytes()
-                now = time.time()
-                _l.wall = now
-                if now - _l.kept >= _p:          # history at dashboard.history_hz, whatever the rig's rate
-                    _l.kept = now
-                    q.put((_n, _l.payload, now, _l.seq))
-            self._subs.append(s.declare_subscriber(topics.key(rig, name), on_pose))
+                _l.wall = time.time()
+                q.put((_n, _l.payload, _l.wall, _l.seq))    # a batch: 100 Hz
+            self._subs.append(s.declare_subscriber(topics.key(rig, POSE_BATCH[name]), on_pose))
         for name in EVENTS:
             self._subs.append(s.declare_subscriber(
                 topics.key(rig, name), lambda smp, _n=name: q.put((_n, smp.payload.to_bytes(), time.time(), 0))))
@@ -272,17 +273,16 @@ class DashboardNode(Node):
                     if seq:
                         self._next["query"] = 0.0     # a service (re)appeared: ask for its values
                     continue
-                msg = decode_status(payload) if name == "status" else decode(name, payload)
+                msg = (decode_status(payload) if name == "status" else
+                       decode(POSE_BATCH[name], payload) if name in POSE else decode(name, payload))
             except (msgspec.DecodeError, msgspec.ValidationError, KeyError) as e:
                 self.bus.drops.drop(name, str(e)[:200])
+                if name in POSE:          # counted once: not again as the newest batch below
+                    self.fed_seq[name] = max(self.fed_seq[name], seq)
                 continue
             if name in POSE:
                 self.fed_seq[name] = max(self.fed_seq[name], seq)
-                self.rx[name] += 1
-                if name == "estimate/leg":
-                    v.on_estimate(msg, wall, keep=True)
-                else:
-                    v.on_truth(msg)
+                self._feed_poses(name, msg.samples, wall)
             elif name == "status":
                 v.on_status(msg, wall)
             elif name == "params":
@@ -302,15 +302,28 @@ class DashboardNode(Node):
             if seq > self.fed_seq[name] and payload:
                 self.fed_seq[name] = seq
                 try:
-                    msg = DECODERS[name].decode(payload)
+                    msg = DECODERS[POSE_BATCH[name]].decode(payload)
                 except (msgspec.DecodeError, msgspec.ValidationError) as e:
                     self.bus.drops.drop(name, str(e)[:200])
                     continue
-                if name == "estimate/leg":
-                    v.on_estimate(msg, wall, keep=False)
-                else:
-                    v.on_truth(msg)
+                self._feed_poses(name, msg.samples, wall)
         return n
+
+    def _feed_poses(self, name: str, samples: list, wall: float) -> None:
+        """A batch's samples: the newest always, the others kept at ``dashboard.history_hz`` of rig time."""
+        v = self.view
+        gap = self._history_gap
+        kept = self._kept_t
+        for m in samples:
+            self.rx[name] += 1
+            keep = m is samples[-1] or m.t - kept.get(name, -math.inf) >= gap
+            if not keep:
+                continue
+            if name == "estimate/leg":
+                v.on_estimate(m, wall, keep=True)
+            else:
+                v.on_truth(m)
+            kept[name] = m.t
 
     # ================================================================== GUI per client
     async def _on_connect_peer(self, client) -> None:
@@ -360,6 +373,7 @@ class DashboardNode(Node):
         self.view = LabView(rig)
         self.latest = {n: _Latest() for n in POSE}
         self.fed_seq = {n: 0 for n in POSE}
+        self._kept_t.clear()
         self.q = queue.SimpleQueue()
         self.tuning.reset()
         self.rec_state = None
