@@ -68,14 +68,17 @@ class Login:
         demo = r.demo
         steer = RANK[role] >= RANK["clinician"]
         name = r.name_of(cid)
-        who = "" if not steer or name == PASSCODE_ACCOUNT else f" as **{_esc(name)}**"
-        text = (f"role: **{role}**{who} (may steer)" if steer else "role: **viewer** (watch only)"
-                if not message else f"role: **viewer** — {_esc(message)}")
+        logged = bool(name) and cid in r.sessions
+        who = "" if not logged or name == PASSCODE_ACCOUNT else f" as **{_esc(name)}**"
+        if message and not logged:
+            text = f"role: **viewer** — {_esc(message)}"
+        else:
+            text = f"role: **{role}**{who} " + ("(may steer)" if steer else "(watch only)")
         c["role"].content = text
         c["demo"].visible = demo
-        c["code"].visible = c["unlock"].visible = demo and not steer
-        c["name"].visible = c["password"].visible = c["login"].visible = not demo and not steer
-        c["lock"].visible = steer
+        c["code"].visible = c["unlock"].visible = demo and not logged
+        c["name"].visible = c["password"].visible = c["login"].visible = not demo and not logged
+        c["lock"].visible = logged
         c["audit"].visible = steer
         admin = role == "admin"
         c["accounts"].visible = c["revoke_name"].visible = c["revoke"].visible = admin

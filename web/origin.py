@@ -102,9 +102,13 @@ class HandshakeGuard:
     # ------------------------------------------------------------------ hooks
     def _process_request(self, inner):
         def process_request(connection, request):
-            host = request.headers.get("Host", "")
-            origin = request.headers.get("Origin")
-            why = self.why_refused(host, origin)
+            hosts, origins = request.headers.get_all("Host"), request.headers.get_all("Origin")
+            if len(hosts) != 1 or len(origins) > 1:
+                why = "one Host and at most one Origin header, please"
+                host, origin = ",".join(hosts), ",".join(origins)
+            else:
+                host, origin = hosts[0], (origins[0] if origins else None)
+                why = self.why_refused(host, origin)
             if why:
                 self.refused += 1
                 self._audit_refusal(self.peer(connection, request.headers), why, origin or "")

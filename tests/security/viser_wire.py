@@ -8,6 +8,7 @@ dashboard builds its controls) after its first ``ViewerCameraMessage``.
 """
 from __future__ import annotations
 
+import socket
 import threading
 import time
 
@@ -31,11 +32,17 @@ def decode_frame(raw: bytes) -> list[dict]:
 class WireClient:
     """One websocket connection to a viser server; collects every message it is sent."""
 
-    def __init__(self, url: str, origin: str | None = None, headers: dict | None = None):
+    def __init__(self, url: str, origin: str | None = None, headers: dict | None = None, host: str | None = None):
+        """``host``: connect to ``url``'s address but name this host (DNS rebinding: Host and URL say it)."""
         ws_url = url.replace("http://", "ws://").rstrip("/") + "/"
-        extra = dict(headers or {})
-        self.ws = connect(ws_url, subprotocols=[f"viser-v{viser.__version__}"], origin=origin,
-                          additional_headers=extra, max_size=2 ** 26, open_timeout=10)
+        sock = None
+        if host is not None:
+            hp = ws_url.split("//", 1)[1].rstrip("/")
+            addr, port = hp.rsplit(":", 1)
+            sock = socket.create_connection((addr, int(port)), timeout=10)
+            ws_url = f"ws://{host}:{port}/"
+        self.ws = connect(ws_url, sock=sock, subprotocols=[f"viser-v{viser.__version__}"], origin=origin,
+                          additional_headers=dict(headers or {}), max_size=2 ** 26, open_timeout=10)
         self.messages: list[dict] = []
         self._lock = threading.Lock()
         self._stop = False
