@@ -104,7 +104,8 @@ def test_stop_within_3s_leaves_no_process_even_if_a_child_ignores_sigterm(tmp_pa
     pgids = dict(sup.pids())
     assert len(pgids) == 4
     # the stubborn one ignores SIGTERM once it says so; the family has forked once its group has 3
-    assert _until(lambda: "ready" in (tmp_path / "stubborn.log").read_text()), "stubborn child never started"
+    # a line of its own: the log's header line quotes the command, 'ready' included
+    assert _until(lambda: "\nready\n" in (tmp_path / "stubborn.log").read_text()), "stubborn child never started"
     assert _until(lambda: len(process_group_members(pgids["family"])) >= 3)
     t0 = time.monotonic()
     codes = sup.stop(3.0)
