@@ -52,6 +52,12 @@ def add_arguments(p) -> None:
     p.add_argument("--out", metavar="DIR", default="experiment", help="output directory (default ./experiment)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--live", action="store_true",
+                   help="run the protocol in the live lab, in real time (services over Zenoh, the recorder service; "
+                        "services/analysis/live_experiment.py)")
+    p.add_argument("--minutes", type=float, default=3.0, help="with --live: trial minutes (default 3)")
+    p.add_argument("--train-minutes", type=float, default=1.0,
+                   help="with --live: minutes of the minimum-jerk training walk (default 1)")
 
 
 def _say(msg: str) -> None:
@@ -368,6 +374,20 @@ def _service_log(path: Path):
 def run(args, cfg) -> int:
     if args.user_gait and not Path(args.user_gait).exists():
         raise UserError(f"--user-gait {args.user_gait}: no such file")
+    if args.live:
+        from services.analysis.live_experiment import format_live, live_experiment
+
+        doc = live_experiment(cfg, args.out, minutes=args.minutes, train_minutes=args.train_minutes, seed=args.seed,
+                              user_gait=args.user_gait, progress=not args.no_progress)
+        if args.json:
+            json.dump(doc, sys.stdout, indent=2, default=str)
+            sys.stdout.write("\n")
+        else:
+            from services.analysis.analyze_cmd import format_table
+
+            print(format_table(doc))
+            print(format_live(doc))
+        return 0
     with _service_log(Path(args.out) / "experiment.log"):
         doc = experiment(cfg, args.out, seed=args.seed, user_gait=args.user_gait, progress=not args.no_progress)
     if args.json:
