@@ -34,17 +34,11 @@ DEG = 180.0 / math.pi
 
 
 def _swing_duration_rule(cfg):
-    """The planner's expected swing duration (60 % of the previous stance), from its own keys."""
-    try:
-        from services.planning.minjerk import MinJerkPlanner
-        return MinJerkPlanner.from_config(cfg).swing_duration
-    except ImportError:  # planning not installed: the same rule from the same keys
-        def rule(prev):
-            if prev is None or not math.isfinite(prev) or prev <= 0:
-                return float(cfg["minjerk.default_swing_s"])
-            return float(np.clip(cfg["minjerk.swing_fraction"] * prev, cfg["minjerk.min_swing_s"],
-                                 cfg["minjerk.max_swing_s"]))
-        return rule
+    """The planner's expected swing duration (60 % of the previous stance), from its own keys: the
+    forecast must span the swing the planner plans."""
+    from services.planning.minjerk import MinJerkPlanner
+
+    return MinJerkPlanner.from_config(cfg).swing_duration
 
 
 class PredictionNode(Node):

@@ -125,7 +125,7 @@ def test_stale_pose_falls_back_to_minimum_jerk_and_recovers():
     assert max(s[0] for s in stale) < 0.110
     assert any(s[1] in ("ok", "soft") and s[0] > 0.110 for s in st)   # fresh again: reactive again
     assert node.counters()["stale_pose"] == len(stale)
-    assert node.fallbacks >= 1
+    assert node.session.fallbacks >= 1
     # the fallback starts from the measured state, so the command does not jump
     first = next(p for p in plans if p.status == "stale_pose")
     prev = plans[plans.index(first) - 1]
@@ -152,7 +152,7 @@ def test_stale_pose_sets_fallback_state():
 def test_nan_forecast_gives_fallback_not_nan():
     node, plans, _ = _run("reactive", n_ms=120, forecast_nan=True)
     assert {p.status for p in plans[1:]} == {"fallback_minjerk"}
-    assert node.planner_errors >= 1
+    assert node.session.planner_errors >= 1
     for p in plans:
         assert np.all(np.isfinite(np.asarray(p.knee.coeffs)))
 
@@ -164,7 +164,7 @@ def test_truth_pose_source_is_opt_in():
     node.setup()
     bus.publisher("estimate/batch").put(EstimateBatch(t=1.0, samples=[_est(1.0, 0)]))
     bus.drain()
-    assert node.pose_t == -math.inf       # the estimates are not listened to in truth mode
+    assert node.session.pose_t == -math.inf       # the estimates are not listened to in truth mode
 
 
 def test_live_mode_change_keeps_the_swing_and_counters():
@@ -196,10 +196,10 @@ def test_reactive_swing_duration_rule(rule):
     ev.put(GaitEvent(t=t, kind="toe_off", swing=9, controller="reactive"))
     bus.drain()
     if rule == "stance_fraction":
-        assert node.duration == pytest.approx(0.6 * 0.9)
+        assert node.session.duration == pytest.approx(0.6 * 0.9)
     else:
-        assert node.duration == pytest.approx(0.41)      # median of 0.42, 0.40, 0.41; the toe strike is left out
+        assert node.session.duration == pytest.approx(0.41)      # median of 0.42, 0.40, 0.41; the toe strike is left out
     ev.put(GaitEvent(t=t + 0.4, kind="heel_strike", swing=9, controller="reactive"))
     ev.put(GaitEvent(t=t + 1.3, kind="toe_off", swing=10, controller="minjerk"))
     bus.drain()
-    assert node.duration == pytest.approx(0.6 * 0.9)     # the baseline keeps the thesis rule
+    assert node.session.duration == pytest.approx(0.6 * 0.9)     # the baseline keeps the thesis rule
