@@ -26,12 +26,15 @@ PY = sys.executable
 GONE_WITHIN_S = 5.0
 
 
-def _left(pids, timeout_s: float = GONE_WITHIN_S) -> dict[int, str]:
+def _left(pids, timeout_s: float = GONE_WITHIN_S, what: str = "") -> dict[int, str]:
     """Of ``pids``, those still running ``timeout_s`` after now, with their command lines."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and any(state.pid_alive(p) for p in pids):
+    t0 = time.monotonic()
+    while time.monotonic() < t0 + timeout_s and any(state.pid_alive(p) for p in pids):
         time.sleep(0.05)
-    return {p: _cmdline(p) for p in pids if state.pid_alive(p)}
+    left = {p: _cmdline(p) for p in pids if state.pid_alive(p)}
+    if what and not left:
+        print(f"{what}: {len(pids)} processes gone in {time.monotonic() - t0:.2f} s")
+    return left
 
 
 def _until(cond, timeout_s: float):
@@ -101,7 +104,7 @@ def test_one_lab_per_state_folder_status_and_stop_from_another_process(tmp_path)
         took = time.monotonic() - t0
         assert r.returncode == 0 and f"pid {lab.pid}" in r.stdout and "stopped" in r.stdout, r.stdout + r.stderr
         assert lab.proc.wait(10) == 0, lab.output()
-        assert not _left(pids), "processes left behind"
+        assert not _left(pids, what="stop"), "processes left behind"
         print(f"stop from another process: {took:.2f} s")
     assert "SwingSafe lab stopped in" in lab.output()
     assert mcap_io.summary_ok(_recording(rec)), "the recorder's file is complete"
@@ -138,7 +141,7 @@ def test_a_lab_child_ends_with_its_parent_and_its_recording_is_complete(tmp_path
         pids = [got["pid"], *descendants(got["pid"])]
         assert set(got["children"].values()) <= set(pids)
         os.kill(parent.pid, sig)
-        left = _left(pids)
+        left = _left(pids, what=f"LabChild's parent, {sig.name}")
         assert not left, f"{sig.name} of the parent left {left}"
         assert parent.wait(10) == (-signal.SIGKILL if sig == signal.SIGKILL else 128 + sig)
     finally:
@@ -170,7 +173,7 @@ def test_bench_killed_leaves_no_process(tmp_path, default_gp, sig):
         time.sleep(2.0)                        # the helpers have connected and the lab runs
         pids = [bench.pid, *descendants(bench.pid)]
         os.kill(bench.pid, sig)
-        left = _left(pids)
+        left = _left(pids, what=f"bench, {sig.name}")
         assert not left, f"{sig.name} of bench left {left}"
         assert bench.wait(10) == (-signal.SIGKILL if sig == signal.SIGKILL else 128 + sig)
     finally:

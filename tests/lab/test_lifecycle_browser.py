@@ -39,7 +39,7 @@ def test_a_killed_browser_driver_leaves_no_chromium(sig):
         pids = [p.pid, *descendants(p.pid)]
         assert len(pids) >= 3, "playwright's driver and Chromium run below the driving process"
         p.send_signal(sig)
-        left = _left(pids)
+        left = _left(pids, what=f"browser driver, {sig.name}")
         assert not left, f"{sig.name} of the driving process left {left}"
     finally:
         if p.poll() is None:
