@@ -15,7 +15,7 @@ can be chosen from figures:
   zenoh's thread, the hand-off to the service's thread, dispatch and decode) and
   ``route_cpu_us`` (router CPU per message per subscriber), each the process CPU time over
   the message count, from ``/proc``; and ``cpu_percent_at_rate``: what that stream costs each
-  process, in % of one core.
+  process, in % of one core.  ``idle`` sends nothing: the floor of a session and its loop.
 
 ``python -m bench.bench_bus [--seconds S]`` runs it alone.
 """
@@ -93,7 +93,8 @@ def _session(endpoint: str):
     return Bus(zenoh.open(conf))
 
 
-KINDS = {"frame": (1000.0, "sensors/frame"), "batch": (100.0, "sensors/batch")}   # rate, sample message
+# rate, sample message; "idle": nothing sent (what a zenoh session and a service loop cost at rest)
+KINDS = {"idle": (0.0, "sensors/frame"), "frame": (1000.0, "sensors/frame"), "batch": (100.0, "sensors/batch")}
 
 
 def _payload_type(kind: str):
@@ -108,6 +109,10 @@ def pub_main(endpoint: str, seconds: float, kind: str) -> int:
         pub = bus.publisher(f"bench/{kind}")
         print("ready", flush=True)
         sys.stdin.readline()
+        if not rate_hz:
+            time.sleep(seconds + 0.5)
+            print(0, flush=True)
+            return 0
         period = 1.0 / rate_hz
         n = 0
         t_next = time.monotonic()
@@ -195,9 +200,9 @@ def measure_transport(kind: str, seconds: float = 10.0, subscribers: int = 1) ->
                 except subprocess.TimeoutExpired:
                     p.kill()
     return {"kind": kind, "rate_hz": rate_hz, "seconds": seconds, "subscribers": subscribers, "sent": sent, "received": got,
-            "put_cpu_us": round(1e6 * c_pub / sent, 1),
-            "deliver_cpu_us": [round(1e6 * c / max(g, 1), 1) for c, g in zip(c_sub, got)],
-            "route_cpu_us_per_subscriber": round(1e6 * c_router / max(sum(got), 1), 1),
+            "put_cpu_us": round(1e6 * c_pub / sent, 1) if sent else None,
+            "deliver_cpu_us": [round(1e6 * c / g, 1) if g else None for c, g in zip(c_sub, got)],
+            "route_cpu_us_per_subscriber": round(1e6 * c_router / sum(got), 1) if sum(got) else None,
             "cpu_percent_at_rate": {"publisher": round(100 * c_pub / seconds, 1),
                                     "router": round(100 * c_router / seconds, 1),
                                     "subscribers": [round(100 * c / seconds, 1) for c in c_sub]}}
@@ -208,7 +213,7 @@ def run(quick: bool) -> dict:
     out = {"codec": codec_costs(500 if quick else 2000)}
     secs = 3.0 if quick else 10.0
     for kind in KINDS:
-        for n in (1, 2):
+        for n in ((1,) if kind == "idle" else (1, 2)):
             out[f"transport_{kind}_{n}_subscriber{'s' if n > 1 else ''}"] = measure_transport(kind, secs, n)
     out["loadavg_before"] = [round(x, 2) for x in load0]
     out["loadavg_after"] = [round(x, 2) for x in os.getloadavg()]
