@@ -12,9 +12,17 @@ writes into OUT_DIR (mode 0711; every secret in it 0600):
   ``deploy/`` rendered with those paths and passwords;
 * ``dashboard.pem`` / ``dashboard.key``, ``proxy-htpasswd`` (user ``lab``) and
   ``proxy-password``: for the TLS + basic-auth reverse proxy in front of the dashboard;
-* ``lab-secret``: the HMAC key of signed parameter requests (``SWINGSAFE_LAB_SECRET``);
+* ``lab-secret``: the root of signed parameter requests (``SWINGSAFE_LAB_SECRET``): only the
+  dashboard holds it; ``service-key-<service>``: each service's own verification key, derived
+  from it (HKDF, ``services.common.auth.service_key``; ``SWINGSAFE_SERVICE_KEY_FILE``), which
+  cannot sign for any other service;
+* with ``--mtls``: ``client-<user>.pem`` / ``.key``, a client certificate per user signed by the
+  lab CA, and the router requires one (``enable_mtls``); the clients present theirs;
 * ``passcode``: the clinician passcode of the dashboard, and ``dashboard.toml``, the
   dashboard container's configuration holding it (so it is never on a command line).
+
+``--split DIR`` then copies into ``DIR/<container>/`` only what that container needs
+(:data:`NEEDS`; the compose file mounts one such volume per container): ``ca.key`` is in none.
 
 Nothing here is committed: run it per deployment.  It needs the ``openssl`` CLI.
 """
@@ -89,6 +97,28 @@ def make_server_cert(out: Path, name: str, hosts: list[str], days: int = 825) ->
         (out / f).unlink(missing_ok=True)
 
 
+def make_client_cert(out: Path, user: str, days: int = 825) -> None:
+    """``client-{user}.pem`` / ``.key``: a TLS client certificate (CN = the user) signed by the lab CA."""
+    name = f"client-{user}"
+    _openssl("req", *_EC, "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={user}", cwd=out)
+    (out / f"{name}.ext").write_text("basicConstraints=critical,CA:FALSE\n"
+                                     "keyUsage=critical,digitalSignature,keyEncipherment\n"
+                                     "extendedKeyUsage=clientAuth\n")
+    _openssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+             "-out", f"{name}.pem", "-days", str(days), "-extfile", f"{name}.ext", cwd=out)
+    for f in (f"{name}.csr", f"{name}.ext", "ca.srl"):
+        (out / f).unlink(missing_ok=True)
+    os.chmod(out / f"{name}.key", 0o600)
+    os.chmod(out / f"{name}.pem", 0o644)
+
+
+MTLS_CLIENT = """        verify_name_on_connect: true,
+        // mTLS (provision --mtls): this client's certificate, signed by the lab CA
+        enable_mtls: true,
+        connect_certificate: "{prefix}/client-{user}.pem",
+        connect_private_key: "{prefix}/client-{user}.key","""
+
+
 def make_certs(out: Path, hosts: list[str], dashboard_hosts: list[str] | None = None) -> None:
     make_ca(out)
     make_server_cert(out, "router", hosts)
@@ -125,13 +155,14 @@ def _write(path: Path, text: str, mode: int = 0o600) -> None:
 def provision(out_dir: str | Path, hosts: list[str] | tuple[str, ...] = ("router", "localhost", "127.0.0.1"),
               prefix: str | None = None, router: str | None = None, keep_existing: bool = False,
               users: tuple[str, ...] = USERS, listen: str | None = None,
-              dashboard_hosts: list[str] | tuple[str, ...] | None = None) -> dict:
+              dashboard_hosts: list[str] | tuple[str, ...] | None = None, mtls: bool = False) -> dict:
     """Write every lab secret into ``out_dir``; return {"dir", "passwords", "lab_secret", "passcode"}.
 
     ``prefix`` is where the directory is seen by the processes that read it (default:
     ``out_dir`` itself); ``router`` replaces the clients' ``tls/router:7447``; ``listen``
     replaces the router's listen endpoint.  With ``keep_existing``, a directory that was
-    already provisioned is left as it is (the compose ``provision`` service).
+    already provisioned is left as it is (the compose ``provision`` service).  ``mtls``: client
+    certificates, and a router that requires them.
     """
     out = Path(out_dir).resolve()
     if keep_existing and (out / "users.txt").exists() and (out / "lab-secret").exists():
@@ -146,13 +177,27 @@ def provision(out_dir: str | Path, hosts: list[str] | tuple[str, ...] = ("router
     _write(out / "users.txt", "".join(f"{u}:{p}\n" for u, p in passwords.items()))
     router_t = (DEPLOY_DIR / "zenoh-lab-router.json5").read_text()
     rt = render(router_t, prefix)
+    if mtls:
+        rt = rt.replace("enable_mtls: false,", "enable_mtls: true,       // provision --mtls: clients need a lab-CA certificate")
+        for u in users:
+            make_client_cert(out, u)
     if listen:
         rt = rt.replace('"tls/[::]:7447"', f'"{listen}"')
     _write(out / "zenoh-lab-router.json5", rt)
     for u in users:
         t = (DEPLOY_DIR / f"zenoh-lab-client-{u}.json5").read_text()
-        _write(out / f"zenoh-lab-client-{u}.json5", render(t, prefix, passwords[u], router))
-    _write(out / "lab-secret", secrets.token_hex(32) + "\n")
+        text = render(t, prefix, passwords[u], router)
+        if mtls:
+            text = text.replace("        verify_name_on_connect: true,",
+                                MTLS_CLIENT.format(prefix=prefix.rstrip("/"), user=u))
+        _write(out / f"zenoh-lab-client-{u}.json5", text)
+    lab_secret = secrets.token_hex(32)
+    _write(out / "lab-secret", lab_secret + "\n")
+    from services.common.auth import service_key
+
+    for u in users:
+        if u != "lab":
+            _write(out / f"service-key-{u}", service_key(lab_secret.encode(), u).hex() + "\n")
     passcode = secrets.token_urlsafe(9)
     _write(out / "passcode", passcode + "\n")
     # the dashboard container's configuration: the passcode, reachable by the proxy on the compose network
@@ -166,6 +211,37 @@ def provision(out_dir: str | Path, hosts: list[str] | tuple[str, ...] = ("router
     for f in ("ca.pem", "router.pem", "dashboard.pem"):
         os.chmod(out / f, 0o644)
     return load(out)
+
+
+# what each container of docker-compose.yml (or each machine) needs, and nothing else
+NEEDS: dict[str, tuple[str, ...]] = {
+    "router": ("zenoh-lab-router.json5", "router.pem", "router.key", "ca.pem", "users.txt"),
+    **{u: ("ca.pem", f"zenoh-lab-client-{u}.json5", f"service-key-{u}", f"client-{u}.pem", f"client-{u}.key")
+       for u in ("acquisition", "estimation", "prediction", "planning", "recorder")},
+    "dashboard": ("ca.pem", "zenoh-lab-client-dashboard.json5", "lab-secret", "dashboard.toml",
+                  "client-dashboard.pem", "client-dashboard.key"),
+    "proxy": ("dashboard.pem", "dashboard.key", "proxy-htpasswd"),
+}
+
+
+def split(master: str | Path, out_root: str | Path) -> dict[str, list[str]]:
+    """Copy into ``out_root/<container>/`` only that container's files (modes kept); returns what went where."""
+    master, out_root = Path(master), Path(out_root)
+    done = {}
+    for name, files in NEEDS.items():
+        d = out_root / name
+        d.mkdir(parents=True, exist_ok=True)
+        os.chmod(d, 0o711)
+        done[name] = []
+        for f in files:
+            src = master / f
+            if not src.exists():          # client certificates exist only with --mtls
+                continue
+            dst = d / f
+            shutil.copyfile(src, dst)
+            os.chmod(dst, src.stat().st_mode & 0o777)
+            done[name].append(f)
+    return done
 
 
 def load(out_dir: str | Path) -> dict:
@@ -190,11 +266,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dashboard-hosts", default="localhost,127.0.0.1",
                     help="names/IPs the dashboard proxy certificate is valid for")
     ap.add_argument("--keep-existing", action="store_true", help="do nothing if OUT_DIR is provisioned")
+    ap.add_argument("--mtls", action="store_true", help="client certificates; the router requires them")
+    ap.add_argument("--split", metavar="DIR", help="then copy each container's files only into DIR/<container>/")
     a = ap.parse_args(argv)
     try:
         info = provision(a.out_dir, [h.strip() for h in a.hosts.split(",") if h.strip()], a.prefix,
                          a.router, a.keep_existing,
-                         dashboard_hosts=[h.strip() for h in a.dashboard_hosts.split(",") if h.strip()])
+                         dashboard_hosts=[h.strip() for h in a.dashboard_hosts.split(",") if h.strip()],
+                         mtls=a.mtls)
+        if a.split:
+            split(info["dir"], a.split)
     except (ProvisionError, OSError) as e:
         print(f"provision: {e}", file=sys.stderr)
         return 2

@@ -14,10 +14,10 @@ from tests.conftest import Proc, free_port, wait_port
 
 
 class LabRouter:
-    def __init__(self, tmp: Path):
+    def __init__(self, tmp: Path, mtls: bool = False):
         self.port = free_port()
         self.secrets = provision(tmp / "secrets", router=f"tls/localhost:{self.port}",
-                                 listen=f"tls/127.0.0.1:{self.port}")
+                                 listen=f"tls/127.0.0.1:{self.port}", mtls=mtls)
         self.dir: Path = self.secrets["dir"]
         self.proc: Proc | None = None
 

@@ -75,14 +75,19 @@ def test_a_router_with_a_foreign_certificate_is_refused(lab, tmp_path):
 # who puts what: every (user, key) pair below is tried; only the ACL's allowed ones may arrive
 ATTEMPTS = {
     "acquisition": ["sensors/imu", "truth/leg", "gait/events", "plan/trajectory", "params/planning/set",
-                    "status/acquisition", "status/planning"],
-    "estimation": ["estimate/leg", "plan/trajectory", "params/planning/set", "sensors/imu", "status/estimation"],
-    "prediction": ["predict/hip", "plan/trajectory", "params/prediction/set"],
+                    "status/acquisition", "status/planning", "recorder/control", "audit/acquisition",
+                    "audit/dashboard"],
+    "estimation": ["estimate/leg", "plan/trajectory", "params/planning/set", "sensors/imu", "status/estimation",
+                   "recorder/control", "audit/estimation"],
+    "prediction": ["predict/hip", "plan/trajectory", "params/prediction/set", "recorder/control"],
     "planning": ["plan/trajectory", "plan/bounds", "params/planning/set", "params/planning",
-                 "estimate/leg", "status/planning"],
-    "recorder": ["plan/trajectory", "params/planning/set", "recorder/state", "status/recorder"],
+                 "estimate/leg", "status/planning", "recorder/control", "audit/planning", "audit/recorder"],
+    "recorder": ["plan/trajectory", "params/planning/set", "recorder/state", "status/recorder", "recorder/control",
+                 "audit/recorder"],
     "dashboard": ["params/planning/set", "params/estimation/set", "plan/trajectory", "params/planning",
-                  "sensors/joints", "recorder/control", "status/dashboard"],
+                  "sensors/joints", "recorder/control", "status/dashboard", "audit/dashboard", "audit/planning",
+                  "recorder/state"],
+    "lab": ["status/lab", "params/planning/set", "recorder/control", "plan/trajectory", "audit/dashboard"],
 }
 ALLOWED = {
     ("acquisition", "sensors/imu"), ("acquisition", "truth/leg"), ("acquisition", "gait/events"),
@@ -94,6 +99,10 @@ ALLOWED = {
     ("recorder", "recorder/state"), ("recorder", "status/recorder"),
     ("dashboard", "params/planning/set"), ("dashboard", "params/estimation/set"),
     ("dashboard", "recorder/control"), ("dashboard", "status/dashboard"),
+    # each service's own audit trail only
+    ("acquisition", "audit/acquisition"), ("estimation", "audit/estimation"), ("planning", "audit/planning"),
+    ("recorder", "audit/recorder"), ("dashboard", "audit/dashboard"),
+    ("lab", "status/lab"),
 }
 
 
@@ -156,3 +165,57 @@ def test_only_the_service_itself_declares_its_liveliness_token(lab):
         ls.undeclare()
     assert "swingsafe/sim0/alive/planning" not in reply, reply
     assert "swingsafe/sim0/alive/estimation" in reply, reply
+
+
+# who answers queries: every identity declares a queryable on every service's params/{service}; only
+# the service itself may (declare_queryable and reply are ingress-checked), and everyone may ask
+QUERY_USERS = ("acquisition", "estimation", "prediction", "planning", "recorder", "dashboard", "lab")
+QUERY_KEYS = ("acquisition", "estimation", "planning", "recorder", "dashboard")
+
+
+def test_acl_only_the_service_itself_answers_queries_on_its_keys(lab):
+    sessions = {}
+    queryables = []
+    try:
+        for user in QUERY_USERS:
+            sessions[user] = s = zenoh.open(lab.client_config(user))
+            for svc in QUERY_KEYS:
+                queryables.append(s.declare_queryable(
+                    f"swingsafe/sim0/params/{svc}", lambda q, _u=user: q.reply(q.key_expr, _u.encode())))
+        time.sleep(1.0)       # declarations reach the router
+        answered: dict[tuple[str, str], set[str]] = {}
+        for asker in QUERY_USERS:
+            for svc in QUERY_KEYS:
+                replies = sessions[asker].get(f"swingsafe/sim0/params/{svc}", timeout=3.0)
+                answered[(asker, svc)] = {r.ok.payload.to_bytes().decode() for r in replies if r.ok is not None}
+    finally:
+        for q in queryables:
+            q.undeclare()
+        for s in sessions.values():
+            s.close()
+    for (asker, svc), who in answered.items():
+        if asker == svc:
+            continue            # the local queryable of the asking session answers in-process
+        assert who == {svc}, f"{asker} asking params/{svc} was answered by {sorted(who)}"
+
+
+def test_mtls_router_needs_a_lab_client_certificate(tmp_path):
+    """provision --mtls: the router requires a client certificate of the lab CA, besides the password."""
+    r = LabRouter(tmp_path / "m", mtls=True).start()
+    try:
+        with r.session("planning", timeout_ms=5000) as s:      # certificate and password
+            assert s.info.routers_zid()
+        no_cert = r.client_config("planning", timeout_ms=1500)
+        no_cert.insert_json5("transport/link/tls/enable_mtls", "false")
+        assert _cannot_connect(no_cert), "a client without a certificate connected to an mTLS router"
+        foreign = provision(tmp_path / "foreign", mtls=True)
+        alien = r.client_config("planning", timeout_ms=1500)
+        alien.insert_json5("transport/link/tls/connect_certificate",
+                           json.dumps(str(foreign["dir"] / "client-planning.pem")))
+        alien.insert_json5("transport/link/tls/connect_private_key",
+                           json.dumps(str(foreign["dir"] / "client-planning.key")))
+        assert _cannot_connect(alien), "a certificate of another CA was accepted"
+        other_user = r.client_config("planning", password=r.secrets["passwords"]["dashboard"], timeout_ms=1500)
+        assert _cannot_connect(other_user), "the certificate alone is not enough: the password still counts"
+    finally:
+        r.stop()
