@@ -98,6 +98,7 @@ def test_one_lab_per_state_folder_status_and_stop_from_another_process(tmp_path)
         assert s["recorder"]["recording"] and s["recorder"]["path"].startswith(str(rec))
         text = _swingsafe("status", "--set", f"lab.state_dir={folder}")
         assert text.returncode == 0 and lab.url in text.stdout and "planning" in text.stdout, text.stdout
+        print(text.stdout)
 
         t0 = time.monotonic()
         r = _swingsafe("stop", "--set", f"lab.state_dir={folder}")
