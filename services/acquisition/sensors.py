@@ -127,25 +127,22 @@ class SensorSuite:
         self._vel = [0.0, 0.0]
         self._alpha = 1.0 - math.exp(-2 * math.pi * p.velocity_cutoff_hz * dt)
 
-    # -- the true quantities (also used by tests)
+    # -- the true quantities
     def true_imu(self, thigh: float, thigh_vel: float, thigh_acc: float, hip_acc) -> tuple[list, list]:
         """True angular rate and specific force in the IMU frame (rigid thigh rotating about y).
 
-        Scalar arithmetic on purpose: this runs every millisecond.  The thigh is
-        R_y(−θh), so its rate is ω = (0, −θ̇h, 0) and its angular acceleration
-        α = (0, −θ̈h, 0); the IMU point at r = R r_I accelerates by
-        a_hip + α × r + ω × (ω × r).
+        The thigh is R_y(−θh), so its rate is ω = (0, −θ̇h, 0) and its angular acceleration
+        α = (0, −θ̈h, 0); the IMU point at r = R r_I (:meth:`LegModel.sagittal_fast`) accelerates by
+        a_hip + α × r + ω × (ω × r).  Python floats: this runs every millisecond.
         """
         c, s = math.cos(thigh), math.sin(thigh)
-        rx0, ry0, rz0 = self._rI
-        rx, ry, rz = c * rx0 - s * rz0, ry0, s * rx0 + c * rz0          # R_y(−θ) r_I
+        rx, _, rz = LegModel.sagittal_fast(c, s, self._rI)
         wy, ay = -thigh_vel, -thigh_acc
         ax = hip_acc[0] + ay * rz - wy * wy * rx
         az = hip_acc[2] - ay * rx - wy * wy * rz
-        aY = hip_acc[1]
         fz = az + G
         # world → thigh: R_y(−θ)ᵀ = R_y(θ); then thigh → IMU: R_TIᵀ.
-        tx, ty, tz = c * ax + s * fz, aY, -s * ax + c * fz
+        tx, ty, tz = c * ax + s * fz, hip_acc[1], -s * ax + c * fz
         M = self._RTIt
         f = [M[0] * tx + M[1] * ty + M[2] * tz, M[3] * tx + M[4] * ty + M[5] * tz, M[6] * tx + M[7] * ty + M[8] * tz]
         w = [M[1] * wy, M[4] * wy, M[7] * wy]
@@ -154,49 +151,35 @@ class SensorSuite:
     def lidar_ray(self, hip, thigh: float) -> tuple[list, list]:
         """Lid0 and unit beam in the world, for the thigh at R_y(−θh)."""
         c, s = math.cos(thigh), math.sin(thigh)
-        lx, ly, lz = self._rL
-        bx, by, bz = self._beam
-        lid0 = [hip[0] + c * lx - s * lz, hip[1] + ly, hip[2] + s * lx + c * lz]
-        return lid0, [c * bx - s * bz, by, s * bx + c * bz]
+        return list(LegModel.sagittal_fast(c, s, self._rL, hip)), list(LegModel.sagittal_fast(c, s, self._beam))
 
     def sample(self, rig) -> Reading:
-        # true_imu() and lidar_ray() inlined (this runs every millisecond); same arithmetic, same order.
         p, dt = self.p, self.dt
+        # this sample's draws: gyro and accel white noise, their bias random-walk steps, LIDAR and load noise;
+        # uniforms: LIDAR dropout and the NaN faults of the four streams
         n, u = self.noise.next()
-        thigh, wy, ay, hip_acc = rig.thigh, -rig.thigh_vel, -rig.thigh_acc, rig.hip_acc
-        c, s = math.cos(thigh), math.sin(thigh)
-        rx0, ry0, rz0 = self._rI
-        rx, rz = c * rx0 - s * rz0, s * rx0 + c * rz0          # R_y(−θ) r_I
-        ax = hip_acc[0] + ay * rz - wy * wy * rx
-        az = hip_acc[2] - ay * rx - wy * wy * rz
-        fz = az + G
-        tx, ty, tz = c * ax + s * fz, hip_acc[1], -s * ax + c * fz
-        M = self._RTIt
+        (ng0, ng1, ng2, na0, na1, na2, wg0, wg1, wg2, wa0, wa1, wa2, n_lidar, nf0, nf1, nf2) = n[:16]
         gb, ab = self.gyro_bias, self.accel_bias
         sg, sa = self._gyro_rw, self._accel_rw
-        gb[0] += n[6] * sg
-        gb[1] += n[7] * sg
-        gb[2] += n[8] * sg
-        ab[0] += n[9] * sa
-        ab[1] += n[10] * sa
-        ab[2] += n[11] * sa
+        gb[0] += wg0 * sg
+        gb[1] += wg1 * sg
+        gb[2] += wg2 * sg
+        ab[0] += wa0 * sa
+        ab[1] += wa1 * sa
+        ab[2] += wa2 * sa
+        w, f = self.true_imu(rig.thigh, rig.thigh_vel, rig.thigh_acc, rig.hip_acc)
         gn, an = self._gyro_n, p.accel_noise_m_s2
+        gyro = [w[0] + gb[0] + ng0 * gn, w[1] + gb[1] + ng1 * gn, w[2] + gb[2] + ng2 * gn]
+        accel = [f[0] + ab[0] + na0 * an, f[1] + ab[1] + na1 * an, f[2] + ab[2] + na2 * an]
         g_lim, a_lim = self._g_lim, self._a_lim
-        gyro = [M[1] * wy + gb[0] + n[0] * gn, M[4] * wy + gb[1] + n[1] * gn, M[7] * wy + gb[2] + n[2] * gn]
-        accel = [M[0] * tx + M[1] * ty + M[2] * tz + ab[0] + n[3] * an,
-                 M[3] * tx + M[4] * ty + M[5] * tz + ab[1] + n[4] * an,
-                 M[6] * tx + M[7] * ty + M[8] * tz + ab[2] + n[5] * an]
         sat = (max(abs(gyro[0]), abs(gyro[1]), abs(gyro[2])) >= g_lim
                or max(abs(accel[0]), abs(accel[1]), abs(accel[2])) >= a_lim)
         if sat:
             gyro = [min(max(v, -g_lim), g_lim) for v in gyro]
             accel = [min(max(v, -a_lim), a_lim) for v in accel]
-        hip = rig.hip
-        lx, ly, lz = self._rL
-        bx, by, bz = self._beam
-        lid0 = [hip[0] + c * lx - s * lz, hip[1] + ly, hip[2] + s * lx + c * lz]
-        true_range = rig.ray_cast(lid0, [c * bx - s * bz, by, s * bx + c * bz], p.lidar_max_m)
-        rng_m = true_range + n[12] * p.lidar_noise_m
+        lid0, beam = self.lidar_ray(rig.hip, rig.thigh)
+        true_range = rig.ray_cast(lid0, beam, p.lidar_max_m)
+        rng_m = true_range + n_lidar * p.lidar_noise_m
         valid = bool(p.lidar_min_m <= rng_m <= p.lidar_max_m and u[0] >= p.lidar_dropout)
         if not valid:
             # Not NaN: JSON has no NaN (msgspec writes null, which no longer decodes as a float),
@@ -217,7 +200,7 @@ class SensorSuite:
         self._prev = (knee, ankle)
 
         L, ln, grf = p.load_range_n, p.load_noise_n, rig.grf
-        f0, f1, f2 = float(grf[0]) + n[13] * ln, float(grf[1]) + n[14] * ln, float(grf[2]) + n[15] * ln
+        f0, f1, f2 = float(grf[0]) + nf0 * ln, float(grf[1]) + nf1 * ln, float(grf[2]) + nf2 * ln
         force_l = [min(max(f0, -L), L), min(max(f1, -L), L), min(max(f2, -L), L)]
         gyro_l, accel_l = gyro, accel
         r2d = _R2D

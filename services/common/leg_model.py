@@ -337,6 +337,8 @@ class LegModel:
         self.R_TI9 = tf(self.R_TI)
         self.R_TI9_T = tf(self.R_TI.T)
         self.r_I3 = tf(self.r_I)
+        self.r_L3 = tf(self.r_L)
+        self.beam_thigh3 = tf(self.beam_thigh)
         self.hip_in_imu3 = tf(self.hip_in_imu)
         self.lidar_in_imu3 = tf(self.lidar_in_imu)
         self.beam_in_imu3 = tf(self.beam_in_imu)
@@ -363,6 +365,30 @@ class LegModel:
                 "heel": rot9_apply(Rt, (ax - cf * hb - sf * ah - r0, -r1, az + sf * hb - cf * ah - r2)),
                 "toe": rot9_apply(Rt, (ax + cf * tf - sf * ah - r0, -r1, az - sf * tf - cf * ah - r2))}
 
+    def world_points_fast(self, R, p, offsets: dict) -> dict[str, tuple]:
+        """:meth:`forward_from_imu` for one sample from its IMU-frame offsets: every point p + R_OI c as a 3-tuple.
+
+        ``R`` is R_OI as a ``quat_to_rot9`` 9-tuple, ``p`` the IMU position, ``offsets`` the knee, ankle, heel and
+        toe offsets of :meth:`imu_frame_points_fast`; the hip and Lid0 (fixed on the thigh) and the IMU are added.
+        """
+        p0, p1, p2 = p
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = R
+        out = {}
+        for k, (c0, c1, c2) in (("knee", offsets["knee"]), ("ankle", offsets["ankle"]), ("heel", offsets["heel"]),
+                                ("toe", offsets["toe"]), ("hip", self.hip_in_imu3), ("lidar", self.lidar_in_imu3)):
+            out[k] = (p0 + r0 * c0 + r1 * c1 + r2 * c2, p1 + r3 * c0 + r4 * c1 + r5 * c2,
+                      p2 + r6 * c0 + r7 * c1 + r8 * c2)
+        out["imu"] = (p0, p1, p2)
+        return out
+
+    @staticmethod
+    def sagittal_fast(c: float, s: float, v, origin=(0.0, 0.0, 0.0)) -> tuple:
+        """origin + R_y(−θh) v for one thigh-frame vector v, given c = cos θh and s = sin θh: a point or
+        direction of the thigh in the world when the thigh is planar (the rig's leg; :meth:`forward` at
+        ``R_thigh = rot_y(−θh)``).  Python floats, summed left to right (origin first)."""
+        v0, v1, v2 = v
+        return (origin[0] + c * v0 - s * v2, origin[1] + v1, origin[2] + s * v0 + c * v2)
+
     def lidar_length_fast(self, q, R, p_z: float):
         """:meth:`LegModel.lidar_length` (eq. 10) from q, its ``quat_to_rot9`` R and the IMU height p_z.
 
@@ -384,3 +410,82 @@ class LegModel:
         """:func:`thigh_angle_from_rot` of the thigh R_OI R_TIᵀ, from R_OI as a ``quat_to_rot9`` 9-tuple."""
         f = rot9_apply(R, self.femur_in_imu3)
         return math.atan2(f[0], -f[2])
+
+
+# ---------------------------------------------------------------- sagittal foot heights (eqs. 27–28)
+#
+# The toe or heel height of the planar leg, z = z_h − L_t cos θh − L_s cos s + f sin φ − a_h cos φ with
+# s = θh − θk and φ = s + θa (:meth:`LegModel.planar`'s z, tested equal to it).  ``point_height`` and
+# ``point_height_grad`` are the reference; ``foot_heights*`` / ``foot_thigh_grads`` evaluate both points
+# sharing the trigonometry (the planner's cycle), tests/planning/test_fast_paths.py checks them equal.
+
+def foot_offset(p: LegParams, point: str) -> float:
+    """f of a foot point: toe_forward for the toe, −heel_back for the heel."""
+    if point == "toe":
+        return p.toe_forward_m
+    if point == "heel":
+        return -p.heel_back_m
+    raise ValueError(f"unknown contact point {point!r}; expected 'toe' or 'heel'")
+
+
+def point_height(p: LegParams, thigh, hip_h, knee, ankle, point: str) -> np.ndarray:
+    """Height z (m) of the toe or heel above the ground, vectorised."""
+    f = foot_offset(p, point)
+    s = np.asarray(thigh) - np.asarray(knee)
+    phi = s + np.asarray(ankle)
+    return (np.asarray(hip_h) - p.thigh_length_m * np.cos(thigh) - p.shank_length_m * np.cos(s)
+            + f * np.sin(phi) - p.ankle_height_m * np.cos(phi))
+
+
+def point_height_grad(p: LegParams, thigh, hip_h, knee, ankle, point: str):
+    """(∂z/∂θk, ∂z/∂θa, ∂z/∂θh); ∂z/∂z_h = 1."""
+    f = foot_offset(p, point)
+    thigh = np.asarray(thigh, float)
+    s = thigh - np.asarray(knee)
+    phi = s + np.asarray(ankle)
+    dphi = f * np.cos(phi) + p.ankle_height_m * np.sin(phi)      # ∂/∂φ of the foot terms
+    dz_ds = p.shank_length_m * np.sin(s) + dphi
+    dz_dknee = -dz_ds
+    dz_dankle = dphi
+    dz_dthigh = p.thigh_length_m * np.sin(thigh) + dz_ds
+    return dz_dknee, dz_dankle, dz_dthigh
+
+
+def foot_heights(p: LegParams, thigh, hip_h, knee, ankle) -> tuple[np.ndarray, np.ndarray]:
+    """(z_toe, z_heel): :func:`point_height` of both points, the shared terms computed once (same values)."""
+    s = thigh - knee
+    phi = s + ankle
+    pre = (hip_h - p.thigh_length_m * np.cos(thigh)) - p.shank_length_m * np.cos(s)
+    sp = np.sin(phi)
+    ac = p.ankle_height_m * np.cos(phi)
+    return (pre + p.toe_forward_m * sp) - ac, (pre + (-p.heel_back_m) * sp) - ac
+
+
+def foot_heights_grads(p: LegParams, thigh, hip_h, knee, ankle):
+    """Toe and heel heights with their ∂z/∂θk, ∂z/∂θa (:func:`point_height`, :func:`point_height_grad`
+    for both points, same values): ((z, gk, ga) toe, (z, gk, ga) heel)."""
+    s = thigh - knee
+    phi = s + ankle
+    pre = (hip_h - p.thigh_length_m * np.cos(thigh)) - p.shank_length_m * np.cos(s)
+    sp = np.sin(phi)
+    cp = np.cos(phi)
+    ac = p.ankle_height_m * cp
+    ahs = p.ankle_height_m * sp
+    lss = p.shank_length_m * np.sin(s)
+    out = []
+    for f in (p.toe_forward_m, -p.heel_back_m):
+        dphi = f * cp + ahs
+        out.append(((pre + f * sp) - ac, -(lss + dphi), dphi))
+    return out[0], out[1]
+
+
+def foot_thigh_grads(p: LegParams, thigh, knee, ankle) -> tuple[np.ndarray, np.ndarray]:
+    """∂z/∂θh of toe and heel (:func:`point_height_grad`'s third output for both points, same values)."""
+    thigh = np.asarray(thigh, float)
+    s = thigh - knee
+    phi = s + ankle
+    cp = np.cos(phi)
+    ahs = p.ankle_height_m * np.sin(phi)
+    lss = p.shank_length_m * np.sin(s)
+    lts = p.thigh_length_m * np.sin(thigh)
+    return lts + (lss + (p.toe_forward_m * cp + ahs)), lts + (lss + ((-p.heel_back_m) * cp + ahs))

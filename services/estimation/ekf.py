@@ -60,6 +60,7 @@ import numpy as np
 from services.common.knobs import Configurable, fixed, knob
 from services.common.leg_model import (LegModel, LegParams, drot_vec_dq_rows, drot_vec_dq_z, gravity_direction_rows,
                                        quat_to_rot, quat_to_rot9, rot9_apply, rot_to_quat, rpy_matrix)
+from services.estimation.tilt import GravityTracker
 from services.estimation.projection import Projector, spd_solve
 
 G = 9.81
@@ -202,20 +203,46 @@ def dynamics(x, gyro, accel, dt: float, g: float = G):
     return np.array(xn), F, B
 
 
+@dataclass(frozen=True)
+class _Block:
+    """One block of the prediction's [F B] (10 × 16) that depends on (x, u) (eqs. 1, 4)."""
+
+    name: str
+    rows: slice
+    cols: slice            # columns of [F B]: 0–9 the state, 10–12 ω, 13–15 a
+    factor: str            # "1", "dt", "dt/2" or "dt²/2": the power of Δt it is scaled by
+    by_columns: bool = False   # its values are listed column by column
+
+    def index(self) -> list[int]:
+        W = N + 6
+        r, c = range(self.rows.start, self.rows.stop), range(self.cols.start, self.cols.stop)
+        if self.by_columns:
+            return [i * W + j for j in c for i in r]
+        return [i * W + j for i in r for j in c]
+
+
+# The blocks, in the order :meth:`LegEKF._predict_values` lists their values (one table, so the
+# indices, the factors and the values cannot drift apart).
+_FB_BLOCKS = (
+    _Block("∂q/∂q = M_R(exp φ)", IQ, slice(0, 4), "1"),
+    _Block("∂p/∂q = ½Δt² ∂(R a)/∂q", IP, slice(0, 4), "dt²/2"),
+    _Block("∂v/∂q = Δt ∂(R a)/∂q", IV, slice(0, 4), "dt"),
+    _Block("∂q/∂ω = ½Δt ∂(q ⊗ exp φ)/∂φ", IQ, slice(N, N + 3), "dt/2", by_columns=True),
+    _Block("∂p/∂a = ½Δt² R", IP, slice(N + 3, N + 6), "dt²/2"),
+    _Block("∂v/∂a = Δt R", IV, slice(N + 3, N + 6), "dt"),
+)
+
+
 def _m_index() -> np.ndarray:
     """Flat indices into the (10, 16) buffer [F B] of the entries :meth:`LegEKF._predict_values` fills."""
-    W = N + 6
-    idx = [i * W + j for i in range(4) for j in range(4)]                 # F: ∂q/∂q = M_R(exp φ)
-    idx += [(4 + i) * W + j for i in range(6) for j in range(4)]          # F: ∂(p, v)/∂q = [½Δt²; Δt] ∂(R a)/∂q
-    idx += [i * W + N + j for j in range(3) for i in range(4)]            # B: ∂q/∂ω, by columns
-    idx += [(4 + i) * W + N + 3 + j for i in range(6) for j in range(3)]  # B: ∂(p, v)/∂a = [½Δt² R; Δt R]
-    return np.array(idx, dtype=np.intp)
+    return np.array([i for blk in _FB_BLOCKS for i in blk.index()], dtype=np.intp)
 
 
 def _m_scale(dt: float) -> np.ndarray:
-    """The factors of those entries: 1 (M_R), ½Δt² and Δt (∂(R a)/∂q), Δt/2 (∂q/∂ω), ½Δt² and Δt (R)."""
-    h = 0.5 * dt * dt
-    return np.array([1.0] * 16 + [h] * 12 + [dt] * 12 + [0.5 * dt] * 12 + [h] * 9 + [dt] * 9)
+    """The factor of each of those entries (1, ½Δt², Δt, Δt/2 by block)."""
+    f = {"1": 1.0, "dt": dt, "dt/2": 0.5 * dt, "dt²/2": 0.5 * dt * dt}
+    return np.array([f[blk.factor] for blk in _FB_BLOCKS
+                     for _ in range((blk.rows.stop - blk.rows.start) * (blk.cols.stop - blk.cols.start))])
 
 
 _M_IDX = _m_index()
@@ -288,6 +315,7 @@ class LegEKF:
         self.params = params or EKFParams()
         self.projector = Projector(unit_block=IQ, solver=self.params.projection_solver)
         self.counters: dict[str, int] = {k: 0 for k in COUNTERS}
+        self.tilt = GravityTracker(1.0)    # issue 14: re-initialise from gravity, not from one sample
         self.x = np.zeros(N)
         self.Sigma = np.eye(N)
         self.initialized = False
@@ -462,6 +490,8 @@ class LegEKF:
             imu_ok = False
         if not imu_ok:
             g0 = g1 = g2 = a0 = a1 = a2 = 0.0
+        elif not imu_saturated:
+            self.tilt.update((g0, g1, g2), (a0, a1, a2), pr.dt)
         try:
             knee, ankle = float(knee), float(ankle)
             joints_ok = isfinite(knee) and isfinite(ankle) and -0.6 < knee < 2.6 and -1.2 < ankle < 1.2
@@ -498,7 +528,7 @@ class LegEKF:
             self.anchored_this_stance = True
             if self.diverged:
                 C["reinits"] += 1
-                self.reset([a0, a1, a2] if imu_ok else None)
+                self.reset(self.tilt.accel() or ([a0, a1, a2] if imu_ok else None))
             else:
                 self._anchor(c_toe)
 
@@ -717,10 +747,10 @@ class LegEKF:
         px, py, pz, vx, vy, vz = xl[4:10]
         xn = [*qn, px + dt * vx + hdt2 * aw0, py + dt * vy + hdt2 * aw1, pz + dt * vz + hdt2 * aw2,
               vx + dt * aw0, vy + dt * aw1, vz + dt * aw2]
-        d0, d1, d2 = drot_vec_dq_rows(q, accel)           # ∂(R(q) a)/∂q
-        c0, c1, c2 = Bq
-        # unscaled, in _M_IDX order (the factors are _m_scale(dt))
-        return xn, [*MR, *d0, *d1, *d2, *d0, *d1, *d2, *c0, *c1, *c2, *R, *R]
+        dRa = drot_vec_dq_rows(q, accel)                 # ∂(R(q) a)/∂q, three rows of 4
+        # the blocks of _FB_BLOCKS, in its order, without their factors: M_R (4×4), ∂(R a)/∂q for p and
+        # for v (3×4 each), ∂(q ⊗ exp φ)/∂φ (its 3 columns of 4), R for p and for v (3×3 each)
+        return xn, [*MR, *dRa[0], *dRa[1], *dRa[2], *dRa[0], *dRa[1], *dRa[2], *Bq[0], *Bq[1], *Bq[2], *R, *R]
 
     def _predict(self, gyro, accel, dt: float, g: float) -> list:
         """Eq. 1 from ``self.x``: returns f(x, u) as a list and fills the buffer ``_M`` = [F B] (eqs. 2, 4)."""
@@ -760,16 +790,9 @@ class LegEKF:
             xl = self.x.tolist()
         if cov is None:
             cov = self.Sigma.diagonal().copy()
-        p0, p1, p2 = xl[4:7]
         R = quat_to_rot9(xl[0:4])
-        r0, r1, r2, r3, r4, r5, r6, r7, r8 = R
         m = self.model
-        pts = {}
-        for k, (c0, c1, c2) in (("knee", c["knee"]), ("ankle", c["ankle"]), ("heel", c["heel"]), ("toe", c["toe"]),
-                                ("hip", m.hip_in_imu3), ("lidar", m.lidar_in_imu3)):
-            pts[k] = (p0 + r0 * c0 + r1 * c1 + r2 * c2, p1 + r3 * c0 + r4 * c1 + r5 * c2,
-                      p2 + r6 * c0 + r7 * c1 + r8 * c2)
-        pts["imu"] = (p0, p1, p2)
+        pts = m.world_points_fast(R, xl[4:7], c)
         x = self.x.copy()                                  # one copy; q, p, v are views of it
         return Estimate(t=t, q=x[0:4], p=x[4:7], v=x[7:10], points=pts,
                         thigh_angle=m.thigh_angle_fast(R), hip_height=pts["hip"][2],

@@ -4,16 +4,16 @@ For a predicted thigh angle θh and hip height z_h at each sample time, and the
 other joint's planned angle there, find the angles of the planned joint at
 which the toe (eq. 27) or the heel (eq. 28) touches the ground z = 0.
 
-The planar kinematics are those of :class:`services.common.leg_model.LegModel`
-(see :meth:`LegModel.planar` and services/README.md): with shank angle
-s = θh − θk and foot pitch φ = s + θa, a foot point at (f forward, −a_h down)
-of the ankle has height
+The planar kinematics are those of :mod:`services.common.leg_model` (``point_height``,
+next to :meth:`LegModel.planar`): with shank angle s = θh − θk and foot pitch φ = s + θa, a
+foot point at (f forward, −a_h down) of the ankle has height
 
     z = z_h − L_t cos θh − L_s cos s + f sin φ − a_h cos φ,
 
-f = toe_forward for the toe and f = −heel_back for the heel.  This is the only
-place the planner writes that expression; tests check it against
-``LegModel.planar`` point by point.
+f = toe_forward for the toe and f = −heel_back for the heel.  This module solves that
+expression for one joint (below); its one evaluation of it, the interval test at the
+midpoints in :func:`joint_bounds`, is a fused form of ``leg_model.foot_heights`` checked
+against it in tests/planning/test_ik_regions.py.
 
 * **Knee, given the ankle:** z = 0 ⇔ A cos s + B sin s = C with
   A = −L_s + f sin θa − a_h cos θa, B = f cos θa + a_h sin θa, C = L_t cos θh − z_h,
@@ -34,40 +34,9 @@ from functools import lru_cache
 
 import numpy as np
 
-from services.common.leg_model import LegParams
+from services.common.leg_model import LegParams, foot_offset, point_height
 
 POINTS = ("toe", "heel")
-
-
-def _foot_offset(p: LegParams, point: str) -> float:
-    if point == "toe":
-        return p.toe_forward_m
-    if point == "heel":
-        return -p.heel_back_m
-    raise ValueError(f"unknown contact point {point!r}; expected 'toe' or 'heel'")
-
-
-def point_height(p: LegParams, thigh, hip_h, knee, ankle, point: str) -> np.ndarray:
-    """Height z (m) of the toe or heel above the ground, vectorised."""
-    f = _foot_offset(p, point)
-    s = np.asarray(thigh) - np.asarray(knee)
-    phi = s + np.asarray(ankle)
-    return (np.asarray(hip_h) - p.thigh_length_m * np.cos(thigh) - p.shank_length_m * np.cos(s)
-            + f * np.sin(phi) - p.ankle_height_m * np.cos(phi))
-
-
-def point_height_grad(p: LegParams, thigh, hip_h, knee, ankle, point: str):
-    """(∂z/∂θk, ∂z/∂θa, ∂z/∂θh); ∂z/∂z_h = 1."""
-    f = _foot_offset(p, point)
-    thigh = np.asarray(thigh, float)
-    s = thigh - np.asarray(knee)
-    phi = s + np.asarray(ankle)
-    dphi = f * np.cos(phi) + p.ankle_height_m * np.sin(phi)      # ∂/∂φ of the foot terms
-    dz_ds = p.shank_length_m * np.sin(s) + dphi
-    dz_dknee = -dz_ds
-    dz_dankle = dphi
-    dz_dthigh = p.thigh_length_m * np.sin(thigh) + dz_ds
-    return dz_dknee, dz_dankle, dz_dthigh
 
 
 def _wrap(x: np.ndarray, centre: float) -> np.ndarray:
@@ -185,7 +154,7 @@ def _contact(p, joint, thigh, hip_h, other, point, centre, margin) -> ContactRoo
     other = np.asarray(other, float) + zeros
     zeff = np.asarray(hip_h, float) - margin + zeros
     lower, upper, exists = _roots_both(p, joint, thigh, zeff, other, centre)
-    _foot_offset(p, point)  # refuses an unknown point by name
+    foot_offset(p, point)  # refuses an unknown point by name
     j = POINTS.index(point)
     z_any = (point_height(p, thigh, zeff, centre, other, point) if joint == "knee"
              else point_height(p, thigh, zeff, other, centre, point))
@@ -222,23 +191,30 @@ class JointBoundSet:
         return np.sum(~np.isnan(self.intervals_lo), axis=1)
 
 
-def _run_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For each 5-bit pattern of valid elementary intervals (bit j = column j): the number of runs
-    of valid columns, the first run's first column and the first run's last column."""
-    runs = np.zeros(32, np.intp)
-    first = np.zeros(32, np.intp)
-    first_end = np.zeros(32, np.intp)
-    for code in range(32):
-        bits = [(code >> j) & 1 for j in range(5)]
-        starts = [j for j in range(5) if bits[j] and (j == 0 or not bits[j - 1])]
-        ends = [j for j in range(5) if bits[j] and (j == 4 or not bits[j + 1])]
-        runs[code] = len(starts)
-        if starts:
-            first[code], first_end[code] = starts[0], ends[0]
-    return runs, first, first_end
+def run_tables(width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For every pattern of ``width`` valid / invalid elementary intervals (bit j of the code = interval j):
+    the number of runs of valid intervals, and the first run's first and last interval (0 without a run).
+
+    :func:`joint_bounds` reads the common one-interval case from these instead of merging runs."""
+    codes = np.arange(1 << width)
+    bits = (codes[:, None] >> np.arange(width)) & 1                     # (2^width, width)
+    left = np.zeros_like(bits)
+    left[:, 1:] = bits[:, :-1]
+    right = np.zeros_like(bits)
+    right[:, :-1] = bits[:, 1:]
+    starts = bits & ~left & 1
+    ends = bits & ~right & 1
+    runs = starts.sum(axis=1)
+    first = np.where(runs > 0, starts.argmax(axis=1), 0)
+    first_end = np.where(runs > 0, ends.argmax(axis=1), 0)
+    return runs.astype(np.intp), first.astype(np.intp), first_end.astype(np.intp)
 
 
-_RUNS, _FIRST, _FIRST_END = _run_tables()
+# Breakpoints per sample: the joint limits and a lower and an upper root per contact point, so
+# 2 + 2·len(POINTS) of them bound 1 + 2·len(POINTS) elementary intervals.
+N_INTERVALS = 1 + 2 * len(POINTS)
+_RUNS, _FIRST, _FIRST_END = run_tables(N_INTERVALS)
+_BIT = 1 << np.arange(N_INTERVALS)
 
 
 def joint_bounds(p: LegParams, joint: str, thigh, hip_h, other, lo: float, hi: float,
@@ -271,17 +247,17 @@ def joint_bounds(p: LegParams, joint: str, thigh, hip_h, other, lo: float, hi: f
 
     # Elementary intervals between every candidate breakpoint, each tested at its midpoint:
     # this is the "sort the bounds and take regions between successive bounds" step.
-    pts = np.empty((n, 6))
+    pts = np.empty((n, N_INTERVALS + 1))
     pts[:, 0] = lo
-    inner = pts[:, 1:5]
-    inner[:, :2] = lower
-    inner[:, 2:] = upper
+    inner = pts[:, 1:N_INTERVALS]
+    inner[:, :len(POINTS)] = lower
+    inner[:, len(POINTS):] = upper
     # candidates outside (lo, hi), NaN (no root) or at samples without ground rows collapse onto hi
     # (comparisons with NaN are False, and quiet: no errstate needed)
     keep = (inner > lo) & (inner < hi)
     keep &= ground[:, None]
     np.copyto(inner, hi, where=~keep)
-    pts[:, 5] = hi
+    pts[:, N_INTERVALS] = hi
     pts.sort(axis=1)
     a, b = pts[:, :-1], pts[:, 1:]
     mid = a + b
@@ -305,7 +281,8 @@ def joint_bounds(p: LegParams, joint: str, thigh, hip_h, other, lo: float, hi: f
     ok = base >= np.maximum(-(p.toe_forward_m * sp), p.heel_back_m * sp)
     ok &= b > a
     # merge runs of valid elementary intervals, then compact them to the left
-    code = np.packbits(ok, axis=1, bitorder="little")[:, 0]
+    # the pattern of valid intervals as one number per sample (bit j = interval j)
+    code = np.packbits(ok, axis=1, bitorder="little")[:, 0] if N_INTERVALS <= 8 else ok @ _BIT
     runs = _RUNS[code]
     width = max(1, int(runs.max()))
     if width == 1:
@@ -355,43 +332,3 @@ def clip_intervals(lo: np.ndarray, hi: np.ndarray, floor: np.ndarray, ceil: np.n
     rows = np.arange(lo.shape[0])[:, None]
     width = max(1, int(valid.sum(axis=1).max()))
     return L[rows, order][:, :width], H[rows, order][:, :width]
-
-
-def foot_heights(p: LegParams, thigh, hip_h, knee, ankle) -> tuple[np.ndarray, np.ndarray]:
-    """(z_toe, z_heel): :func:`point_height` of both points, the shared terms computed once (same values)."""
-    s = thigh - knee
-    phi = s + ankle
-    pre = (hip_h - p.thigh_length_m * np.cos(thigh)) - p.shank_length_m * np.cos(s)
-    sp = np.sin(phi)
-    ac = p.ankle_height_m * np.cos(phi)
-    return (pre + p.toe_forward_m * sp) - ac, (pre + (-p.heel_back_m) * sp) - ac
-
-
-def foot_heights_grads(p: LegParams, thigh, hip_h, knee, ankle):
-    """Toe and heel heights with their ∂z/∂θk, ∂z/∂θa (:func:`point_height`, :func:`point_height_grad`
-    for both points, same values): ((z, gk, ga) toe, (z, gk, ga) heel)."""
-    s = thigh - knee
-    phi = s + ankle
-    pre = (hip_h - p.thigh_length_m * np.cos(thigh)) - p.shank_length_m * np.cos(s)
-    sp = np.sin(phi)
-    cp = np.cos(phi)
-    ac = p.ankle_height_m * cp
-    ahs = p.ankle_height_m * sp
-    lss = p.shank_length_m * np.sin(s)
-    out = []
-    for f in (p.toe_forward_m, -p.heel_back_m):
-        dphi = f * cp + ahs
-        out.append(((pre + f * sp) - ac, -(lss + dphi), dphi))
-    return out[0], out[1]
-
-
-def foot_thigh_grads(p: LegParams, thigh, knee, ankle) -> tuple[np.ndarray, np.ndarray]:
-    """∂z/∂θh of toe and heel (:func:`point_height_grad`'s third output for both points, same values)."""
-    thigh = np.asarray(thigh, float)
-    s = thigh - knee
-    phi = s + ankle
-    cp = np.cos(phi)
-    ahs = p.ankle_height_m * np.sin(phi)
-    lss = p.shank_length_m * np.sin(s)
-    lts = p.thigh_length_m * np.sin(thigh)
-    return lts + (lss + (p.toe_forward_m * cp + ahs)), lts + (lss + ((-p.heel_back_m) * cp + ahs))

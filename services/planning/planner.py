@@ -34,9 +34,8 @@ import numpy as np
 
 from schemas.messages import JointBounds, PlanBounds
 from services.common.knobs import Configurable, knob
-from services.common.leg_model import LegParams
-from services.planning.ik_bounds import (JointBoundSet, clip_intervals, foot_heights, foot_heights_grads,
-                                         foot_thigh_grads, joint_bounds)
+from services.common.leg_model import LegParams, foot_heights, foot_heights_grads, foot_thigh_grads
+from services.planning.ik_bounds import JointBoundSet, clip_intervals, joint_bounds
 from services.planning.minjerk import MinJerkParams, MinJerkPlanner, SwingPlan
 from services.planning.regions import RegionPath, apply_buffer, choose_path
 from services.planning.safety import JointLimits, limits_from_config

@@ -205,3 +205,29 @@ def test_scalar_fast_path_follows_the_parameters():
     for name, c in m.imu_frame_points_fast(0.5, 0.2).items():
         np.testing.assert_allclose(c, m.imu_frame_point(name, 0.5, 0.2), rtol=0, atol=1e-12)
     assert not np.allclose(m.imu_frame_points_fast(0.5, 0.2)["toe"], LegModel().imu_frame_points_fast(0.5, 0.2)["toe"])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_world_points_fast_is_forward_from_imu(seed):
+    rng = np.random.default_rng(seed)
+    m = LegModel(LegParams(imu_rpy_deg=(2.0, -3.0, 1.0), lidar_rpy_deg=(0.0, -12.0, 4.0)))
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    p = rng.normal(size=3)
+    knee, ankle = rng.uniform(0.0, 1.5), rng.uniform(-0.5, 0.4)
+    from services.common.leg_model import quat_to_rot9
+    got = m.world_points_fast(quat_to_rot9(q.tolist()), p.tolist(), m.imu_frame_points_fast(knee, ankle))
+    want = m.forward_from_imu(q[None], p[None], np.array([knee]), np.array([ankle]))
+    for k in ("hip", "knee", "ankle", "heel", "toe", "lidar", "imu"):
+        np.testing.assert_allclose(got[k], want[k][0], atol=1e-12, err_msg=k)
+
+
+@pytest.mark.parametrize("thigh", [-0.4, 0.0, 0.3, 1.1])
+def test_sagittal_fast_is_forward_of_the_planar_leg(thigh):
+    m = LegModel()
+    hip = (0.3, -0.01, 0.9)
+    want = m.planar(np.array([thigh]), hip[2], np.array([0.2]), np.array([0.1]), hip_x=hip[0])
+    c, s = np.cos(thigh), np.sin(thigh)
+    np.testing.assert_allclose(m.sagittal_fast(c, s, m.r_I3, (hip[0], 0.0, hip[2])), want["imu"][0], atol=1e-12)
+    np.testing.assert_allclose(m.sagittal_fast(c, s, m.r_L3, (hip[0], 0.0, hip[2])), want["lidar"][0], atol=1e-12)
+    np.testing.assert_allclose(m.sagittal_fast(c, s, m.beam_thigh3), want["beam"][0], atol=1e-12)

@@ -205,3 +205,20 @@ def test_truth_initialised_noise_free_walk_is_nearly_exact():
     est = run_ekf(ekf, w)
     assert swing_rmse_mm(w, est) < 3.0
     assert np.max(np.abs(est["thigh"] - w.truth["thigh"])) < math.radians(0.3)
+
+
+def test_the_prediction_jacobian_blocks_land_where_their_names_say():
+    """Each block of [F B] (_FB_BLOCKS) filled with its own number: F and B show them at their rows/columns."""
+    from services.estimation.ekf import _FB_BLOCKS, _m_index, _m_scale
+    idx = _m_index()
+    assert idx.size == 70 and np.unique(idx).size == 70
+    M = np.zeros((10, 16))
+    vals = np.concatenate([np.full((b.rows.stop - b.rows.start) * (b.cols.stop - b.cols.start), k + 1.0)
+                           for k, b in enumerate(_FB_BLOCKS)])
+    M.reshape(-1)[idx] = vals
+    assert np.all(M[0:4, 0:4] == 1) and np.all(M[4:7, 0:4] == 2) and np.all(M[7:10, 0:4] == 3)
+    assert np.all(M[0:4, 10:13] == 4) and np.all(M[4:7, 13:16] == 5) and np.all(M[7:10, 13:16] == 6)
+    assert np.count_nonzero(M) == 70
+    dt = 1e-3
+    s = _m_scale(dt)
+    assert set(s[vals == 1]) == {1.0} and set(s[vals == 4]) == {dt / 2} and set(s[vals == 5]) == {dt * dt / 2}

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from services.common.leg_model import LegParams
-from services.planning.ik_bounds import (clip_intervals, foot_heights, foot_heights_grads, foot_thigh_grads,
-                                         point_height, point_height_grad)
+from services.common.leg_model import foot_heights, foot_heights_grads, foot_thigh_grads, point_height, point_height_grad
+from services.planning.ik_bounds import clip_intervals
 from services.planning.planner import _knots4
 from services.planning.spline import PiecewiseQuintic, basis
 

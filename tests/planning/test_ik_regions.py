@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from services.common.leg_model import LegModel
-from services.planning.ik_bounds import ankle_roots, joint_bounds, knee_roots, point_height
+from services.common.leg_model import point_height
+from services.planning.ik_bounds import ankle_roots, joint_bounds, knee_roots
 from services.planning.regions import apply_buffer, build_regions, choose_path
 
 D = math.radians
@@ -208,3 +209,29 @@ def test_vectorised_region_costs_match_per_region_costs():
     for r, f in zip(regs, fast):
         avg, vol = region_cost(r, dts, ref, 0.7)
         assert f == pytest.approx(avg - vol, rel=1e-12, abs=1e-12)
+
+
+def _run_tables_5bit():
+    """The 32-entry table joint_bounds used to carry, hard-wired to five elementary intervals."""
+    runs = np.zeros(32, np.intp)
+    first = np.zeros(32, np.intp)
+    first_end = np.zeros(32, np.intp)
+    for code in range(32):
+        bits = [(code >> j) & 1 for j in range(5)]
+        starts = [j for j in range(5) if bits[j] and (j == 0 or not bits[j - 1])]
+        ends = [j for j in range(5) if bits[j] and (j == 4 or not bits[j + 1])]
+        runs[code] = len(starts)
+        if starts:
+            first[code], first_end[code] = starts[0], ends[0]
+    return runs, first, first_end
+
+
+def test_run_tables_are_the_old_five_interval_table_and_general():
+    from services.planning.ik_bounds import N_INTERVALS, run_tables
+    assert N_INTERVALS == 5
+    for got, want in zip(run_tables(5), _run_tables_5bit()):
+        np.testing.assert_array_equal(got, want)
+    runs, first, first_end = run_tables(7)
+    code = 0b1101110                     # runs at bits 1-3 and 5-6
+    assert (runs[code], first[code], first_end[code]) == (2, 1, 3)
+    assert runs[0] == 0 and runs[(1 << 7) - 1] == 1 and first_end[(1 << 7) - 1] == 6

@@ -4,7 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from services.planning.ik_bounds import clip_intervals, point_height
+from services.common.leg_model import point_height
+from services.planning.ik_bounds import clip_intervals
 from services.planning.planner import PlannerParams, SwingPlanner
 from services.planning.scenarios import (TOE_OFF_ANKLE, TOE_OFF_ANKLE_VEL, TOE_OFF_KNEE, TOE_OFF_KNEE_VEL,
                                          synthetic_swing)
