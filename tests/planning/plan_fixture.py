@@ -9,6 +9,8 @@ are meant to change (a new default or algorithm), and say so in the commit.
 The ``*_c61cade_*`` cases were added later with the then-new defaults (clearance ramp,
 1.5 cm alternating clearance), recorded by a reference copy of the package: the planner
 logic of c61cade on the modules of 88962f2 (``--ref``), i.e. again without the speed work.
+Issue 17 re-recorded the outputs on the same inputs (``--rerecord NOTE``) for the exact-penalty soft
+rows; ``--compare NPZ`` prints how the planner now differs from any recorded file.
 
 Every case records what it needs to be replayed without its closed-loop driver: the
 planner, leg, minimum-jerk and joint-limit parameters, the 1 kHz swing arrays the
@@ -324,6 +326,30 @@ def compare(path: Path) -> dict:
     return out
 
 
+def rerecord(path: Path = PATH, note: str = "") -> dict:
+    """Keep every case's recorded inputs (setups, swing arrays, per-cycle times and joint states) and
+    write the outputs of the planner as it is now: for a change of the planner's results that is meant
+    (say which in ``note`` and in the commit), without re-running the closed loops that drew the inputs."""
+    index, arrays = load(path)
+    arrays = dict(arrays)
+    for name in index:
+        *cycles, sp = replay_cases(index, arrays, name)
+        entry = index[name]
+        entry["outputs"] = {}
+        outs: dict = {}
+        for c, got, _ in cycles:
+            for k, v in got.items():
+                outs.setdefault(k, {})[c] = np.asarray(v, float)
+        for k, per in outs.items():
+            entry["outputs"][k] = {str(ci): list(a.shape) for ci, a in per.items()}
+            arrays[f"{name}/out/{k}"] = np.concatenate([a.ravel() for a in per.values()])
+        entry["end"] = {"qp_failures": sp.qp_failures, "soft_count": sp.soft_count, "cycles": sp.cycles}
+        entry["recorded_with"] = f"{entry.get('recorded_with', '')}; outputs re-recorded: {note}".strip("; ")
+    arrays["index"] = np.array(json.dumps(index))
+    np.savez_compressed(path, **arrays)
+    return index
+
+
 def _use_reference(ref_dir: str) -> None:
     """Record with a reference copy of the planning package (``<ref_dir>/planning_ref``, imports
     renamed): the planner logic to be reproduced, on the modules before the speed work."""
@@ -345,12 +371,17 @@ if __name__ == "__main__":
     ap.add_argument("--ref", help="directory holding a reference package planning_ref to record with")
     ap.add_argument("--only", help="record only the cases whose name contains this, merged into the file")
     ap.add_argument("--compare", metavar="NPZ", help="replay a recorded fixture and print how the planner differs")
+    ap.add_argument("--rerecord", metavar="NOTE", help="keep the recorded inputs, write the outputs of the planner now")
     a = ap.parse_args()
     if a.compare:
         rows = compare(Path(a.compare))
         for name, r in rows.items():
             print(f"{name:24s} {r['cycles']:4d} cycles, {r['differ']:4d} differ > 1e-9 (max {r['max']:.2g}); "
                   f"QPs {r['qps'][0]} -> {r['qps'][1]}; {r['status']}")
+        raise SystemExit(0)
+    if a.rerecord:
+        rerecord(note=a.rerecord)
+        print(f"re-recorded the outputs of {PATH}")
         raise SystemExit(0)
     if a.ref:
         _use_reference(a.ref)

@@ -6,6 +6,10 @@ replayed on a fresh planner built from the recorded parameters, and the plan (bo
 joints' knots and τ-coefficients, eqs. 30–33), the status, QP count, predicted
 clearance, SQP violation and the ``plan/bounds`` data (IK roots eqs. 27–28, intervals,
 regions, path and buffered bounds eq. 29) must agree with the recording to 1e-9.
+
+The outputs were re-recorded on the same inputs for issue 17's exact-penalty soft rows
+(:func:`~tests.planning.plan_fixture.rerecord`); agreement to 1e-9 holds for one piqp build
+(these solves differ by up to ~1e-4 between piqp's avx2 and avx512 builds).
 """
 import numpy as np
 import pytest
