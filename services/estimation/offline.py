@@ -28,13 +28,20 @@ def _msg(item):
 
 
 def reestimate(messages: Iterable[Any], cfg: Mapping[str, object]) -> list[EstimateLeg]:
-    """Run the EKF over sensor messages (in recorded order); one EstimateLeg per sample set."""
+    """Run the EKF over sensor messages in rig-time order; one EstimateLeg per sample set.
+
+    A live recording logs each batch at its arrival (wall clock), so its samples can come a
+    little out of rig-time order; the sort (stable: a tick's messages keep their order) undoes it."""
     r = EstimationRunner(cfg)
     out: list[EstimateLeg] = []
-    for item in messages:
-        out.extend(r.on_message(_msg(item)))
+    for m in sorted((_msg(item) for item in messages), key=_t):
+        out.extend(r.on_message(m))
     out.extend(r.flush())
     return out
+
+
+def _t(m) -> float:
+    return m.t
 
 
 def _key(t: float) -> int:
@@ -50,8 +57,7 @@ def swing_errors(estimates: Iterable[EstimateLeg], truth: Iterable[TruthLeg]) ->
     out = {"t": [], "heel": [], "toe": [], "swing": []}
     anchor = None
     prev_stance = None
-    for tr in truth:
-        tr = _msg(tr)
+    for tr in sorted((_msg(x) for x in truth), key=_t):      # rig-time order (see reestimate)
         if tr.phase == "stance":
             prev_stance = tr
             continue
