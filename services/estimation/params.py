@@ -1,7 +1,7 @@
 """Configuration keys of the estimation service (the EKF of paper section II-A).
 
 The σ defaults were fitted by ``swingsafe tune-ekf`` on a simulated minimum-jerk
-recording (seed 12, first 8 s, 31 EKF runs) and checked on seeds 21 and 22.
+recording and checked on recordings of other seeds.
 
 Noise keys are the paper's σ_ω, σ_a, σ_ℓ, σ_f (eqs. 2, 14, 15); ``tune-ekf``
 fits them together with the LIDAR mounting corrections.  The mounting keys are

@@ -18,8 +18,8 @@ Design choice, for the 150 µs step budget:
   violated, the QP is still solved exactly: with two inequalities the
   active-set candidates can be enumerated (≤ 3 more closed-form KKT solves,
   each checked for the multiplier signs of eq. 23 and the other inequality).
-  Measured on this machine a piqp call made those steps ~2.7× as expensive as
-  the others, and they are ~8 % (flat foot in stance), so they set the p99.
+  A piqp call made those steps several times as expensive as the others, and
+  they are frequent enough (flat foot in stance) to set the p99.
   piqp (``solver="piqp"``, or whenever no candidate satisfies the KKT
   conditions, e.g. dependent toe and heel rows) solves the whitened problem
   ``x = x̂ + L y`` (Σ = L Lᵀ), whose Hessian is the identity: better
@@ -33,9 +33,9 @@ equalities and active inequalities, until the *nonlinear* constraints hold to
 quaternion, zero yaw, toe x, y = 0, toe and heel z ≥ 0 — not only to first
 order.  The residual after phase 1 is second order in the correction (≈1e-8
 at 1 kHz), so phase 2 usually only checks it (its Jacobians are then never
-evaluated: ``cons`` may return them lazily); on a synthetic walk ~5 % of the
-steps need a Newton step.  With a unit-quaternion block every iterate is renormalised: the radial
-move is the exact Σ⁻¹-nearest fix of eq. 16 when Σ q ≈ 0, as the EKF keeps it.
+evaluated: ``cons`` may return them lazily); few steps need a Newton step.
+With a unit-quaternion block every iterate is renormalised: the radial move is
+the exact Σ⁻¹-nearest fix of eq. 16 when Σ q ≈ 0, as the EKF keeps it.
 """
 from __future__ import annotations
 

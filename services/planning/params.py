@@ -49,8 +49,8 @@ PARAMS = [
     Param("planner.soft_fallback", True, "", "when the hard QP is infeasible, solve with penalised slack (status soft)",
           tunable=True, service="planning"),
     Param("planner.uncertainty_margin", "off", "",
-          "clearance margin k·σ_z from the forecast std; auto: on in joint mode (off by default: closed loop, "
-          "seeds 7-8, it raised joint-mode trips from 3 to 12 of 154 reactive swings, more soft solves)",
+          "clearance margin k·σ_z from the forecast std; auto: on in joint mode (off by default: closed loop "
+          "it gave joint mode more trips and more soft solves, the margin squeezing the feasible set)",
           choices=("auto", "on", "off"), tunable=True, service="planning"),
     Param("planner.uncertainty_k", 1.0, "", "k of the uncertainty margin", 0.0, 5.0, tunable=True, service="planning"),
     Param("planner.clearance_buffer_m", 0.01, "m", "joint mode: required toe/heel clearance (eq. 29 sine profile)",

@@ -21,8 +21,8 @@ PARAMS = [
     Param("gp.max_conditioning", 10, "", "condition on at most this many of the last measured samples",
           1, 10, tunable=True, service=P),
     # Measurement-noise floor of the conditioning samples (σ_w of eq. 24), applied by the service and eval-gp.
-    # Defaults: the EKF's estimate − truth error in swing on a simulated reactive session (seed 7, 15 s):
-    # its 10 ms increments have std 0.27° and 2.1 mm, i.e. about 0.19° and 1.5 mm of white noise per sample.
+    # Defaults: from the EKF's estimate − truth error in swing on a simulated reactive session: the std of
+    # its 10 ms increments, as white noise per sample.
     Param("gp.min_white_std_deg", 0.2, "deg", "thigh-angle noise of a conditioning sample, at least",
           0.0, 5.0, tunable=True, service=P),
     Param("gp.min_white_std_mm", 1.5, "mm", "hip-height noise of a conditioning sample, at least",
