@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from schemas.messages import GaitEvent
+from schemas.messages import EstimateBatch, GaitEvent
+from services.common.batcher import Batcher
 from services.common.bus import Bus, zenoh_config
 from services.prediction.synth import synthetic_swings
 from tests.conftest import ROOT, Proc
@@ -52,8 +53,9 @@ def test_service_forecasts_over_zenoh(router, gp_model_path):
             assert _wait(bus, lambda: status, 20), proc.output()
             assert status[-1]["state"] == "ok", status[-1]
             ev = bus.publisher("gait/events")
-            est = bus.publisher("estimate/leg")
-            assert _wait(bus, lambda: est._pub.matching_status.matching, 5)
+            est_pub = bus.publisher("estimate/batch")
+            est = Batcher(est_pub, lambda t, ss: EstimateBatch(t=t, samples=ss))
+            assert _wait(bus, lambda: est_pub._pub.matching_status.matching, 5)
             assert _wait(bus, lambda: ev._pub.matching_status.matching, 5)
             t0 = 100.0
             ev.put(GaitEvent(t=t0 - 0.7, kind="heel_strike", swing=4, controller="reactive"))
@@ -65,9 +67,10 @@ def test_service_forecasts_over_zenoh(router, gp_model_path):
             for i in range(300):
                 if 0.150 <= st[i] < 0.190:
                     continue                       # a 40 ms pose gap
-                est.put(estimate(t0 + st[i], a[i], h[i]))
-                if i % 50 == 0:
+                if est.add(estimate(t0 + st[i], a[i], h[i])):
                     bus.poll(0)
+                    time.sleep(0.01)               # a batch per 10 ms, as the estimator sends them
+            est.flush()
             assert _wait(bus, lambda: len(got) >= 26, 30), (len(got), proc.output())  # generous: a loaded machine
             hb = len(status)
             assert _wait(bus, lambda: len(status) > hb + 1, 5)

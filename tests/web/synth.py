@@ -2,7 +2,7 @@
 
 ``python -m tests.web.synth ENDPOINT [--rig R] [--services a,b] [--t0 EPOCH]`` publishes, in real
 time, what the rig, estimator, predictor and planner would: ``estimate/leg`` and ``truth/leg``
-at 1 kHz, ``gait/events``, ``truth/trips`` (one swing in four), ``predict/hip``, ``plan/trajectory``
+samples at 1 kHz in 10-sample ``estimate/batch`` and ``truth/batch`` messages, ``gait/events``, ``truth/trips`` (one swing in four), ``predict/hip``, ``plan/trajectory``
 and ``plan/bounds`` at 100 Hz in swing, and for each name in ``--services`` a 2 Hz
 ``status/{name}`` heartbeat with a liveliness token.  The kinematics come from the one leg model.
 
@@ -21,8 +21,9 @@ import numpy as np
 import zenoh
 
 from schemas import topics
-from schemas.messages import (EstimateLeg, GaitEvent, JointBounds, PlanBounds, PlanTrajectory, PredictHip, Spline,
-                              Status, TruthLeg, TruthTrip)
+from schemas.messages import (EstimateBatch, EstimateLeg, GaitEvent, JointBounds, PlanBounds, PlanTrajectory,
+                              PredictHip, Spline, Status, TruthBatch, TruthLeg, TruthTrip)
+from services.common.batcher import Batcher
 from services.common.bus import Bus, zenoh_config
 from services.common.leg_model import LegModel, rot_y
 from services.planning.spline import quintic_boundary
@@ -114,6 +115,8 @@ def main(argv=None) -> int:
     services = [s for s in a.services.split(",") if s]
     with Bus(zenoh.open(zenoh_config("client", connect=a.connect)), a.rig, "synth") as bus:
         pub = {n: bus.publisher(n) for n in topics.TOPICS}
+        est_b = Batcher(pub["estimate/batch"], lambda t_, ss: EstimateBatch(t=t_, samples=ss))
+        tru_b = Batcher(pub["truth/batch"], lambda t_, ss: TruthBatch(t=t_, samples=ss))
         st_pub = {s: bus.publisher(f"status/{s}") for s in services}
         tokens = [bus.session.liveliness().declare_token(topics.liveliness_key(a.rig, s)) for s in services]
         print("ready", flush=True)
@@ -132,6 +135,8 @@ def main(argv=None) -> int:
             phase, k, swing_t, thigh, hip_h, knee, ankle = gait(t)
             ctrl = "reactive" if k % 2 else "minjerk"
             if phase != last_phase:
+                est_b.flush()
+                tru_b.flush()
                 if phase == "swing":
                     pub["gait/events"].put(GaitEvent(t=t, kind="toe_off", swing=k, controller=ctrl))
                     cond = []
@@ -158,11 +163,11 @@ def main(argv=None) -> int:
             qi, pi = model.imu_pose_from_hip(pts["hip"] - anchor + [0.01, 0, 0], R)
             est = {p: (pts[p] - anchor + np.array([0.01, 0.0, 0.003 * math.sin(7 * t)])).tolist()
                    for p in ("hip", "knee", "ankle", "heel", "toe")}
-            pub["estimate/leg"].put(EstimateLeg(
+            est_b.add(EstimateLeg(
                 t=t, q=qi.tolist(), p=pi.tolist(), v=[SPEED, 0.0, 0.0], **est, thigh_angle_deg=thigh + 0.3,
                 hip_height_m=hip_h + 0.003, cov_diag=[1e-4] * 10, phase=phase, knee_deg=knee, ankle_deg=ankle,
                 lidar_used=phase == "swing", sensor_t=t))
-            pub["truth/leg"].put(TruthLeg(
+            tru_b.add(TruthLeg(
                 t=t, phase=phase, swing=k, controller=ctrl,
                 **{p: pts[p].tolist() for p in ("hip", "knee", "ankle", "heel", "toe")},
                 thigh_angle_deg=thigh, hip_height_m=hip_h, knee_deg=knee, ankle_deg=ankle, grf_n=[0.0, 0.0, 0.0]))

@@ -365,7 +365,7 @@ def test_recording_started_from_the_page(synthlab, artifacts):
     assert len(new) == 1, f"one recording: {new}"
     path = new.pop()
     names = {name for _, name, _, _ in read_messages(path, decode=False)}
-    for t in ("estimate/leg", "truth/leg", "predict/hip", "plan/trajectory", "plan/bounds", "gait/events"):
+    for t in ("estimate/batch", "truth/batch", "predict/hip", "plan/trajectory", "plan/bounds", "gait/events"):
         assert t in names, f"{t} missing from {path.name}: {sorted(names)}"
     assert any(n.startswith("status/") for n in names)
     meta = json.dumps(read_metadata(path))
