@@ -397,6 +397,11 @@ class DashboardNode(Node):
         self.tuning.process()
         now = time.monotonic()
         shown = self.replay_view if self.replay_view is not None else self.view
+        if not self.server.get_clients():
+            # nobody watching: keep the view current (above) but draw nothing; a page that connects
+            # gets the newest scene at the next tick (the scene and panels redraw on a version change)
+            self._query_missing(now)
+            return
         with self.server.atomic():
             changed = False
             if now - self._scene_at >= self._scene_gap:      # not in a catch-up burst
@@ -416,6 +421,10 @@ class DashboardNode(Node):
                 self.login.refresh(self.controls.clients)
         if changed:
             self.server.flush()      # send this window now rather than after viser's 1/60 s windowing pause
+        self._query_missing(now)
+
+    def _query_missing(self, now: float) -> None:
+        """Ask again, every 2 s, for the parameters of services whose values are not known yet."""
         if now >= self._next["query"]:
             self._next["query"] = now + 2.0
             missing = [s for s, h in self.view.services.items() if h.alive and s not in self.tuning.known_services
@@ -426,7 +435,7 @@ class DashboardNode(Node):
     def _rate_tick(self, now: float) -> None:
         dt = now - self._rate_t
         if dt >= 1.0:
-            n = self.latest["estimate/leg"].seq
+            n = self.rx["estimate/leg"]          # samples (the batches' contents), not messages
             self.est_rate = (n - self._rate_n) / dt
             self._rate_n, self._rate_t = n, now
 
