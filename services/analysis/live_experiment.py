@@ -5,7 +5,7 @@ as a child, :class:`services.lab.child.LabChild`, so nothing outlives this comma
 
 1. a minimum-jerk training walk of ``train_minutes`` (no elicitation), recorded by the recorder
    service;
-2. the hip predictor trained on it;
+2. the hip predictor trained on it (on the rig's truth, as in the batch protocol);
 3. one trial of ``minutes`` with trip elicitation on every swing and the controller drawn per
    swing (``ab``), with the new model, recorded by the recorder service (with the dashboard
    running, nobody watching);
@@ -204,7 +204,11 @@ def live_experiment(cfg, out_dir: str | Path, *, minutes: float = 3.0, train_min
     timing["training_s"] = time.perf_counter() - t
     t = time.perf_counter()
     say("2/4 training the hip predictor")
-    gp = experiment_cmd._train_gp(cfg, [training], model)
+    # on the rig's truth, as the batch protocol does (its training walk runs no estimator): the swings
+    # the GP learns are the user's, not an estimator's start-up transient
+    tcfg = cfg.copy()
+    tcfg.set("gp.pose_source", "truth")
+    gp = experiment_cmd._train_gp(tcfg, [training], model)
     timing["gp_s"] = time.perf_counter() - t
     t = time.perf_counter()
     say(f"3/4 trial: {minutes:g} min, ab, trip elicitation on every swing, live → {trial}")
