@@ -139,7 +139,8 @@ class Observer:
         now = time.time()
         try:
             d = json.loads(smp.payload.to_bytes())
-            t, s = round(float(d["t"]), 6), round(float(d.get("sensor_t", 0.0)), 6)
+            t = round(float(d["t"]), 6)
+            s = round(float(d.get("sensor_t", d["t"])), 6)       # a batch's t is its newest sample's sensor time
         except (ValueError, KeyError, TypeError):
             return
         with self.lock:
@@ -379,8 +380,9 @@ def measure(phase_s: float, browsers: int = 3, again: bool = True, warmup_s: flo
         conf.insert_json5("connect/timeout_ms", "20000")
         conf.insert_json5("connect/exit_on_failure", "true")
         session = zenoh.open(conf)
-        subs = [session.declare_subscriber("swingsafe/sim0/sensors/imu", obs.on_sensor),
-                session.declare_subscriber("swingsafe/sim0/estimate/leg", obs.on_estimate),
+        # the batches: each is sent on the tick of its newest sample, whose t it carries
+        subs = [session.declare_subscriber("swingsafe/sim0/sensors/batch", obs.on_sensor),
+                session.declare_subscriber("swingsafe/sim0/estimate/batch", obs.on_estimate),
                 session.declare_subscriber("swingsafe/sim0/plan/trajectory", obs.on_plan),
                 session.declare_subscriber("swingsafe/sim0/status/*", obs.on_status)]
         deadline = time.monotonic() + 180
