@@ -22,10 +22,8 @@ x-swingsafe: &swingsafe
       condition: service_completed_successfully
     router:
       condition: service_healthy
-  environment:
-    SWINGSAFE_LAB_SECRET_FILE: /etc/swingsafe/secrets/lab-secret
-  volumes:
-    - secrets:/etc/swingsafe/secrets:ro
+  # least privilege: every container mounts its own secrets volume (provision --split fills them) and
+  # its own state volume (request counters, audit.jsonl); see deploy/SECURITY.md, "What each secret opens"
   networks: [lab]
 
 services:
@@ -37,10 +35,18 @@ services:
       dockerfile: deploy/Dockerfile
     entrypoint: ["python", "-m", "services.lab.provision"]
     command: ["/etc/swingsafe/secrets", "--keep-existing", "--hosts", "router,localhost,127.0.0.1",
-              "--dashboard-hosts", "localhost,127.0.0.1"]
+              "--dashboard-hosts", "localhost,127.0.0.1", "--split", "/out"]
     restart: "no"
     volumes:
-      - secrets:/etc/swingsafe/secrets
+      - secrets:/etc/swingsafe/secrets    # everything, the CA key too: mounted here and nowhere else
+      - secrets-router:/out/router
+      - secrets-acquisition:/out/acquisition
+      - secrets-estimation:/out/estimation
+      - secrets-prediction:/out/prediction
+      - secrets-planning:/out/planning
+      - secrets-recorder:/out/recorder
+      - secrets-dashboard:/out/dashboard
+      - secrets-proxy:/out/proxy
     networks: [lab]
 
   router:
@@ -55,7 +61,7 @@ services:
     ports:
       - "7447:7447"                # TLS only; services on other machines connect here
     volumes:
-      - secrets:/etc/swingsafe/secrets:ro
+      - secrets-router:/etc/swingsafe/secrets:ro
     healthcheck:
       test: ["CMD-SHELL", "netstat -tln | grep -q ':7447 '"]
       interval: 5s
@@ -67,6 +73,12 @@ services:
     <<: *swingsafe
     command: ["service", "acquisition", "--config", "/opt/swingsafe/deploy/lab-client.toml",
               "--set", "bus.config_file=/etc/swingsafe/secrets/zenoh-lab-client-acquisition.json5"]
+    environment:
+      SWINGSAFE_SERVICE_KEY_FILE: /etc/swingsafe/secrets/service-key-acquisition    # its own key only
+      SWINGSAFE_STATE_DIR: /var/lib/swingsafe
+    volumes:
+      - secrets-acquisition:/etc/swingsafe/secrets:ro
+      - state-acquisition:/var/lib/swingsafe
     healthcheck:
       test: ["CMD", "python", "-m", "services.lab.health", "acquisition",
              "--zenoh-config", "/etc/swingsafe/secrets/zenoh-lab-client-acquisition.json5"]
@@ -79,6 +91,12 @@ services:
     <<: *swingsafe
     command: ["service", "estimation", "--config", "/opt/swingsafe/deploy/lab-client.toml",
               "--set", "bus.config_file=/etc/swingsafe/secrets/zenoh-lab-client-estimation.json5"]
+    environment:
+      SWINGSAFE_SERVICE_KEY_FILE: /etc/swingsafe/secrets/service-key-estimation    # its own key only
+      SWINGSAFE_STATE_DIR: /var/lib/swingsafe
+    volumes:
+      - secrets-estimation:/etc/swingsafe/secrets:ro
+      - state-estimation:/var/lib/swingsafe
     healthcheck:
       test: ["CMD", "python", "-m", "services.lab.health", "estimation",
              "--zenoh-config", "/etc/swingsafe/secrets/zenoh-lab-client-estimation.json5"]
@@ -91,6 +109,12 @@ services:
     <<: *swingsafe
     command: ["service", "prediction", "--config", "/opt/swingsafe/deploy/lab-client.toml",
               "--set", "bus.config_file=/etc/swingsafe/secrets/zenoh-lab-client-prediction.json5"]
+    environment:
+      SWINGSAFE_SERVICE_KEY_FILE: /etc/swingsafe/secrets/service-key-prediction    # its own key only
+      SWINGSAFE_STATE_DIR: /var/lib/swingsafe
+    volumes:
+      - secrets-prediction:/etc/swingsafe/secrets:ro
+      - state-prediction:/var/lib/swingsafe
     healthcheck:
       test: ["CMD", "python", "-m", "services.lab.health", "prediction",
              "--zenoh-config", "/etc/swingsafe/secrets/zenoh-lab-client-prediction.json5"]
@@ -103,6 +127,12 @@ services:
     <<: *swingsafe
     command: ["service", "planning", "--config", "/opt/swingsafe/deploy/lab-client.toml",
               "--set", "bus.config_file=/etc/swingsafe/secrets/zenoh-lab-client-planning.json5"]
+    environment:
+      SWINGSAFE_SERVICE_KEY_FILE: /etc/swingsafe/secrets/service-key-planning    # its own key only
+      SWINGSAFE_STATE_DIR: /var/lib/swingsafe
+    volumes:
+      - secrets-planning:/etc/swingsafe/secrets:ro
+      - state-planning:/var/lib/swingsafe
     healthcheck:
       test: ["CMD", "python", "-m", "services.lab.health", "planning",
              "--zenoh-config", "/etc/swingsafe/secrets/zenoh-lab-client-planning.json5"]
@@ -120,8 +150,12 @@ services:
               "--set", "bus.config_file=/etc/swingsafe/secrets/zenoh-lab-client-recorder.json5",
               "--set", "recorder.dir=/recordings"]
     working_dir: /recordings
+    environment:
+      SWINGSAFE_SERVICE_KEY_FILE: /etc/swingsafe/secrets/service-key-recorder
+      SWINGSAFE_STATE_DIR: /var/lib/swingsafe
     volumes:
-      - secrets:/etc/swingsafe/secrets:ro
+      - secrets-recorder:/etc/swingsafe/secrets:ro
+      - state-recorder:/var/lib/swingsafe
       - recordings:/recordings
     healthcheck:
       test: ["CMD", "python", "-m", "services.lab.health", "recorder",
@@ -136,7 +170,11 @@ services:
     command: ["service", "dashboard", "--config", "/etc/swingsafe/secrets/dashboard.toml",
               "--set", "bus.config_file=/etc/swingsafe/secrets/zenoh-lab-client-dashboard.json5"]
     environment:
-      SWINGSAFE_LAB_SECRET_FILE: /etc/swingsafe/secrets/lab-secret
+      SWINGSAFE_LAB_SECRET_FILE: /etc/swingsafe/secrets/lab-secret   # it signs for every service
+      SWINGSAFE_STATE_DIR: /var/lib/swingsafe       # accounts (users.json), lockout, audit.jsonl
+    volumes:
+      - secrets-dashboard:/etc/swingsafe/secrets:ro
+      - state-dashboard:/var/lib/swingsafe
     expose:
       - "8080"                     # only the proxy reaches it
     ports:
@@ -161,7 +199,7 @@ services:
       - "8443:8443"                # the dashboard for the lab network: TLS + basic auth
     volumes:
       - ./deploy/nginx-dashboard.conf:/etc/nginx/conf.d/default.conf:ro
-      - secrets:/etc/swingsafe/secrets:ro
+      - secrets-proxy:/etc/swingsafe/secrets:ro
     healthcheck:
       # up = TLS answers and asks for the password
       test: ["CMD-SHELL", "wget -S --no-check-certificate -O /dev/null https://127.0.0.1:8443/ 2>&1 | grep -q ' 401'"]
@@ -171,7 +209,21 @@ services:
     networks: [lab]
 
 volumes:
-  secrets: {}
+  secrets: {}                      # provision only (CA key, every password, the lab secret)
+  secrets-router: {}
+  secrets-acquisition: {}
+  secrets-estimation: {}
+  secrets-prediction: {}
+  secrets-planning: {}
+  secrets-recorder: {}
+  secrets-dashboard: {}
+  secrets-proxy: {}
+  state-acquisition: {}
+  state-estimation: {}
+  state-prediction: {}
+  state-planning: {}
+  state-recorder: {}
+  state-dashboard: {}
   recordings: {}
 
 networks:
