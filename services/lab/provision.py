@@ -201,8 +201,12 @@ def provision(out_dir: str | Path, hosts: list[str] | tuple[str, ...] = ("router
     passcode = secrets.token_urlsafe(9)
     _write(out / "passcode", passcode + "\n")
     # the dashboard container's configuration: the passcode, reachable by the proxy on the compose network
+    # behind the proxy: the browser's Host names a --dashboard-hosts entry, and the proxy (a private
+    # address of the compose network) tells the browser's address in X-Forwarded-For
     _write(out / "dashboard.toml", '[bus]\nmode = "client"\nmulticast_scouting = false\n\n'
-           f'[dashboard]\nhost = "0.0.0.0"\nport = 8080\npasscode = "{passcode}"\n')
+           f'[dashboard]\nhost = "0.0.0.0"\nport = 8080\npasscode = "{passcode}"\n'
+           f'allowed_hosts = "{",".join(dashboard_hosts or ["localhost", "127.0.0.1"])}"\n'
+           'trusted_proxies = "10.0.0.0/8,172.16.0.0/12,192.168.0.0/16"\n')
     proxy_pw = secrets.token_urlsafe(12)
     _write(out / "proxy-password", proxy_pw + "\n")
     _write(out / "proxy-htpasswd", htpasswd_line("lab", proxy_pw), 0o644)

@@ -109,3 +109,29 @@ def test_service_keys_are_the_hkdf_of_the_lab_secret_and_differ(volumes):
     for n, k in keys.items():
         assert bytes.fromhex(k) == auth.service_key(secret, n)
         assert secret.decode() not in k
+
+
+def test_the_proxy_checks_the_origin_before_proxying():
+    """deploy/nginx-dashboard.conf: the map's regexes (PCRE; the same in Python's re for these) let
+    only no Origin or https://<the Host> through, and the location refuses the rest.  (No nginx in
+    CI: the regexes are checked here, the dashboard's own check against a real server elsewhere.)"""
+    import re
+
+    conf = (ROOT / "deploy" / "nginx-dashboard.conf").read_text()
+    block = conf[conf.index('map "$http_origin|$http_host" $swingsafe_origin_ok'):]
+    block = block[:block.index("}")]
+    pats = [re.compile(m.group(1)) for m in re.finditer(r'"~(.+?)"\s+1;', block)]
+    assert len(pats) == 2 and re.search(r"default\s+0;", block)
+
+    def ok(origin: str, host: str) -> bool:
+        return any(p.search(f"{origin}|{host}") for p in pats)
+
+    assert ok("", "dash.lab:8443")
+    assert ok("https://dash.lab:8443", "dash.lab:8443")
+    for origin, host in [("https://evil.example", "dash.lab:8443"), ("http://dash.lab:8443", "dash.lab:8443"),
+                         ("https://dash.lab:8443.evil", "dash.lab:8443"), ("null", "dash.lab:8443"),
+                         ("https://dash.lab", "dash.lab:8443"), ("https://dash.lab:8443|x", "x")]:
+        assert not ok(origin, host), (origin, host)
+    loc = conf[conf.index("location / {"):]
+    assert loc.index("$swingsafe_origin_ok = 0") < loc.index("proxy_pass"), "checked before proxying"
+    assert "proxy_set_header Host $http_host;" in conf
