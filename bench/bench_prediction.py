@@ -63,7 +63,6 @@ def _time_forecasts(pred: HipPredictor, n: int, n_cond: int, n_future: int, seed
 @_no_gc
 def _time_scheduler(pred: HipPredictor, n_swings: int):
     """The service's per-forecast work (buffering, horizon, forecast, notes) without the bus."""
-    from services.prediction.node import PredictionNode
 
     sched = ForecastScheduler(pred, SchedulerParams(), lambda prev: 0.42)
     wall, cpu = [], []
@@ -75,7 +74,7 @@ def _time_scheduler(pred: HipPredictor, n_swings: int):
             c0, t0 = time.thread_time_ns(), time.perf_counter_ns()
             o = sched.pose(t + st[i], a[i], h[i])
             if o is not None:
-                PredictionNode.message(o)
+                o.to_message()
                 wall.append(time.perf_counter_ns() - t0)
                 cpu.append(time.thread_time_ns() - c0)
         t += st[-1] + 0.75

@@ -23,11 +23,11 @@ from collections import deque
 
 import numpy as np
 
-from schemas.messages import EstimateBatch, EstimateLeg, GaitEvent, PredictHip, TruthBatch, TruthLeg
+from schemas.messages import EstimateBatch, EstimateLeg, GaitEvent, TruthBatch, TruthLeg
 from services.common.errors import UserError
 from services.common.runtime import Node
 from services.prediction import model_file
-from services.prediction.scheduler import ForecastScheduler, Output, SchedulerParams
+from services.prediction.scheduler import ForecastScheduler, SchedulerParams
 
 RAD = math.pi / 180.0
 DEG = 180.0 / math.pi
@@ -142,20 +142,7 @@ class PredictionNode(Node):
             self.dropped_nonfinite += 1
             self.set_state("degraded", "non-finite forecast dropped")
             return
-        self.pub.put(self.message(out, note))
+        self.pub.put(out.to_message(note))
         self.published += 1
         if self.state != "ok":
             self.set_state("ok", "")
-
-    @staticmethod
-    def message(out: Output, extra_note: str = "") -> PredictHip:
-        f = out.forecast
-        note = "; ".join(x for x in (out.note, extra_note) if x)
-        return PredictHip(
-            t=out.t, swing_time=out.swing_time, horizon_s=f.t_s.tolist(),
-            thigh_angle_deg=(f.thigh_mean * DEG).tolist(), thigh_angle_std=(f.thigh_std * DEG).tolist(),
-            hip_height_m=f.height_mean.tolist(), hip_height_std=f.height_std.tolist(), swing=out.swing,
-            n_conditioning=f.n_conditioning, cond_time_s=out.cond_t_s.tolist(),
-            cond_thigh_angle_deg=(out.cond_thigh_rad * DEG).tolist(), cond_hip_height_m=out.cond_height_m.tolist(),
-            stale=out.stale, note=note, sensor_t=out.sensor_t,
-            hip_height_prior_m=f.height_prior.tolist() if f.height_prior is not None else [])

@@ -28,7 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from schemas.messages import PredictHip
 from services.prediction.hip_predictor import MAX_CONDITIONING, Forecast, HipPredictor
+
+DEG = 180.0 / math.pi
 
 
 @dataclass
@@ -60,6 +63,19 @@ class Output:
     stale: bool
     note: str
     sensor_t: float
+
+    def to_message(self, extra_note: str = "") -> PredictHip:
+        """The ``predict/hip`` message (degrees, lists)."""
+        f = self.forecast
+        note = "; ".join(x for x in (self.note, extra_note) if x)
+        return PredictHip(
+            t=self.t, swing_time=self.swing_time, horizon_s=f.t_s.tolist(),
+            thigh_angle_deg=(f.thigh_mean * DEG).tolist(), thigh_angle_std=(f.thigh_std * DEG).tolist(),
+            hip_height_m=f.height_mean.tolist(), hip_height_std=f.height_std.tolist(), swing=self.swing,
+            n_conditioning=f.n_conditioning, cond_time_s=self.cond_t_s.tolist(),
+            cond_thigh_angle_deg=(self.cond_thigh_rad * DEG).tolist(), cond_hip_height_m=self.cond_height_m.tolist(),
+            stale=self.stale, note=note, sensor_t=self.sensor_t,
+            hip_height_prior_m=f.height_prior.tolist() if f.height_prior is not None else [])
 
 
 class ForecastScheduler:
