@@ -37,7 +37,7 @@ import numpy as np
 from services.planning.planner import PlannerParams, SwingPlanner
 from services.planning.scenarios import (TOE_OFF_ANKLE, TOE_OFF_ANKLE_VEL, TOE_OFF_KNEE, TOE_OFF_KNEE_VEL,
                                          follow, synthetic_swing)
-from services.planning.spline_qp import SolverPool
+from services.common.qp import SolverPool
 
 
 def _stats(prefix: str, xs) -> dict:

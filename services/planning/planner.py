@@ -18,8 +18,9 @@ and re-linearised until the true (nonlinear) clearance holds.  The alternation
 can therefore no longer get stuck on a fixed other joint.
 
 Both modes: when the hard problem is infeasible and ``soft_fallback`` is on,
-the clearance / region bounds become soft (heavily penalised slack) so the plan
-moves towards safety instead of keeping a stale trajectory (status "soft").
+the clearance / region bounds become soft (slack priced as an exact penalty,
+:mod:`~services.planning.spline_qp`) so the plan moves towards safety instead of
+keeping a stale trajectory (status "soft").
 A clearance margin can grow with the forecast's standard deviation mapped
 through the kinematics, σ_z = √((∂z/∂θh σθh)² + σ_zh²) (``uncertainty_margin``).
 """

@@ -18,9 +18,11 @@ limits, every piece has one method returning its rows:
 **Soft rows, as an exact penalty.**  A constraint marked ``soft`` gets one slack s ≥ 0 per row
 (lo − s ≤ G x ≤ hi + s), with cost ``penalty`` s² + ``penalty_l1`` s.  The L1 term makes it an
 exact penalty: at s = 0 the quadratic has no slope, so when the hard problem is feasible and
-``penalty_l1`` exceeds its multipliers, the soft problem's solution *is* the hard one (s = 0).  The
-planner therefore solves the soft problem once instead of a hard solve that may end in
-infeasibility followed by a soft one; the slacks say which case it was (:data:`SLACK_TOL`).
+``penalty_l1`` exceeds its multipliers, the soft problem's solution *is* the hard one (s = 0).  So
+the soft problem alone can stand in for "the hard one, else the soft one" in one solve, and its
+slacks say which case it was (:data:`SLACK_TOL`).  It is the larger QP (one slack per soft row), so
+the planner uses it alone only where the hard problem is likely infeasible
+(:meth:`~services.planning.planner.SwingPlanner._solve`).
 
 :func:`solve` hands the stacked :class:`~services.common.qp.Problem` to a
 :class:`~services.common.qp.SolverPool` and projects the solution onto the equalities, so the
