@@ -29,25 +29,29 @@ from dataclasses import dataclass
 import numpy as np
 
 from schemas.messages import PredictHip
+from services.common.knobs import Configurable, knob
 from services.prediction.hip_predictor import MAX_CONDITIONING, Forecast, HipPredictor
 
 DEG = 180.0 / math.pi
 
 
-@dataclass
-class SchedulerParams:
-    rate_hz: float = 100.0
-    max_conditioning: int = 10
-    horizon_samples: int = 20
-    min_horizon_s: float = 0.05
-    stale_after_s: float = 0.020
+def _at_most_max_conditioning(n) -> int:
+    return min(int(n), MAX_CONDITIONING)
 
-    @classmethod
-    def from_config(cls, cfg) -> "SchedulerParams":
-        return cls(rate_hz=float(cfg["gp.condition_rate_hz"]),
-                   max_conditioning=min(int(cfg["gp.max_conditioning"]), MAX_CONDITIONING),
-                   horizon_samples=int(cfg["gp.horizon_samples"]), min_horizon_s=float(cfg["gp.min_horizon_s"]),
-                   stale_after_s=float(cfg["gp.stale_after_ms"]) / 1e3)
+
+def _ms_to_s(ms) -> float:
+    return float(ms) / 1e3
+
+
+@dataclass
+class SchedulerParams(Configurable):
+    """When and on what the predictor forecasts (keys ``gp.*``, ``services/prediction/params.py``)."""
+
+    rate_hz: float = knob("gp.condition_rate_hz")
+    max_conditioning: int = knob("gp.max_conditioning", _at_most_max_conditioning)
+    horizon_samples: int = knob("gp.horizon_samples")
+    min_horizon_s: float = knob("gp.min_horizon_s")
+    stale_after_s: float = knob("gp.stale_after_ms", _ms_to_s)
 
 
 @dataclass

@@ -21,6 +21,7 @@ import services.common.leg_model  # noqa: F401
 import services.estimation.ekf  # noqa: F401
 import services.planning.minjerk  # noqa: F401
 import services.planning.planner  # noqa: F401
+import services.prediction.scheduler  # noqa: F401
 
 
 def _configured():
@@ -38,7 +39,7 @@ CLASSES = _configured()
 def test_the_parameter_classes_are_found():
     names = {c.__name__ for c in CLASSES}
     assert {"PlannerParams", "MinJerkParams", "EKFParams", "LegParams", "SensorParams", "RigParams",
-            "GaitParams", "ElicitationParams"} <= names
+            "GaitParams", "ElicitationParams", "SchedulerParams"} <= names
 
 
 @pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__name__)
