@@ -146,10 +146,12 @@ class Node:
                 self.on_params({req.key: value})
             except ConfigError as e:
                 reason = str(e)
+        # a hostile value is echoed by its refusal: bounded, so a 1 MB value is not a 1 MB ack and log line
+        reason = reason if len(reason) <= 300 else reason[:297] + "..."
         ack = ParamAck(request_id=req.request_id, key=req.key, ok=not reason, reason=reason,
                        value=self.cfg[req.key] if known else None)
         if reason:
-            self.log.warning("refused parameter %s=%r: %s", req.key, req.value, reason)
+            self.log.warning("refused parameter %s=%.100r: %s", req.key, req.value, reason)
         if self.audit is not None:
             self.audit.record("param_set", ok=not reason, reason=reason or "applied", key=str(req.key)[:200],
                               old=old, new=value if not reason else req.value, actor=f"{req.sender}:{req.session}"[:200],
