@@ -2,7 +2,7 @@
 
 Only the fields SwingSafe fills are declared; Foxglove's 3-D and Log panels take a message with
 the rest absent (they default every missing field).  Field names and meanings follow the
-``foxglove.SceneUpdate`` and ``foxglove.Log`` schemas (github.com/foxglove/schemas); the JSON
+``foxglove.SceneUpdate``, ``foxglove.FrameTransforms`` and ``foxglove.Log`` schemas (github.com/foxglove/schemas); the JSON
 Schemas in ``schemas/jsonschema/`` are exported from these Structs like every other type.
 """
 from __future__ import annotations
@@ -104,6 +104,20 @@ class SceneUpdate(_Fx):
     entities: list[SceneEntity] = msgspec.field(default_factory=list)
 
 
+class FrameTransform(_Fx):
+    timestamp: Time = msgspec.field(default_factory=Time)
+    parent_frame_id: str = "world"
+    child_frame_id: str = ""
+    translation: Annotated[Vector3, _f("child origin in the parent frame, m")] = msgspec.field(default_factory=Vector3)
+    rotation: Quaternion = msgspec.field(default_factory=Quaternion)
+
+
+class FrameTransforms(_Fx):
+    """foxglove.FrameTransforms: transforms between coordinate frames."""
+    __schema_name__ = "foxglove.FrameTransforms"
+    transforms: list[FrameTransform] = msgspec.field(default_factory=list)
+
+
 class Log(_Fx):
     """foxglove.Log: one line of the Log panel."""
     __schema_name__ = "foxglove.Log"
@@ -113,6 +127,19 @@ class Log(_Fx):
     name: Annotated[str, _f("process or node name")] = ""
     file: str = ""
     line: int = 0
+
+
+class VizJoints(_Fx):
+    """viz/joints, 100 Hz: what the layout's plots need in one flat message (written at write time from
+    sensors/batch, estimate or truth, and the newest plan): measured and planned joint angles, the thigh."""
+    __schema_name__ = "swingsafe.VizJoints"
+    t: Annotated[float, _f("rig time of the newest sample, s")] = 0.0
+    knee_deg: Annotated[float, _f("measured knee angle (encoder), deg")] = 0.0
+    ankle_deg: Annotated[float, _f("measured ankle angle (encoder), deg")] = 0.0
+    knee_plan_deg: Annotated[float | None, _f("the newest plan's knee angle at this time, deg (null outside a plan)")] = None
+    ankle_plan_deg: Annotated[float | None, _f("the newest plan's ankle angle at this time, deg (null outside a plan)")] = None
+    swing: Annotated[int, _f("swing of that plan (-1: none)")] = -1
+    controller: Annotated[str, _f("controller of that plan")] = ""
 
 
 LOG_INFO, LOG_WARNING = 2, 3

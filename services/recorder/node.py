@@ -230,7 +230,8 @@ class RecorderNode(Node):
             p.parent.mkdir(parents=True, exist_ok=True)
             self.writer = McapWriter(p, metadata=meta, chunk_size=c["recorder.chunk_size_bytes"],
                                      compression=None if c["recorder.compression"] == "none" else c["recorder.compression"],
-                                     flush_interval_s=max(0.05, c["recorder.max_loss_s"] - hb))
+                                     flush_interval_s=max(0.05, c["recorder.max_loss_s"] - hb),
+                                     zstd_level=c["recorder.zstd_level"], foxglove=c["recorder.foxglove"])
         except OSError as e:
             self.writer = None
             self.path = str(p)

@@ -16,6 +16,10 @@ PARAMS = [
     Param("recorder.chunk_size_bytes", 1048576, "B", "uncompressed chunk size that closes a chunk early",
           4096, 268435456, service=_S),
     Param("recorder.compression", "zstd", "", "chunk compression", choices=("zstd", "lz4", "none"), service=_S),
+    Param("recorder.zstd_level", 1, "", "zstd level of the chunks (1 is the fastest and, on SwingSafe sessions, "
+          "smaller than 3; bench/bench_mcap.py measures size against speed)", 1, 22, service=_S),
+    Param("recorder.foxglove", True, "", "also record the viz/* channels: the leg as foxglove.SceneUpdate and "
+          "FrameTransforms at 50 Hz, gait events and trips as foxglove.Log", service=_S),
     Param("recorder.log_time", "wall", "", "MCAP log time: receive wall time (live) or the message's rig time t",
           choices=("wall", "rig"), service=_S),
     Param("recorder.session", "", "", "session name for a recording started at start-up", service=_S),

@@ -150,7 +150,9 @@ def test_unknown_topic_and_non_swingsafe_key(tmp_path):
     out = list(mcap_io.read_messages(p))
     assert out == [("sim0", "recorder/control", {"cmd": "start"}, 1), ("", "other/thing", {"a": 1}, 2)]
     inf = mcap_io.info(p)
-    assert inf.schemas == {"swingsafe/sim0/recorder/control": "", "other/thing": ""}
+    # every channel has a schema (Lichtblick refuses schema id 0): the recorder's control request is a
+    # ParamSet, and a key outside the topic map gets the catch-all RawJson
+    assert inf.schemas == {"swingsafe/sim0/recorder/control": "swingsafe.ParamSet", "other/thing": "swingsafe.RawJson"}
 
 
 def test_corrupt_payload_is_counted_and_skipped(tmp_path):
@@ -218,7 +220,7 @@ def _record_at(data: bytes, off: int) -> tuple[int, bytes]:
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", None])
 def test_indexes_and_statistics_are_exact(tmp_path, compression):
-    """Every index the writer builds by hand points at the record it names (what Foxglove seeks by)."""
+    """Every index in the file points at the record it names (what Foxglove seeks by)."""
     import zlib
 
     import lz4.frame
@@ -241,7 +243,7 @@ def test_indexes_and_statistics_are_exact(tmp_path, compression):
         metas = {m.name: dict(m.metadata) for m in r.iter_metadata()}
     st = s.statistics
     assert st.message_count == len(seen) == 808 and st.chunk_count == len(s.chunk_indexes) > 5
-    assert st.channel_count == 3 and st.schema_count == 2 and st.metadata_count == 9
+    assert st.channel_count == 3 and st.schema_count == 3 and st.metadata_count == 9
     assert (st.message_start_time, st.message_end_time) == (0, 3991)
     by_id = {c.id: c.topic for c in s.channels.values()}
     assert {by_id[c]: n for c, n in st.channel_message_counts.items()} == {keys[0]: 400, keys[1]: 400, keys[2]: 8}
