@@ -50,10 +50,7 @@ class Color(_Fx):
     a: float = 1.0
 
 
-class Point3(_Fx):
-    x: float = 0.0
-    y: float = 0.0
-    z: float = 0.0
+Point3 = Vector3   # Foxglove's Point3 has the same fields; one Struct serves both
 
 
 class LinePrimitive(_Fx):

@@ -39,3 +39,11 @@ def test_json_round_trip_and_validation():
     assert msgspec.json.decode(data, type=m.Imu) == msg
     with pytest.raises(msgspec.ValidationError):
         msgspec.json.decode(b'{"t": 1.0, "gyro": [0, 1], "accel": [0, 0, 9.8]}', type=m.Imu)
+
+
+def test_no_stale_schema_files():
+    """A file in schemas/jsonschema/ whose type is no longer exported is left over (run `make schemas`
+    and delete it): recordings would not carry it, and readers of the folder would be misled."""
+    from schemas.export import file_name
+
+    assert {p.name for p in OUT.glob("*.json")} == {file_name(t) for t in EXPORTED}
