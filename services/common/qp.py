@@ -24,6 +24,7 @@ A pool keeps one dense solver per problem shape.  Two ways to reuse it:
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -64,8 +65,11 @@ class Problem:
         """
         hl = self.h_l
         ok_bounds = (hl <= self.h_u).all() if hl is not None else not np.isnan(self.h_u).any()
-        if ok_bounds and np.isfinite(self.c).all() and np.isfinite(self.b).all():
+        # a NaN or inf in c or b makes its sum non-finite (a finite sum proves them all finite)
+        if ok_bounds and math.isfinite(self.c.sum() + self.b.sum()):
             return None
+        if ok_bounds and np.isfinite(self.c).all() and np.isfinite(self.b).all():
+            return None             # the sums overflowed
         if not (np.isfinite(self.c).all() and np.isfinite(self.b).all() and not np.isnan(self.h_u).any()
                 and (hl is None or not np.isnan(hl).any())):
             return "non-finite problem data"

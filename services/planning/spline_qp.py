@@ -160,6 +160,15 @@ class SplineBasis:
                 self.A[12 * j:12 * j + 12, c] = A1
         self.AAT = self.A @ self.A.T
         self.Af = np.asfortranarray(self.A)
+        self._constant: dict = {}
+
+    def constant(self, v: float) -> np.ndarray:
+        """A read-only bound ``v`` at every sample (the joint and velocity limits recur in every solve)."""
+        a = self._constant.get(v)
+        if a is None:
+            a = self._constant[v] = np.full(self.n, v)
+            a.setflags(write=False)
+        return a
 
     def cols(self, joint: int) -> slice:
         return slice(NX * joint, NX * joint + NX)
@@ -241,15 +250,15 @@ class AngleBounds:
     soft: bool = False
 
     def rows(self, b: SplineBasis) -> Constraint:
-        return Constraint(b.rows(self.joint, b.R0), _per_sample(self.lo, b.n), _per_sample(self.hi, b.n),
+        return Constraint(b.rows(self.joint, b.R0), _per_sample(self.lo, b), _per_sample(self.hi, b),
                           self.soft, ANGLE_PENALTY, ANGLE_PENALTY_L1)
 
 
-def _per_sample(v, n: int) -> np.ndarray:
+def _per_sample(v, b: SplineBasis) -> np.ndarray:
     """A bound per sample from an array or a scalar."""
-    if isinstance(v, np.ndarray) and v.shape == (n,):
+    if isinstance(v, np.ndarray) and v.shape == (b.n,):
         return v
-    return np.full(n, float(v)) if np.ndim(v) == 0 else np.asarray(v, float).reshape(n)
+    return b.constant(float(v)) if np.ndim(v) == 0 else np.asarray(v, float).reshape(b.n)
 
 
 @dataclass
@@ -260,8 +269,8 @@ class VelocityLimits:
     vmax: float
 
     def rows(self, b: SplineBasis) -> Constraint:
-        v = np.full(b.n, float(self.vmax))
-        return Constraint(b.rows(self.joint, b.R1), -v, v)
+        v = float(self.vmax)
+        return Constraint(b.rows(self.joint, b.R1), b.constant(-v), b.constant(v))
 
 
 @dataclass
@@ -305,6 +314,52 @@ class LinearClearance:
 
 
 # ------------------------------------------------------------------ stacking and solving
+class _SoftLayout:
+    """The parts of a soft problem that depend only on its shape (cached, shared by every cycle): the slack
+    columns' ±1 entries of G, their penalties in P and c, the box x_l ≥ 0 and the fixed infinite bounds."""
+
+    _cache: dict = {}
+
+    @classmethod
+    def get(cls, nx: int, m_hard: int, relaxed, upper) -> "_SoftLayout":
+        key = (nx, m_hard, tuple((r.lo.size, r.penalty, r.penalty_l1, u.tobytes()) for r, u in zip(relaxed, upper)))
+        lay = cls._cache.get(key)
+        if lay is None:
+            if len(cls._cache) > 256:
+                cls._cache.clear()
+            lay = cls._cache[key] = cls(nx, m_hard, relaxed, upper)
+        return lay
+
+    def __init__(self, nx: int, m_hard: int, relaxed, upper):
+        n_slack = sum(r.lo.size for r in relaxed)
+        m = m_hard + n_slack + sum(int(u.sum()) for u in upper)
+        N = nx + n_slack
+        G = np.zeros((m, N), order="F")
+        P = np.zeros((N, N), order="F")
+        c = np.zeros(N)
+        hl = np.full(m, -np.inf)
+        hu = np.full(m, np.inf)
+        self.parts = []             # per relaxed constraint: (rows lo − s ≤ G x, rows G x − s ≤ hi, upper mask)
+        k0, s = m_hard, nx
+        for r, up in zip(relaxed, upper):
+            k = r.lo.size
+            idx = np.arange(k)
+            G[k0 + idx, s + idx] = 1.0
+            n_up = int(up.sum())
+            G[k0 + k + np.arange(n_up), s + idx[up]] = -1.0
+            P[s + idx, s + idx] = 2 * r.penalty
+            c[s:s + k] = r.penalty_l1
+            self.parts.append((slice(k0, k0 + k), slice(k0 + k, k0 + k + n_up), up if n_up < k else None))
+            k0 += k + n_up
+            s += k
+        x_l = np.full(N, -np.inf)
+        x_l[nx:] = 0.0
+        for a in (G, P, c, hl, hu, x_l):
+            a.setflags(write=False)
+        self.G, self.P, self.c, self.hl, self.hu, self.x_l = G, P, c, hl, hu, x_l
+        self.n_slack, self.m, self.N = n_slack, m, N
+
+
 def stack(b: SplineBasis, cost: SplineCost, equalities: BoundaryConditions, constraints: Sequence,
           soft: bool) -> Problem:
     """The QP of one solve.  Hard rows first, in order; with ``soft``, then each soft constraint as
@@ -317,14 +372,40 @@ def stack(b: SplineBasis, cost: SplineCost, equalities: BoundaryConditions, cons
         (relaxed if soft and r.soft else hard).append(r)
     P0, c0 = cost.terms(b)
     A0, rhs = equalities.terms(b)
-    upper = [np.isfinite(r.hi) for r in relaxed]
-    n_slack = sum(r.lo.size for r in relaxed)
     m_hard = sum(r.lo.size for r in hard)
-    m = m_hard + n_slack + sum(int(u.sum()) for u in upper)
-    N = nx + n_slack
-    G = np.zeros((m, N), order="F")
-    hl = np.empty(m)
-    hu = np.empty(m)
+    if not relaxed:
+        # every row fills all nx columns: no zeroing needed
+        G = np.empty((m_hard, nx), order="F")
+        hl = np.empty(m_hard)
+        hu = np.empty(m_hard)
+        _put_hard(hard, G, hl, hu)
+        return Problem(P0, c0, b.Af if A0 is b.A else np.asfortranarray(A0), rhs, G, hl, hu)
+    upper = [np.isfinite(r.hi) for r in relaxed]
+    lay = _SoftLayout.get(nx, m_hard, relaxed, upper)
+    G = lay.G.copy(order="F")
+    hl = lay.hl.copy()
+    hu = lay.hu.copy()
+    _put_hard(hard, G, hl, hu)
+    for r, (rows_lo, rows_hi, up) in zip(relaxed, lay.parts):
+        G[rows_lo, :nx] = r.G
+        hl[rows_lo] = r.lo
+        if up is None:                 # every row has a finite upper side
+            G[rows_hi, :nx] = r.G
+            hu[rows_hi] = r.hi
+        elif rows_hi.stop > rows_hi.start:
+            G[rows_hi, :nx] = r.G[up]
+            hu[rows_hi] = r.hi[up]
+    P = lay.P.copy(order="F")
+    P[:nx, :nx] = P0
+    c = lay.c.copy()
+    c[:nx] = c0
+    A = np.zeros((A0.shape[0], lay.N), order="F")
+    A[:, :nx] = A0
+    return Problem(P, c, A, rhs, G, hl, hu, lay.x_l, n_soft=lay.n_slack)
+
+
+def _put_hard(hard, G, hl, hu) -> None:
+    nx = hard[0].G.shape[1] if hard else 0
     k0 = 0
     for r in hard:
         k1 = k0 + r.lo.size
@@ -332,36 +413,6 @@ def stack(b: SplineBasis, cost: SplineCost, equalities: BoundaryConditions, cons
         hl[k0:k1] = r.lo
         hu[k0:k1] = r.hi
         k0 = k1
-    if not relaxed:
-        return Problem(P0, c0, b.Af if A0 is b.A else np.asfortranarray(A0), rhs, G, hl, hu)
-    P = np.zeros((N, N), order="F")
-    P[:nx, :nx] = P0
-    c = np.empty(N)
-    c[:nx] = c0
-    s = nx
-    for r, up in zip(relaxed, upper):
-        k = r.lo.size
-        idx = np.arange(k)
-        G[k0:k0 + k, :nx] = r.G
-        G[k0 + idx, s + idx] = 1.0
-        hl[k0:k0 + k] = r.lo
-        hu[k0:k0 + k] = np.inf
-        k0 += k
-        n_up = int(up.sum())
-        if n_up:
-            G[k0:k0 + n_up, :nx] = r.G[up]
-            G[k0 + np.arange(n_up), s + idx[up]] = -1.0
-            hl[k0:k0 + n_up] = -np.inf
-            hu[k0:k0 + n_up] = r.hi[up]
-            k0 += n_up
-        P[s + idx, s + idx] = 2 * r.penalty
-        c[s:s + k] = r.penalty_l1
-        s += k
-    A = np.zeros((A0.shape[0], N), order="F")
-    A[:, :nx] = A0
-    x_l = np.full(N, -np.inf)
-    x_l[nx:] = 0.0
-    return Problem(P, c, A, rhs, G, hl, hu, x_l, n_soft=n_slack)
 
 
 def solve(pool: SolverPool, b: SplineBasis, prob: Problem) -> Solution:
