@@ -43,11 +43,11 @@ def _write(path, items, **kw) -> float:
     return time.process_time() - c0
 
 
-def recorder(items, d: Path, repeat: int = 3) -> dict:
+def recorder(items, d: Path, repeat: int = 3, **kw) -> dict:
     span_s = (items[-1][2] - items[0][2]) / 1e9 if items else 0.0
     cpu = []
     for i in range(repeat):
-        cpu.append(_write(d / f"r{i}.mcap", items))
+        cpu.append(_write(d / f"r{i}.mcap", items, **kw))
     cpu.sort()
     med = cpu[len(cpu) // 2]
     size = (d / "r0.mcap").stat().st_size
@@ -124,6 +124,8 @@ def main(argv=None) -> int:
         d = Path(d)
         if not only or "recorder" in only:
             doc["recorder"] = recorder(items, d)
+            if "--no-views" in argv:      # the same without the viz/* channels (a tree that has them)
+                doc["recorder_no_views"] = recorder(items, d, foxglove=False)
         if not only or "sizes" in only:
             doc["sizes"] = sizes(items, d)
         if not only or "topics" in only:

@@ -150,6 +150,8 @@ class McapWriter:
         return cid
 
     def _add(self, key_expr: str, msg: Any, lt: int, pt: int) -> None:
+        if self._views is not None and "/viz/" in key_expr:
+            return      # a copied recording's views: this writer derives its own from the data (no doubles)
         cid = self._channels.get(key_expr) or self._channel(key_expr)
         data = bytes(msg) if isinstance(msg, _BYTES) else _ENCODE(msg)
         seq = self._seq[key_expr]
@@ -159,7 +161,15 @@ class McapWriter:
         self._n += 1
         if self._views is not None:
             for k, view in self._views.see(key_expr, msg, lt):
-                self._add(k, view, lt, lt)
+                self._put(k, view, lt)
+
+    def _put(self, key_expr: str, view: Any, lt: int) -> None:
+        """A view of this writer's own (no views of views)."""
+        cid = self._channels.get(key_expr) or self._channel(key_expr)
+        seq = self._seq[key_expr]
+        self._seq[key_expr] = seq + 1
+        self._w.add_message(cid, lt, _ENCODE(view), lt, seq & 0xFFFFFFFF)
+        self._n += 1
 
     def write(self, key_expr: str, msg: Any, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Write one message: a msgspec Struct (or anything msgspec encodes) or JSON bytes as received."""

@@ -160,3 +160,14 @@ def test_spline_at_matches_the_planners_quintic():
     for s in np.linspace(knots[0], knots[-1], 37):
         assert _spline_at(sp, float(s)) == pytest.approx(math.degrees(float(pq.eval(s))), abs=2e-4)
     assert _spline_at(sp, knots[0] - 0.01) is None and _spline_at(sp, knots[-1] + 0.01) is None
+
+
+def test_copying_a_recording_does_not_double_its_views(tmp_path):
+    """replay --rerun and other copies write a recording's viz/* through a writer that makes its own."""
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    _write(a, _items(seconds=0.5))
+    with mcap_io.McapWriter(b) as w:
+        for rig, name, data, lt in mcap_io.read_messages(a, decode=False):
+            w.write(f"swingsafe/{rig}/{name}" if rig else name, data, lt)
+    va = [(n, x) for _, n, x, _ in mcap_io.read_messages(a, topics=["viz/*"])]
+    assert va == [(n, x) for _, n, x, _ in mcap_io.read_messages(b, topics=["viz/*"])] and va
