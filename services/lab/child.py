@@ -172,8 +172,8 @@ class LabChild:
     def stop(self, grace_s: float | None = None) -> int | None:
         """SIGTERM (a clean stop, the recorder's file finalised), SIGKILL of its group after ``grace_s``."""
         p = self.proc
-        if p is not None and p.poll() is None:
-            with _signals_held():
+        with _signals_held():                         # cleaned up whole before a held signal goes on
+            if p is not None and p.poll() is None:
                 try:
                     p.send_signal(signal.SIGTERM)
                     p.wait(self.grace_s if grace_s is None else grace_s)
@@ -181,12 +181,12 @@ class LabChild:
                     with contextlib.suppress(ProcessLookupError):
                         os.killpg(p.pid, signal.SIGKILL)      # its children follow (their own death signal)
                     p.wait()
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
-        if self._tmp is not None:
-            shutil.rmtree(self._tmp, ignore_errors=True)
-            self._tmp = None
+            if self._sock is not None:
+                self._sock.close()
+                self._sock = None
+            if self._tmp is not None:
+                shutil.rmtree(self._tmp, ignore_errors=True)
+                self._tmp = None
         return p.returncode if p is not None else None
 
     def __enter__(self) -> "LabChild":

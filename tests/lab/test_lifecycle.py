@@ -125,9 +125,12 @@ with LabChild(folder, services="planning,recorder", router_port=int(rport), read
 """
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGKILL], ids=lambda s: s.name)
-def test_a_lab_child_ends_with_its_parent_and_its_recording_is_complete(tmp_path, sig):
-    """A process running a LabChild (as `experiment --live` will) is signalled: the lab is gone within 5 s."""
+@pytest.mark.parametrize("sig,times", [(signal.SIGTERM, 1), (signal.SIGHUP, 1), (signal.SIGKILL, 1), (signal.SIGTERM, 2)],
+                         ids=["SIGTERM", "SIGHUP", "SIGKILL", "SIGTERM-twice"])
+def test_a_lab_child_ends_with_its_parent_and_its_recording_is_complete(tmp_path, sig, times):
+    """A process running a LabChild (as `experiment --live` does) is signalled: the lab is gone within 5 s.
+    A second SIGTERM during the stop (an impatient operator, a supervisor's escalation) is held until the
+    lab is stopped: it does not cut the recorder's finalisation short."""
     rec = tmp_path / "rec"
     parent = subprocess.Popen([PY, "-c", PARENT, str(tmp_path / "lab"), str(rec), str(free_port())],
                               stdout=subprocess.PIPE, text=True, cwd=str(ROOT), start_new_session=True,
@@ -142,7 +145,10 @@ def test_a_lab_child_ends_with_its_parent_and_its_recording_is_complete(tmp_path
         pids = [got["pid"], *descendants(got["pid"])]
         assert set(got["children"].values()) <= set(pids)
         os.kill(parent.pid, sig)
-        left = _left(pids, what=f"LabChild's parent, {sig.name}")
+        if times == 2:
+            time.sleep(0.2)
+            os.kill(parent.pid, sig)
+        left = _left(pids, what=f"LabChild's parent, {sig.name} x{times}")
         assert not left, f"{sig.name} of the parent left {left}"
         assert parent.wait(10) == (-signal.SIGKILL if sig == signal.SIGKILL else 128 + sig)
     finally:
@@ -181,3 +187,33 @@ def test_bench_killed_leaves_no_process(tmp_path, default_gp, sig):
         if bench.poll() is None:
             os.killpg(bench.pid, signal.SIGKILL)
             bench.wait()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=lambda s: s.name)
+def test_experiment_live_killed_leaves_no_process_and_a_complete_recording(tmp_path, sig):
+    """`swingsafe experiment --live` (LabChild) is killed during its training walk."""
+    out = tmp_path / "exp"
+    env = dict(os.environ)
+    env.pop("SWINGSAFE_LAB_SECRET", None)
+    exp = subprocess.Popen([PY, "-m", "services.cli", "experiment", "--live", "--train-minutes", "10", "--minutes", "1",
+                            "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+                           cwd=str(tmp_path), start_new_session=True, preexec_fn=dies_with_parent(signal.SIGKILL))
+    try:
+        def walking():
+            kids = {p: _cmdline(p) for p in descendants(exp.pid)}
+            want = ("services.cli up", "service acquisition", "service recorder")
+            running = all(any(w in c for c in kids.values()) for w in want)
+            return kids if running and (out / "training.mcap").exists() else None
+
+        assert _until(walking, 240), "the live experiment's lab did not come up"
+        time.sleep(1.0)
+        pids = [exp.pid, *descendants(exp.pid)]
+        os.kill(exp.pid, sig)
+        left = _left(pids, what=f"experiment --live, {sig.name}")
+        assert not left, f"{sig.name} of experiment --live left {left}"
+        assert exp.wait(10) == (-signal.SIGKILL if sig == signal.SIGKILL else 128 + sig)
+    finally:
+        if exp.poll() is None:
+            os.killpg(exp.pid, signal.SIGKILL)
+            exp.wait()
+    assert _until(lambda: mcap_io.summary_ok(out / "training.mcap"), 10), "the recorder's file is complete"
