@@ -10,7 +10,6 @@ a clinician's connection do (positive control).
 from __future__ import annotations
 
 import sys
-import threading
 import time
 import urllib.error
 import urllib.request
@@ -28,7 +27,8 @@ from web.auth import Accounts
 
 pytestmark = pytest.mark.integration
 
-PW = {"vera": "viewer-password-1", "carl": "clinician-password-1", "lena": "lockout-password-1"}
+PW = {"vera": "viewer-password-1", "carl": "clinician-password-1", "lena": "lockout-password-1",
+      "ada": "admin-password-12", "vic": "victim-password-1"}
 FIELD = "sigma_lidar_m (m)"            # ekf.sigma_lidar_m, owned by estimation
 
 
@@ -68,6 +68,8 @@ def lab(tmp_path_factory):
     acc = Accounts(state)
     acc.add("vera", PW["vera"], "viewer")
     acc.add("carl", PW["carl"], "clinician")
+    acc.add("ada", PW["ada"], "admin")
+    acc.add("vic", PW["vic"], "clinician")
     port = free_port()
     router = f"tcp/127.0.0.1:{port}"
     procs = [Proc([sys.executable, "-c", ROUTER_SCRIPT, router])]
@@ -228,3 +230,31 @@ def test_lockout_survives_reconnects_and_a_restart(tmp_path_factory, lab):
     evs = [(e.event, e.address) for e in audit.read(state / "audit.jsonl") if e.actor == "lena"]
     assert ("lockout", "10.2.0.2") in evs and evs.count(("login_failed", "10.2.0.0")) == 1
     assert not any(ev == "login" for ev, _ in evs)
+
+
+def test_only_an_admin_revokes_and_the_session_ends_at_once(lab):
+    url = lab["url"]
+    ada, carl, vic = _client(url, "10.3.0.1"), _client(url, "10.3.0.2"), _client(url, "10.3.0.3")
+    try:
+        assert "**admin**" in _login(ada, "ada", PW["ada"])
+        assert "**clinician**" in _login(carl, "carl", PW["carl"])
+        assert "**clinician**" in _login(vic, "vic", PW["vic"])
+        acc_md = _wait(lambda: next((w.get("_markdown") for w in ada.widgets().values()
+                                     if str(w.get("_markdown", "")).startswith("**accounts**")), ""), what="list")
+        assert "vic (clinician)" in acc_md and "ada (admin)" in acc_md
+        # a clinician's forged revoke: its widgets exist (hidden) on its own connection; refused
+        carl.set(carl.find("revoke account", "GuiText"), value="vic")
+        carl.click(carl.find("Revoke account", "GuiButton"))
+        time.sleep(1.0)
+        assert "**clinician**" in _role(vic), "a clinician revoked an account"
+        ada.set(ada.find("revoke account", "GuiText"), value="vic")
+        ada.click(ada.find("Revoke account", "GuiButton"))
+        assert "account revoked" in _wait(lambda: "revoked" in _role(vic) and _role(vic), what="vic logged out")
+        assert Accounts(lab["state"]).role("vic") is None
+    finally:
+        for c in (ada, carl, vic):
+            c.close()
+    revokes = [(e.actor, e.ok, e.key) for e in audit.read(lab["state"] / "audit.jsonl") if e.event == "user_revoke"]
+    assert ("carl", False, "vic") in revokes and ("ada", True, "vic") in revokes
+    ended = [e for e in audit.read(lab["state"] / "audit.jsonl") if e.event == "session_ended" and e.actor == "vic"]
+    assert ended and ended[0].reason == "account revoked" and ended[0].address == "10.3.0.3"
