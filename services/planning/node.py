@@ -31,7 +31,7 @@ class PlanningNode(Node):
         self.published = 0
         self.subscribe("gait/events", self.on_event)
         self.subscribe("sensors/batch", self.on_sensors)
-        self.subscribe("predict/hip", self.session.forecast)
+        self.subscribe("predict/hip", self.on_forecast)
         if self.cfg["planner.pose_source"] == "truth":
             self.subscribe("truth/batch", self.on_poses)
         else:
@@ -50,7 +50,7 @@ class PlanningNode(Node):
         return {"cycle_p50_ms": float(np.median(c)), "cycle_p99_ms": float(np.percentile(c, 99)),
                 "qp_failures": s.planner.qp_failures, "soft": s.planner.soft_count,
                 "fallbacks": s.fallbacks, "stale_pose": s.stale, "plans": self.published,
-                "planner_errors": s.planner_errors}
+                "planner_errors": s.planner_errors, "forecast_waits_run_out": s.waited_out}
 
     # ------------------------------------------------------------ inputs
     def on_poses(self, b: EstimateBatch | TruthBatch) -> None:
@@ -74,6 +74,11 @@ class PlanningNode(Node):
         if self.session.pose_age(b.t) > self.cfg["planner.pose_max_age_s"]:
             self._tick(b.t)              # no pose stream: cycles go on, and fall back
 
+    def on_forecast(self, fc) -> None:
+        out = self.session.forecast(fc, with_bounds=self.cfg["planner.publish_bounds"])
+        if out is not None:
+            self._done(out)
+
     def on_event(self, ev: GaitEvent) -> None:
         out = self.session.event(ev)
         if out is not None:
@@ -81,17 +86,19 @@ class PlanningNode(Node):
             self.set_state("ok", "")
 
     def _tick(self, t: float) -> None:
+        for out in self.session.clock(t, with_bounds=self.cfg["planner.publish_bounds"]):
+            self._done(out)
+
+    def _done(self, out: Outgoing) -> None:
+        """A cycle's plan: publish it (and its bounds), count it, say the state it implies."""
         s = self.session
-        if not s.due(t):
-            return
-        out = s.cycle(t, with_bounds=self.cfg["planner.publish_bounds"])
         if out.result is not None:
             self.cycle_ms.append(out.solve_ms)
         elif out.why.startswith("planner refused"):
             self.last_error = out.why[:300]
         self._publish(out)
         if out.result is not None and self.cfg["planner.publish_bounds"]:
-            b = out.result.bounds_msg(t, s.swing)
+            b = out.result.bounds_msg(out.t, s.swing)
             if b is not None:
                 self.bounds_pub.put(b)
         if out.state == "fallback":

@@ -91,6 +91,9 @@ PARAMS = [
           0.002, 0.2, service="planning"),
     Param("planner.forecast_max_age_s", 0.05, "s", "a hip forecast older than this is not used", 0.01, 0.5,
           service="planning"),
+    Param("planner.await_forecast", True, "", "a reactive cycle waits for the forecast conditioned on its tick's pose "
+          "(one prediction step, a few ms; the next pose batch ends the wait) instead of planning on the previous "
+          "one, 10 ms older (and none at all on a swing's first cycle)", service="planning"),
     Param("planner.pose_source", "estimate", "", "estimate/leg, or truth/leg as a stand-in (sim only)",
           choices=("estimate", "truth"), service="planning"),
     Param("planner.swing_duration", "recent_swings", "",

@@ -11,7 +11,12 @@ the bus.  Rules:
   from the joints at toe-off goes out at once.  ``heel_strike`` / ``toe_strike`` end it.
 * **Clock.** Every 1/``planner.rate_hz`` of rig time in swing (:meth:`due`), on the poses'
   10 ms grid, one cycle (:meth:`cycle`): a minimum-jerk swing re-publishes its baseline
-  (status ``minjerk``); a reactive swing plans from the newest pose and hip forecast.
+  (status ``minjerk``); a reactive swing plans from the newest pose and hip forecast.  With
+  ``planner.await_forecast`` a reactive cycle waits (:meth:`clock`) for the forecast conditioned
+  on its own tick's pose (:meth:`forecast` then returns the plan): the predictor answers each
+  pose batch within a few milliseconds, and planning on the forecast before it would react to a
+  hip drop 10 ms later (and find no forecast at all on a swing's first cycle).  The wait ends
+  with the next pose batch: the cycle then runs on what there is.
 * **Inputs.** The pose (:meth:`pose`: thigh angle, hip height, and a short history for the
   hip rate), the encoders (:meth:`joints`: the newest finite reading from any source), the
   forecast (:meth:`forecast`).  The forecast the planner takes is the GP's with the current
@@ -76,6 +81,8 @@ class PlanningSession:
         self.fallbacks = 0
         self.stale = 0
         self.planner_errors = 0
+        self.pending_t: float | None = None      # a reactive cycle waiting for its forecast
+        self.waited_out = 0                        # cycles that ran before their forecast came
 
     def reconfigure(self, cfg) -> None:
         """Live tuning: new planners from ``cfg`` that keep the counters and the swing in progress."""
@@ -100,8 +107,31 @@ class PlanningSession:
                 math.isfinite(v) for v in (j.t, j.knee_deg, j.knee_vel_dps, j.ankle_deg, j.ankle_vel_dps)):
             self.joints_msg = j
 
-    def forecast(self, fc: PredictHip) -> None:
+    def forecast(self, fc: PredictHip, with_bounds: bool = False) -> Outgoing | None:
+        """A forecast; the waiting cycle's plan once it is the forecast of that cycle's tick."""
         self.forecast_msg = fc
+        t = self.pending_t
+        if t is not None and fc.swing == self.swing and fc.t >= t - 1e-9:
+            self.pending_t = None
+            return self.cycle(t, with_bounds)
+        return None
+
+    def clock(self, t: float, with_bounds: bool = False) -> list[Outgoing]:
+        """The pose stream's rig time ``t``: the cycles due now (a waiting one that ran out of time
+        first), or none while a reactive cycle waits for its forecast (:meth:`forecast`)."""
+        out = []
+        if self.pending_t is not None:
+            self.waited_out += 1
+            out.append(self.cycle(self.pending_t, with_bounds))
+            self.pending_t = None
+        if not self.due(t):
+            return out
+        if (self.controller == "reactive" and self.cfg["planner.await_forecast"]
+                and t - self.pose_t <= self.cfg["planner.pose_max_age_s"]):
+            self.pending_t = t
+            return out
+        out.append(self.cycle(t, with_bounds))
+        return out
 
     def pose_age(self, t: float) -> float:
         return t - self.pose_t
@@ -120,6 +150,7 @@ class PlanningSession:
     # ------------------------------------------------------------ swings
     def event(self, ev: GaitEvent) -> Outgoing | None:
         """A gait event; at toe-off, the baseline plan to publish (None for controller ``none``)."""
+        self.pending_t = None
         if ev.kind == "toe_off":
             prev_stance = ev.t - self.t_stance_start if math.isfinite(self.t_stance_start) else None
             self.in_swing = True

@@ -203,3 +203,36 @@ def test_reactive_swing_duration_rule(rule):
     ev.put(GaitEvent(t=t + 1.3, kind="toe_off", swing=10, controller="minjerk"))
     bus.drain()
     assert node.session.duration == pytest.approx(0.6 * 0.9)     # the baseline keeps the thesis rule
+
+
+def test_a_reactive_cycle_waits_for_its_ticks_forecast():
+    """planner.await_forecast: the plan of tick t uses the forecast conditioned on the pose of t; a forecast
+    that does not come in time is waited for one pose batch, then the cycle runs on what there is."""
+    from services.planning.session import PlanningSession
+
+    s = PlanningSession(Config())
+    s.event(GaitEvent(t=T0 - 0.65, kind="heel_strike", swing=0, controller="minjerk"))
+    s.joints(Joints(t=T0, knee_deg=math.degrees(TOE_OFF_KNEE), knee_vel_dps=250.0,
+                    ankle_deg=math.degrees(TOE_OFF_ANKLE), ankle_vel_dps=60.0))
+    assert s.event(GaitEvent(t=T0, kind="toe_off", swing=1, controller="reactive")).status == "minjerk"
+    for i in range(0, 11):
+        s.pose(T0 + i / 1000, math.degrees(SW.thigh[i]), float(SW.hip[i]))
+    t1 = T0 + 0.010
+    assert s.clock(t1) == []                          # waiting: no forecast of this tick yet
+    assert s.forecast(_forecast(T0 + 0.005, 5)) is None   # an older forecast does not end the wait
+    out = s.forecast(_forecast(t1, 10))
+    assert out is not None and out.t == t1 and out.status in ("ok", "soft", "reused")   # not a fallback
+    for i in range(11, 21):
+        s.pose(T0 + i / 1000, math.degrees(SW.thigh[i]), float(SW.hip[i]))
+    assert s.clock(T0 + 0.020) == []                  # waits again ...
+    for i in range(21, 31):
+        s.pose(T0 + i / 1000, math.degrees(SW.thigh[i]), float(SW.hip[i]))
+    late = s.clock(T0 + 0.030)                        # ... its forecast never came: it runs now, on the last one
+    assert [o.t for o in late] == [T0 + 0.020] and late[0].status in ("ok", "soft", "reused")
+    assert s.waited_out == 1 and s.pending_t == T0 + 0.030
+    # off: the cycle runs at once, on the forecast there is
+    c = Config({"planner.await_forecast": False})
+    s2 = PlanningSession(c)
+    s2.event(GaitEvent(t=T0, kind="toe_off", swing=1, controller="reactive"))
+    s2.pose(t1, math.degrees(SW.thigh[10]), float(SW.hip[10]))
+    assert [o.status for o in s2.clock(t1)] == ["fallback_minjerk"]     # no forecast yet
