@@ -89,6 +89,7 @@ def snapshot(cfg, listen_s: float = 1.5) -> dict:
             "heartbeat_age_s": round(now - b["wall_time"], 2) if "wall_time" in b else None,
             "lateness_ms": b.get("lateness_ms"), "last_error": b.get("last_error", "")}
     return {"running": True, "state_dir": str(folder), "pid": info.get("pid"), "url": info.get("url", ""),
+            "dashboard": bool(info.get("dashboard")),
             "endpoint": info.get("endpoint", ""), "security": info.get("security", ""),
             "uptime_s": round(now - info.get("started_wall", now), 1), "lab_state": lab.get("state", ""),
             "last_error": lab.get("last_error", ""), "services": services,
@@ -101,7 +102,7 @@ def _text(s: dict) -> str:
         return f"no lab running on {s['state_dir']}"
     out = [f"SwingSafe lab: pid {s['pid']}, up {s['uptime_s']:.0f} s, {s['lab_state'] or 'no heartbeat'}, "
            f"state {s['state_dir']}",
-           f"  dashboard: {s['url'] or '(none yet)'}", f"  router: {s['endpoint']} (security: {s['security']})"]
+           f"  dashboard: {s['url'] or ('(not ready yet)' if s['dashboard'] else '(not started)')}", f"  router: {s['endpoint']} (security: {s['security']})"]
     r = s["recorder"]
     if r:
         out.append(f"  recorder: {'recording to' if r.get('recording') else 'idle, last file'} {r.get('path') or '-'}"

@@ -158,62 +158,47 @@ def test_a_lab_child_ends_with_its_parent_and_its_recording_is_complete(tmp_path
     assert _until(lambda: mcap_io.summary_ok(_recording(rec)), 10), "the recorder's file is complete"
 
 
+def _kill_command(args, cwd: Path, sig, want, env=None, ready=lambda: True) -> None:
+    """Run ``swingsafe ARGS`` until processes matching every one of ``want`` run below it (and
+    ``ready()``), signal it, and assert that it and everything below it are gone within 5 s."""
+    e = dict(os.environ if env is None else env)
+    e.pop("SWINGSAFE_LAB_SECRET", None)
+    cmd = subprocess.Popen([PY, "-m", "services.cli", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                           env=e, cwd=str(cwd), start_new_session=True, preexec_fn=dies_with_parent(signal.SIGKILL))
+    try:
+        def running():
+            kids = [_cmdline(p) for p in descendants(cmd.pid)]
+            return all(any(w in c for c in kids) for w in want) and ready()
+
+        assert _until(running, 240), f"swingsafe {args[0]}'s lab did not come up"
+        time.sleep(2.0)                        # its helpers have connected and the lab runs
+        pids = [cmd.pid, *descendants(cmd.pid)]
+        os.kill(cmd.pid, sig)
+        left = _left(pids, what=f"{args[0]}, {sig.name}")
+        assert not left, f"{sig.name} of swingsafe {args[0]} left {left}"
+        assert cmd.wait(10) == (-signal.SIGKILL if sig == signal.SIGKILL else 128 + sig)
+    finally:
+        if cmd.poll() is None:
+            os.killpg(cmd.pid, signal.SIGKILL)
+            cmd.wait()
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=lambda s: s.name)
 def test_bench_killed_leaves_no_process(tmp_path, default_gp, sig):
     """`swingsafe bench --only lab` (a live lab, a tap and a watch) is killed mid-run."""
     assert default_gp["model"].exists(), default_gp["output"]
     (tmp_path / "recordings" / ".lab").mkdir(parents=True)
     (tmp_path / "recordings" / ".lab" / "gp-default.json").symlink_to(default_gp["model"])   # bench's cached model
-    env = dict(os.environ, SWINGSAFE_BENCH_LAB_S="600")
-    env.pop("SWINGSAFE_LAB_SECRET", None)
-    bench = subprocess.Popen([PY, "-m", "services.cli", "bench", "--only", "lab", "--quick", "--json"],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=str(tmp_path),
-                             start_new_session=True, preexec_fn=dies_with_parent(signal.SIGKILL))
-    try:
-        def running():
-            kids = {p: _cmdline(p) for p in descendants(bench.pid)}
-            want = ("service acquisition", "service planning", "bench.bench_lab --tap", "bench.bench_lab --watch")
-            return kids if all(any(w in c for c in kids.values()) for w in want) else None
-
-        kids = _until(running, 240)
-        assert kids, "the bench's lab did not come up"
-        time.sleep(2.0)                        # the helpers have connected and the lab runs
-        pids = [bench.pid, *descendants(bench.pid)]
-        os.kill(bench.pid, sig)
-        left = _left(pids, what=f"bench, {sig.name}")
-        assert not left, f"{sig.name} of bench left {left}"
-        assert bench.wait(10) == (-signal.SIGKILL if sig == signal.SIGKILL else 128 + sig)
-    finally:
-        if bench.poll() is None:
-            os.killpg(bench.pid, signal.SIGKILL)
-            bench.wait()
+    _kill_command(["bench", "--only", "lab", "--quick", "--json"], tmp_path, sig,
+                  ("service acquisition", "service planning", "bench.bench_lab --tap", "bench.bench_lab --watch"),
+                  env=dict(os.environ, SWINGSAFE_BENCH_LAB_S="600"))
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=lambda s: s.name)
 def test_experiment_live_killed_leaves_no_process_and_a_complete_recording(tmp_path, sig):
     """`swingsafe experiment --live` (LabChild) is killed during its training walk."""
     out = tmp_path / "exp"
-    env = dict(os.environ)
-    env.pop("SWINGSAFE_LAB_SECRET", None)
-    exp = subprocess.Popen([PY, "-m", "services.cli", "experiment", "--live", "--train-minutes", "10", "--minutes", "1",
-                            "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
-                           cwd=str(tmp_path), start_new_session=True, preexec_fn=dies_with_parent(signal.SIGKILL))
-    try:
-        def walking():
-            kids = {p: _cmdline(p) for p in descendants(exp.pid)}
-            want = ("services.cli up", "service acquisition", "service recorder")
-            running = all(any(w in c for c in kids.values()) for w in want)
-            return kids if running and (out / "training.mcap").exists() else None
-
-        assert _until(walking, 240), "the live experiment's lab did not come up"
-        time.sleep(1.0)
-        pids = [exp.pid, *descendants(exp.pid)]
-        os.kill(exp.pid, sig)
-        left = _left(pids, what=f"experiment --live, {sig.name}")
-        assert not left, f"{sig.name} of experiment --live left {left}"
-        assert exp.wait(10) == (-signal.SIGKILL if sig == signal.SIGKILL else 128 + sig)
-    finally:
-        if exp.poll() is None:
-            os.killpg(exp.pid, signal.SIGKILL)
-            exp.wait()
+    _kill_command(["experiment", "--live", "--train-minutes", "10", "--minutes", "1", "--out", str(out)], tmp_path,
+                  sig, ("services.cli up", "service acquisition", "service recorder"),
+                  ready=(out / "training.mcap").exists)
     assert _until(lambda: mcap_io.summary_ok(out / "training.mcap"), 10), "the recorder's file is complete"
