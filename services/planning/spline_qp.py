@@ -54,6 +54,7 @@ _POW = np.arange(6)
 _A_POW = np.array([0, 1, 2] * 4)       # derivative order of each of a joint's 12 equality rows
 
 NX = 18                                 # coefficients of one joint
+_CONSTANTS: dict = {}                   # read-only per-sample bounds, by (samples, value)
 
 
 class _Unit:
@@ -160,13 +161,15 @@ class SplineBasis:
                 self.A[12 * j:12 * j + 12, c] = A1
         self.AAT = self.A @ self.A.T
         self.Af = np.asfortranarray(self.A)
-        self._constant: dict = {}
 
     def constant(self, v: float) -> np.ndarray:
-        """A read-only bound ``v`` at every sample (the joint and velocity limits recur in every solve)."""
-        a = self._constant.get(v)
+        """A read-only bound ``v`` at every sample (the joint and velocity limits recur in every cycle)."""
+        key = (self.n, v)
+        a = _CONSTANTS.get(key)
         if a is None:
-            a = self._constant[v] = np.full(self.n, v)
+            if len(_CONSTANTS) > 256:
+                _CONSTANTS.clear()
+            a = _CONSTANTS[key] = np.full(self.n, v)
             a.setflags(write=False)
         return a
 
@@ -215,12 +218,10 @@ class SplineCost:
     refs_gl: Sequence[np.ndarray | None]
 
     def terms(self, b: SplineBasis) -> tuple[np.ndarray, np.ndarray]:
-        c = np.zeros(b.nx)
-        for j, ref in enumerate(self.refs_gl):
-            if ref is not None:
-                r = np.asarray(ref, float).reshape(3, -1)
-                c[b.cols(j)] = (-b.angle_scale * ((r * b.unit.gl_w) @ _B0)).reshape(-1)
-        return b.P, c
+        parts = [np.zeros(NX) if ref is None else
+                 (-b.angle_scale * ((np.asarray(ref, float).reshape(3, -1) * b.unit.gl_w) @ _B0)).reshape(-1)
+                 for ref in self.refs_gl]
+        return b.P, parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
 @dataclass
@@ -232,11 +233,10 @@ class BoundaryConditions:
     finals: Sequence[float]
 
     def terms(self, b: SplineBasis) -> tuple[np.ndarray, np.ndarray]:
-        rhs = np.zeros(12 * b.joints)
-        for j, (s, f) in enumerate(zip(self.states, self.finals)):
-            rhs[12 * j:12 * j + 3] = s[:3]
-            rhs[12 * j + 3] = f
-        return b.A, rhs
+        rhs = []
+        for s, f in zip(self.states, self.finals):
+            rhs += [s[0], s[1], s[2], f] + [0.0] * 8      # start θ, θ̇, θ̈; landing θ; zeros for the rest
+        return b.A, np.array(rhs)
 
 
 # ------------------------------------------------------------------ inequalities
