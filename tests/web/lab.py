@@ -4,6 +4,7 @@ from __future__ import annotations
 import contextlib
 import shutil
 import sys
+import tempfile
 import threading
 import time
 
@@ -69,7 +70,9 @@ def start_dashboard(router: str, *sets: str, rig: str = "sim0", secret: str | No
             "--set", f"dashboard.port={port}", "--set", f"dashboard.passcode={passcode}"]
     for s in sets:
         args += ["--set", s]
-    env = {"SWINGSAFE_LAB_SECRET": secret or ""}
+    # a state folder of its own (accounts, lockout, audit, request counter) unless a test names one:
+    # never the developer's recordings/.lab, whose accounts would turn the demo passcode off
+    env = {"SWINGSAFE_LAB_SECRET": secret or "", "SWINGSAFE_STATE_DIR": tempfile.mkdtemp(prefix="ss-dash-state-")}
     p = Proc(args, env=env, cwd=ROOT)
     r = Reader(p)
     line = r.wait_for("dashboard: serving on", timeout=30)
