@@ -6,7 +6,8 @@
   ``swingsafe.RawJson`` for any other key, so every channel has a schema (Lichtblick refuses id 0);
 * **Foxglove views** written beside the data at write time (:class:`FoxgloveViews`): the leg as a
   ``foxglove.SceneUpdate`` and a ``foxglove.FrameTransforms`` at 50 Hz of rig time, gait events and
-  trips as ``foxglove.Log``; the 3-D and Log panels show them with no layout work;
+  trips as ``foxglove.Log``, measured against planned joints at 100 Hz; the 3-D and Log panels show
+  them with no layout work;
 * chunks closed at ``chunk_size`` bytes, or by :meth:`McapWriter.flush` (the recorder's loss bound).
 
 The records (header, schemas, channels, chunks, message indexes, statistics, summary, footer) are
@@ -331,31 +332,49 @@ class FoxgloveViews:
     The leg comes from ``truth/leg`` (the simulator's world frame) when a recording has it, else from
     ``estimate/leg`` (the estimator's step frame); batches are looked into for their newest sample.
     One scene and one transform (frame ``hip`` following the hip, for the 3-D panel to follow) per
-    ``period_s`` of rig time: 50 Hz, never the 1 kHz path.
+    ``period_s`` of rig time (50 Hz), the joints per ``joints_period_s`` (100 Hz, one per batch):
+    never the 1 kHz path.
     """
 
-    def __init__(self, period_s: float = 0.02):
+    WATCHED = frozenset({"plan/trajectory", "sensors/batch", "truth/leg", "truth/batch", "estimate/leg",
+                         "estimate/batch", "truth/trips", "gait/events"})
+
+    def __init__(self, period_s: float = 0.02, joints_period_s: float = 0.01):
         self.period_s = period_s
+        self.joints_period_s = joints_period_s
         self._next: dict[str, float] = {}      # rig → rig time of the next scene
+        self._next_j: dict[str, float] = {}    # rig → rig time of the next joints message
         self._truth: set[str] = set()          # rigs whose pose comes from truth
         self._plan: dict[str, Any] = {}        # rig → newest plan/trajectory
+        self._keys: dict[str, tuple[str, str] | None] = {}   # key → (rig, name) when watched
 
     def see(self, key: str, msg: Any, lt: int) -> list[tuple[str, Any]]:
-        try:
-            rig, name = split_key(key)
-        except ValueError:
+        rn = self._keys.get(key, False)
+        if rn is False:     # first sight of this key: watched or not, once
+            try:
+                rn = split_key(key)
+            except ValueError:
+                rn = None
+            self._keys[key] = rn = rn if rn is not None and rn[1] in self.WATCHED else None
+        if rn is None:
             return []
+        rig, name = rn
         if name == "plan/trajectory":
             pl = _decode(m.PlanTrajectory, msg) if isinstance(msg, _BYTES) else msg
             if pl is not None:
                 self._plan[rig] = pl
             return []
         if name == "sensors/batch":
-            if isinstance(msg, _BYTES):     # only the encoder fields: cheaper than the whole batch
+            due_j = self._next_j.get(rig, -_INF)
+            if isinstance(msg, _BYTES):     # t first, then only the encoder fields: cheaper than the batch
+                head = _decode(_TOnly, msg)
+                if head is None or head.t is None or head.t + 1e-6 < due_j:
+                    return []
                 msg = _decode(_JBatch, msg)
             j = msg.frames[-1] if msg is not None and msg.frames else None
-            if j is None:
+            if j is None or j.t + 1e-6 < due_j:
                 return []
+            self._next_j[rig] = j.t + self.joints_period_s
             v = fg.VizJoints(t=j.t, knee_deg=j.knee_deg, ankle_deg=j.ankle_deg)
             pl = self._plan.get(rig)
             if pl is not None:
@@ -441,10 +460,16 @@ def _xyz(v) -> dict:
     return {"x": round(v[0], 4), "y": round(v[1], 4), "z": round(v[2], 4)}
 
 
-def _viz(rig: str, name: str) -> str:
-    from schemas.topics import key
+_VIZ_KEYS: dict[tuple[str, str], str] = {}
 
-    return key(rig, name)
+
+def _viz(rig: str, name: str) -> str:
+    k = _VIZ_KEYS.get((rig, name))
+    if k is None:
+        from schemas.topics import key
+
+        k = _VIZ_KEYS[(rig, name)] = key(rig, name)
+    return k
 
 
 __all__ = ["McapWriter", "FoxgloveViews", "PROFILE", "COMPRESSION", "schema_type", "topic_type"]

@@ -93,7 +93,7 @@ def test_views_rates_and_content(tmp_path):
     for rig, name, msg, lt in mcap_io.read_messages(p, topics=["viz/*"]):
         got.setdefault(name, []).append((lt, msg))
     # the leg at 50 Hz of rig time (2 s: 100 scenes, each with its transform), not at 1 kHz
-    assert 95 <= len([x for x in got["viz/leg"] if x[1]["entities"][0]["id"] == "leg"]) <= 101
+    assert len([x for x in got["viz/leg"] if x[1]["entities"][0]["id"] == "leg"]) == 100
     assert len(got["viz/tf"]) == len([x for x in got["viz/leg"] if x[1]["entities"][0]["id"] == "leg"])
     lt, scene = got["viz/leg"][-1]
     ent = scene["entities"][0]
@@ -106,12 +106,13 @@ def test_views_rates_and_content(tmp_path):
     assert len(trip) == 1 and trip[0][1]["entities"][0]["lifetime"] == {"sec": 1, "nsec": 0}
     logs = [x[1] for x in got["viz/log"]]
     assert [g["level"] for g in logs] == [2, 3] and "TRIP scuff" in logs[1]["message"]
-    # joints at 100 Hz with the plan evaluated at the current swing time, null outside it
+    # joints at 100 Hz (one per batch) with the plan evaluated at the current swing time, null outside it
     js = {round(x[1]["t"], 3): x[1] for x in got["viz/joints"]}
     assert len(js) == 200
     assert js[0.49]["knee_plan_deg"] is None
-    # at t = 0.6: swing time 0.1 + 0.1 = 0.2, the knot: segment 1 at tau = 0 -> 15
-    assert js[0.6]["knee_plan_deg"] == pytest.approx(15.0) and js[0.6]["knee_deg"] == pytest.approx(30.6)
+    # at t = 0.61: swing time 0.1 + 0.11 = 0.21, segment 1 at tau = 0.025
+    assert js[0.61]["knee_plan_deg"] == pytest.approx(15 + 2 * 0.025 + 0.025 ** 2, abs=1e-4)
+    assert js[0.61]["knee_deg"] == pytest.approx(30.61)
     assert js[0.55]["knee_plan_deg"] == pytest.approx(10 + 5 * 0.75)
     assert js[0.55]["ankle_plan_deg"] == pytest.approx(-2 + 0.15 / 0.6)
 
