@@ -132,6 +132,7 @@ class RigParams(Configurable):
     catch_s: float = knob("rig.catch_s")
     walking_speed_m_s: float = knob("gait.speed_m_s")
     controller: str = knob("rig.controller")
+    user_thigh_offset_deg: float = knob("gait.thigh_offset_deg")   # added to a CSV user's thigh angle
 
 
 @dataclass
@@ -183,6 +184,8 @@ class RigSimulator:
         self.rng = np.random.default_rng([seed, 17])
         self.limiter = limiter or CommandLimiter()
         self._pb_setup()
+        if self.p.user_thigh_offset_deg and hasattr(source, "thigh_offset_rad"):
+            source.thigh_offset_rad = math.radians(self.p.user_thigh_offset_deg)
 
         self.t = 0.0
         self.step_index = 0
@@ -219,7 +222,7 @@ class RigSimulator:
         rel = self.model.planar(th0, 0.0, k0, a0)
         heel = np.array([0.0, 0.0, 0.0])
         hip0 = heel - rel["heel"]
-        self._begin_stance(hip0, th0, k0, a0, 0.0, 0.0, pivot="heel", pivot_pos=heel)
+        self._begin_stance(hip0, th0, k0, a0, 0.0, 0.0, pivot="heel", pivot_pos=heel, impact=False)
         self._apply_stance_sample()
 
     # ------------------------------------------------------------ setup
@@ -297,8 +300,13 @@ class RigSimulator:
             self.k = 0
 
     # ------------------------------------------------------------ stance
-    def _begin_stance(self, hip0, th0, knee0, ankle0, hip_vx, hip_vz, pivot: str, pivot_pos):
-        """Plan the whole stance (landing → user's toe-off) on the planted foot, vectorised."""
+    def _begin_stance(self, hip0, th0, knee0, ankle0, hip_vx, hip_vz, pivot: str, pivot_pos, impact: bool = True):
+        """Plan the whole stance (landing → user's toe-off) on the planted foot, vectorised.
+
+        ``impact=False`` (the session's first stance): the user is already walking, so the hip starts with
+        the planted leg's own velocity; blending from the (unknown, zero) velocity passed in would throw the
+        hip from rest to walking speed in ``rig.impact_s`` — up to 10 g at the thigh IMU in the first 50 ms,
+        which is what the EKF then initialised its tilt from (issue 14)."""
         p, m = self.p, self.model
         n = (self.stride.n_stance - self.k) if self.k < self.stride.n_stance else \
             (self.stride.n - self.k) + self.next_stride.n_stance
@@ -378,7 +386,7 @@ class RigSimulator:
         # its swing velocity and meets the planted leg's kinematics over rig.impact_s, the
         # difference taken up by the heel cushion and socket (≤ ~1 cm), so the hip is C¹ and
         # the thigh IMU feels the impact as a short acceleration pulse (2–4 g), as real IMUs do.
-        if p.impact_s > 0 and n > 2:
+        if impact and p.impact_s > 0 and n > 2:
             v_nat = (hip[1] - hip[0]) * RIG_HZ
             dv = np.array([hip_vx - v_nat[0], 0.0, hip_vz - v_nat[2]])
             hip = hip + dv * (t * (1 - smoothstep(t / p.impact_s)))[:, None]

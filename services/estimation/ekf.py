@@ -60,7 +60,7 @@ import numpy as np
 from services.common.knobs import Configurable, fixed, knob
 from services.common.leg_model import (LegModel, LegParams, drot_vec_dq_rows, drot_vec_dq_z, gravity_direction_rows,
                                        quat_to_rot, quat_to_rot9, rot9_apply, rot_to_quat, rpy_matrix)
-from services.estimation.tilt import GravityTracker
+from services.estimation.tilt import GravityTracker, foot_flat_quat, pitch_error_deg
 from services.estimation.projection import Projector, spd_solve
 
 G = 9.81
@@ -526,9 +526,16 @@ class LegEKF:
         toe_active = self.stance and (t - self.stance_onset_t) >= pr.toe_delay_s - 1e-9
         if toe_active and not self.anchored_this_stance:
             self.anchored_this_stance = True
-            if self.diverged:
+            # issue 14: the foot is flat 200 ms into stance, so the thigh pitch is knee − ankle.  Diverged, or
+            # tilted more than 15° from that (a start from one accelerometer sample taken under acceleration):
+            # start again from it (else from the tracked gravity).
+            q_flat = foot_flat_quat(self.model, knee, ankle) if joints_ok else None
+            if self.diverged or pitch_error_deg(self.model, self.x[0:4], q_flat) > 15.0:
                 C["reinits"] += 1
-                self.reset(self.tilt.accel() or ([a0, a1, a2] if imu_ok else None))
+                if q_flat is not None:
+                    self.reset(q=q_flat)
+                else:
+                    self.reset(self.tilt.accel() or ([a0, a1, a2] if imu_ok else None))
             else:
                 self._anchor(c_toe)
 

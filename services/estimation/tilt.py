@@ -13,12 +13,35 @@ Over a stride the hip's mean acceleration is nearly zero, so the accelerometer's
 the *current* IMU frame by rotating the running mean with the gyro, is gravity: a first-order average
 with time constant ``tau_s`` (about a stride), rotated each step by the measured rate.  The EKF uses it
 in place of the single sample whenever it (re-)initialises once the average has run for ``tau_s``, and
-re-initialises at a stance anchor when its tilt is more than 15° from the tracked gravity (a start from
-one bad sample would otherwise be caught only once the LIDAR has been gated for 300 samples).
+at a stance anchor (200 ms into stance, the foot flat) the EKF compares its tilt with the foot-flat pose,
+thigh pitch = knee − ankle (:func:`foot_flat_quat`), and re-initialises from that pose when the two differ
+by more than 15° (a start from one bad sample would otherwise be caught only once the LIDAR had been gated
+for 300 samples, a stride later).  Measured on an 8 s walk of the example gait: the first swing's
+heel/toe RMSE was 333 mm, the others 3 mm.
 """
 from __future__ import annotations
 
 import math
+
+
+def foot_flat_quat(model, knee: float, ankle: float):
+    """IMU orientation (w, x, y, z) with the foot flat on level ground: thigh pitch = knee − ankle, no roll or yaw."""
+    import numpy as np
+
+    from services.common.leg_model import rot_to_quat, rot_y
+
+    return rot_to_quat(rot_y(-(knee - ankle)) @ model.R_TI)
+
+
+def pitch_error_deg(model, q, q_ref) -> float:
+    """Angle between the thigh axes of two IMU orientations, degrees (0 when ``q_ref`` is None)."""
+    if q_ref is None:
+        return 0.0
+    from services.common.leg_model import quat_to_rot
+
+    R = quat_to_rot(q) @ quat_to_rot(q_ref).T
+    c = (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
 
 
 class GravityTracker:
