@@ -43,23 +43,34 @@ class MinJerkDriver:
 def run_minjerk(cfg, minutes: float) -> dict:
     from services.acquisition.node import build_rig
 
+    from services.planning.minjerk import MinJerkPlanner
+
     rig = build_rig(cfg)
-    drive = MinJerkDriver(rig)
-    landing_knee = []
+    # the configured baseline (minjerk.*, e.g. fitted to a user by gait_fit), as the planning node plans it
+    drive = MinJerkDriver(rig, MinJerkPlanner.from_config(cfg))
+    landing_knee, peak_knee = [], []
+    peak = 0.0
     try:
         for _ in range(int(round(minutes * 60_000))):
             rig.step(drive)
+            if rig.phase == "swing":
+                peak = max(peak, rig.knee)
             ev, _ = rig.drain()
             for e in ev:
                 if e.kind in ("heel_strike", "toe_strike"):
                     landing_knee.append(np.degrees(rig.knee))
+                    peak_knee.append(np.degrees(peak))
+                    peak = 0.0
     finally:
         rig.close()
     c = rig.counts
+    nan = float("nan")
     return {"swings": c["swings"], "tripped_swings": c["tripped_swings"],
             "trip_rate": c["tripped_swings"] / max(c["swings"], 1), "scuffs": c["scuffs"],
-            "toe_strikes": c["toe_strikes"], "landing_knee_p90_deg": float(np.percentile(landing_knee, 90))
-            if landing_knee else float("nan")}
+            "toe_strikes": c["toe_strikes"],
+            "landing_knee_p90_deg": float(np.percentile(landing_knee, 90)) if landing_knee else nan,
+            "landing_knee_median_deg": float(np.median(landing_knee)) if landing_knee else nan,
+            "peak_knee_median_deg": float(np.median(peak_knee)) if peak_knee else nan}
 
 
 def main(argv=None) -> int:

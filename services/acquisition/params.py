@@ -24,6 +24,10 @@ PARAMS = [
     Param("gait.coefficients_file", "", "", "gait model JSON; empty = services/acquisition/default_gait.json", service=A),
     Param("gait.speed_m_s", 1.25, "m/s", "walking speed of the default user (scales cadence and amplitude)", 0.5, 2.0, service=A),
     Param("gait.variability", 1.0, "", "multiplies the calibrated stride-to-stride standard deviations", 0.0, 5.0, service=A),
+    Param("gait.fit", True, "", "fit the rig to a user-gait CSV (services/acquisition/gait_fit.py: thigh offset, leg lengths, "
+          "swing timing, knee peak) wherever the configuration leaves those keys at their defaults", service=A),
+    Param("gait.thigh_offset_deg", 0.0, "deg", "added to a user-gait CSV's thigh angle (the recording's IMU mounting "
+          "offset; fitted by gait.fit)", -30.0, 30.0, service=A),
     # trip elicitation
     Param("trip.enabled", False, "", "lower the hip on every swing (the paper's trip-elicitation protocol)", service=A),
     Param("trip.depth_mean_m", 0.030, "m", "mean hip drop depth", 0.0, 0.15, tunable=True, service=A),

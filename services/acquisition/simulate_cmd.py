@@ -137,6 +137,9 @@ def run(args, cfg) -> int:
             raise UserError(f"--gp {args.gp}: no such model file")
         sets["gp.model_path"] = str(args.gp)
     cfg.update(sets)
+    if args.user_gait:   # fit the rig to the user where the configuration leaves it (issue 14); warn if unwalkable
+        from services.acquisition.gait_fit import apply_fit
+        apply_fit(cfg, args.user_gait, say=lambda m: print(f"swingsafe simulate: {m}", file=sys.stderr))
     if args.controller != "minjerk" and not args.gp:
         print("swingsafe simulate: no --gp model: reactive swings run on the minimum-jerk fallback",
               file=sys.stderr)

@@ -150,13 +150,14 @@ class CsvGait:
             self._strides.append((th, hp, n_st))
         self._k = 0
         self._last: tuple[float, float] | None = None
+        self.thigh_offset_rad = 0.0      # gait.thigh_offset_deg (the recording's IMU offset), set by the rig
 
     def describe(self) -> dict:
         return {"source": "csv", "path": str(self.path), "strides_in_file": len(self._strides)}
 
     def next_stride(self) -> Stride:
         th, hp, n_st = self._strides[self._k % len(self._strides)]
-        th, hp = th.copy(), hp.copy()
+        th, hp = th + self.thigh_offset_rad, hp.copy()
         if self._last is not None:
             # Where the loop wraps (or a stride was skipped) the ends do not meet: blend them.
             w = 1.0 - smoothstep(np.arange(min(JOIN_SAMPLES, len(th))) / JOIN_SAMPLES)

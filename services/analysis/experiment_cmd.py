@@ -200,6 +200,8 @@ def experiment(cfg, out_dir: str | Path, *, seed: int = 0, user_gait: str | None
 
         load_user_gait_csv(user_gait)   # refuse a bad file before anything runs
         base.set("gait.user_gait_csv", str(user_gait))
+        from services.acquisition.gait_fit import apply_fit   # fit the rig to the user; warn if unwalkable (issue 14)
+        apply_fit(base, user_gait, say)
     n_trials = int(base["analysis.experiment.trials"])
     timing: dict[str, _Clock] = {}
     runs: dict[str, Any] = {}

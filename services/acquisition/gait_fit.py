@@ -1,0 +1,278 @@
+"""Fit the rig to a user from their gait CSV (issue 14), and say whether the baseline can walk it.
+
+A person's prosthesis is built for their body and the baseline is tuned to their gait.  From a
+user-gait CSV (:func:`services.acquisition.user_gait_csv.load_user_gait_csv`) :func:`fit` derives:
+
+* **thigh-angle offset** (``gait.thigh_offset_deg``): IMU recordings carry a mounting offset in the
+  global thigh angle (``../shared/data/README.md``: "the angle offsets differ per recording").  The
+  offset is the difference between the file's stride-mean thigh angle and the reference walker's
+  (``default_gait.json``: 7.0°, matched to OpenSim's subject01).  Left in, an offset of −12° makes the
+  user carry the thigh 12° more extended through swing than a person does, and the baseline's toe
+  catches the ground at mid-swing on every step (measured: 17 of 18 swings, landing knee ≈ 55°; with
+  the offset fitted, 0 of 18).
+* **leg lengths** (``leg.thigh_length_m``, ``leg.shank_length_m``): the stance hip height at
+  single-support mid-stance over the flat-footed leg with ``rig.midstance_knee_deg`` of flexion at the
+  (corrected) thigh angle; both segments scale together, within ±15 %.  The rig's one-constant fitting
+  (``RigSimulator.hip_fit_offset_m``) takes up what remains.
+* **swing timing** (``minjerk.swing_fraction``, ``min_swing_s``, ``max_swing_s``, ``default_swing_s``):
+  the thesis' rule is "swing = 60 % of the previous stance", which is the default user's own ratio
+  only by luck (0.67 measured); the median of the user's swing/stance ratios is used, and the planned
+  swing is kept within the user's own swing range (so a trip, which lengthens the rig's stance, cannot
+  lengthen the next planned swing beyond what the user does).
+* **minimum-jerk targets** the thesis states as the able-bodied reference (knee 65° at 25 % of swing,
+  2° at landing; ankle 2° at 50 %, −5° at landing): their timing is scaled with the user's swing by the
+  fitted duration; the knee peak is raised (in 1° steps, up to 75°) only when the kinematic check
+  below finds the toe closer than ``CLEARANCE_M`` to the ground with 65°.
+
+:func:`check` replays the user's recorded thigh angle and hip height through the leg model with the
+fitted baseline followed perfectly (the paper's counterfactual), stride by stride, over the swing
+before the landing window, and names what makes a gait unwalkable ("hip drops to 0.84 m at mid-swing;
+the leg needs 0.88 m").  :func:`apply_fit` writes the fitted values into a configuration where the
+user left the defaults, and returns what it did, for printing.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from services.acquisition.gait_model import DEFAULT_GAIT_PATH
+
+CLEARANCE_M = 0.010          # the toe/heel should stay this far above the ground before the landing window
+KNEE_PEAK_MAX_DEG = 75.0
+LANDING_WINDOW_FRAC = 0.75
+
+
+def reference_thigh_mean_deg() -> float:
+    """Stride-mean thigh angle of the reference walker (the calibrated default user)."""
+    return float(json.loads(Path(DEFAULT_GAIT_PATH).read_text())["thigh_angle_deg"][0])
+
+
+@dataclass
+class StrideTable:
+    start: np.ndarray       # sample index of heel strike
+    toe_off: np.ndarray
+    end: np.ndarray
+    stance_s: np.ndarray
+    swing_s: np.ndarray
+
+
+def strides(data: dict[str, np.ndarray]) -> StrideTable:
+    from services.acquisition.user_gait_csv import _cuts
+
+    cuts = _cuts(data, "gait")
+    t = data["time_s"]
+    a = np.array([c[0] for c in cuts])
+    o = np.array([c[1] for c in cuts])
+    b = np.array([c[2] for c in cuts])
+    return StrideTable(a, o, b, t[o] - t[a], t[b] - t[o])
+
+
+@dataclass
+class Fit:
+    thigh_offset_deg: float
+    leg_scale: float
+    thigh_length_m: float
+    shank_length_m: float
+    swing_fraction: float
+    min_swing_s: float
+    max_swing_s: float
+    default_swing_s: float
+    knee_peak_deg: float
+    strides: int
+    stride_s: float
+    stance_s: float
+    swing_s: float
+    stance_frac: float
+    thigh_range_deg: tuple[float, float]
+    hip_excursion_m: float
+    clearance: dict = field(default_factory=dict)     # the kinematic check with the fit
+    clearance_unfitted: dict = field(default_factory=dict)   # and with the defaults
+
+    def config(self) -> dict:
+        """The configuration keys this fit sets."""
+        return {"gait.thigh_offset_deg": round(self.thigh_offset_deg, 2),
+                "leg.thigh_length_m": round(self.thigh_length_m, 4), "leg.shank_length_m": round(self.shank_length_m, 4),
+                "minjerk.swing_fraction": round(self.swing_fraction, 3), "minjerk.min_swing_s": round(self.min_swing_s, 3),
+                "minjerk.max_swing_s": round(self.max_swing_s, 3), "minjerk.default_swing_s": round(self.default_swing_s, 3),
+                "minjerk.knee_peak_deg": round(self.knee_peak_deg, 1)}
+
+    def summary(self) -> str:
+        return (f"thigh offset {self.thigh_offset_deg:+.1f}°, leg {self.thigh_length_m:.3f}/{self.shank_length_m:.3f} m "
+                f"(×{self.leg_scale:.3f}), swing {self.swing_fraction:.2f} × stance "
+                f"({self.min_swing_s:.2f}–{self.max_swing_s:.2f} s), knee peak {self.knee_peak_deg:.0f}°")
+
+
+def _leg(cfg=None, scale: float = 1.0):
+    from services.common.leg_model import LegModel, LegParams
+
+    lp = LegParams.from_config(cfg) if cfg is not None else LegParams()
+    if scale != 1.0:
+        lp = lp.replace(thigh_length_m=lp.thigh_length_m * scale, shank_length_m=lp.shank_length_m * scale)
+    return LegModel(lp), lp
+
+
+def _single_support(st: StrideTable, i: int) -> slice:
+    """Mid-stance on the prosthesis side: 30–70 % of stance (the other foot is off the ground)."""
+    a, o = int(st.start[i]), int(st.toe_off[i])
+    n = o - a
+    return slice(a + int(0.3 * n), a + int(0.7 * n) + 1)
+
+
+def _fit_offset(model, th: np.ndarray, hip: np.ndarray, st: StrideTable, knee_ms: float) -> float:
+    """The rig's hip fitting constant, as RigSimulator._fit_offset does (first stride, thigh nearest 0)."""
+    a, o = int(st.start[0]), int(st.toe_off[0])
+    i = a + int(np.argmin(np.abs(th[a:o])))
+    rel = model.planar(th[i], 0.0, knee_ms, knee_ms - th[i])
+    return -float(rel["heel"][2]) - float(hip[i])
+
+
+def clearance(data: dict[str, np.ndarray], *, thigh_offset_deg: float = 0.0, leg_scale: float = 1.0,
+              swing_fraction: float = 0.6, min_swing_s: float = 0.2, max_swing_s: float = 0.8,
+              knee_peak_deg: float = 65.0, midstance_knee_deg: float = 5.0, cfg=None) -> dict:
+    """The baseline, followed perfectly, over the user's recorded strides: toe/heel clearance in swing.
+
+    Per stride: the thigh angle (with the offset) and the hip height (with the rig's fitting constant)
+    as recorded; the knee and ankle of the minimum-jerk plan from a toe-off pose of knee 40°, ankle −10°
+    at rest (the rig's push-off; planned at rest is the less flexed, conservative case); the lowest of
+    toe and heel over the swing until the landing window.  Returns the worst stride's figures.
+    """
+    from services.planning.minjerk import MinJerkParams, MinJerkPlanner
+
+    th = np.radians(np.asarray(data["thigh_angle_deg"], float) + thigh_offset_deg)
+    hip = np.asarray(data["hip_height_m"], float)
+    t = np.asarray(data["time_s"], float)
+    st = strides(data)
+    model, _ = _leg(cfg, leg_scale)
+    off = _fit_offset(model, th, hip, st, math.radians(midstance_knee_deg))
+    mj = MinJerkPlanner(MinJerkParams(swing_fraction=swing_fraction, min_swing_s=min_swing_s, max_swing_s=max_swing_s,
+                                      knee_peak=math.radians(knee_peak_deg)))
+    worst = None
+    lows = []
+    for i in range(len(st.start)):
+        o, b = int(st.toe_off[i]), int(st.end[i])
+        user_sw = t[b] - t[o]
+        D = mj.swing_duration(float(st.stance_s[i]))
+        plan = mj.plan(D, math.radians(40.0), 0.0, math.radians(-10.0), 0.0)
+        s = np.linspace(0.06, LANDING_WINDOW_FRAC * user_sw, 60)   # after the foot first clears (rig: 60 ms)
+        tt = t[o] + s
+        thi = np.interp(tt, t, th)
+        hz = np.interp(tt, t, hip) + off
+        rel = model.planar(thi, 0.0, plan.knee.eval(s), plan.ankle.eval(s))
+        low = np.minimum(rel["toe"][:, 2], rel["heel"][:, 2]) + hz
+        j = int(np.argmin(low))
+        lows.append(float(low[j]))
+        if worst is None or low[j] < worst["clearance_m"]:
+            worst = {"stride": i, "clearance_m": float(low[j]), "swing_frac": float(s[j] / user_sw),
+                     "hip_m": float(hz[j]), "needs_hip_m": float(hz[j] - low[j] + CLEARANCE_M),
+                     "thigh_deg": float(math.degrees(thi[j])), "knee_deg": float(math.degrees(plan.knee.eval(s[j]))),
+                     "planned_swing_s": float(D), "user_swing_s": float(user_sw)}
+    lows = np.array(lows)
+    worst["strides_below"] = int(np.sum(lows < CLEARANCE_M))
+    worst["strides_touching"] = int(np.sum(lows < 0.0))
+    worst["strides"] = len(lows)
+    worst["p10_clearance_m"] = float(np.percentile(lows, 10))
+    return worst
+
+
+def fit(data: dict[str, np.ndarray], cfg=None) -> Fit:
+    """Everything the rig and the baseline take from this user's gait (see the module docstring)."""
+    knee_ms = float(cfg["rig.midstance_knee_deg"]) if cfg is not None and "rig.midstance_knee_deg" in cfg else 5.0
+    st = strides(data)
+    thigh = np.asarray(data["thigh_angle_deg"], float)
+    hip = np.asarray(data["hip_height_m"], float)
+    t = np.asarray(data["time_s"], float)
+    whole = np.concatenate([np.arange(a, b) for a, b in zip(st.start, st.end)])
+    offset = reference_thigh_mean_deg() - float(np.mean(thigh[whole]))
+    th_rad = np.radians(thigh + offset)
+    # leg length: single-support stance hip over the flat-footed, slightly flexed leg
+    model, lp = _leg(cfg)
+    k = math.radians(knee_ms)
+    ss = np.concatenate([np.arange(len(t))[_single_support(st, i)] for i in range(len(st.start))])
+    reach = -model.planar(th_rad[ss], 0.0, k, k - th_rad[ss])["heel"][:, 2]
+    scale = float(np.median((hip[ss] - lp.ankle_height_m) / (reach - lp.ankle_height_m)))
+    scale = float(np.clip(scale, 0.85, 1.15)) if abs(scale - 1.0) > 0.01 else 1.0
+    ratio = st.swing_s / st.stance_s
+    frac = float(np.clip(np.median(ratio), 0.3, 1.0))
+    lo = float(np.clip(0.85 * np.min(st.swing_s), 0.1, 0.5))
+    hi = float(np.clip(1.15 * np.max(st.swing_s), max(lo + 0.05, 0.3), 1.5))
+    default_sw = float(np.clip(np.median(st.swing_s), 0.2, 0.8))
+    kw = dict(thigh_offset_deg=offset, leg_scale=scale, swing_fraction=frac, min_swing_s=lo, max_swing_s=hi,
+              midstance_knee_deg=knee_ms, cfg=cfg)
+    knee_peak = 65.0
+    c = clearance(data, knee_peak_deg=knee_peak, **kw)
+    while c["p10_clearance_m"] < CLEARANCE_M and knee_peak < KNEE_PEAK_MAX_DEG:
+        knee_peak += 1.0
+        c = clearance(data, knee_peak_deg=knee_peak, **kw)
+    c0 = clearance(data, midstance_knee_deg=knee_ms, cfg=cfg)
+    return Fit(thigh_offset_deg=offset, leg_scale=scale, thigh_length_m=lp.thigh_length_m * scale,
+               shank_length_m=lp.shank_length_m * scale, swing_fraction=frac, min_swing_s=lo, max_swing_s=hi,
+               default_swing_s=default_sw, knee_peak_deg=knee_peak, strides=len(st.start),
+               stride_s=float(np.median(st.stance_s + st.swing_s)), stance_s=float(np.median(st.stance_s)),
+               swing_s=float(np.median(st.swing_s)), stance_frac=float(np.median(st.stance_s / (st.stance_s + st.swing_s))),
+               thigh_range_deg=(float(np.percentile(thigh, 0.5)), float(np.percentile(thigh, 99.5))),
+               hip_excursion_m=float(np.percentile(hip, 95) - np.percentile(hip, 5)), clearance=c, clearance_unfitted=c0)
+
+
+def warnings(f: Fit) -> list[str]:
+    """Why the baseline cannot walk this gait, even fitted; empty if it should."""
+    c = f.clearance
+    out = []
+    if c["strides_touching"] > 0.02 * c["strides"] or c["p10_clearance_m"] < 0.0:
+        where = "mid-swing" if 0.3 <= c["swing_frac"] <= 0.7 else ("early swing" if c["swing_frac"] < 0.3 else "late swing")
+        out.append(f"hip drops to {c['hip_m']:.3f} m at {where} ({100 * c['swing_frac']:.0f}% of swing, stride "
+                   f"{c['stride']}); the leg needs {c['needs_hip_m']:.3f} m: the baseline's foot touches the ground "
+                   f"in {c['strides_touching']} of {c['strides']} strides even with the fit ({f.summary()})")
+    if not 0.3 <= f.stance_frac <= 0.8:
+        out.append(f"stance is {100 * f.stance_frac:.0f}% of the stride; a walking gait has 55–70%")
+    if f.leg_scale in (0.85, 1.15):
+        out.append(f"the stance hip height does not fit a leg within ±15% of {f.thigh_length_m / f.leg_scale:.2f} m "
+                   "segments: check the hip_height_m column")
+    return out
+
+
+def _is_default(cfg, key: str) -> bool:
+    try:
+        return cfg[key] == cfg.param(key).default
+    except Exception:   # noqa: BLE001 - a plain dict: treat a missing key as default
+        return key not in cfg
+
+
+def apply_fit(cfg, csv_path: str | Path | None = None, say: Callable[[str], None] | None = None) -> dict:
+    """Fit to ``csv_path`` (default ``gait.user_gait_csv``) and set, in ``cfg``, every fitted key the user left at
+    its default (``gait.fit = false`` turns this off).  Returns {"fit": Fit | None, "applied": {...}, "kept": {...},
+    "warnings": [...]} and says the fit and any warning through ``say``."""
+    from services.acquisition.user_gait_csv import load_user_gait_csv
+
+    path = csv_path or cfg["gait.user_gait_csv"]
+    out = {"fit": None, "applied": {}, "kept": {}, "warnings": []}
+    if not path:
+        return out
+    data = load_user_gait_csv(path)
+    f = fit(data, cfg)
+    out["fit"] = f
+    out["warnings"] = warnings(f)
+    if bool(cfg["gait.fit"]):
+        for k, v in f.config().items():
+            if _is_default(cfg, k):
+                cfg.set(k, v)
+                out["applied"][k] = v
+            else:
+                out["kept"][k] = cfg[k]
+    if say is not None:
+        if bool(cfg["gait.fit"]):
+            say(f"fitted to {Path(path).name}: {f.summary()}"
+                + (f"; kept the values you set: {', '.join(f'{k}={v}' for k, v in out['kept'].items())}" if out["kept"] else ""))
+        for w in out["warnings"]:
+            say(f"warning: {Path(path).name}: {w}")
+    return out
+
+
+def fit_dict(f: Fit) -> dict:
+    d = asdict(f)
+    d["thigh_range_deg"] = list(f.thigh_range_deg)
+    return d
