@@ -97,3 +97,20 @@ def load_swings(paths: Iterable[str | Path], source: str = "auto", min_samples: 
         msgs = ((topic, msg) for _rig, topic, msg, _lt in read_messages([p], topics=TOPICS))
         out.extend(swings_from_messages(msgs, source, min_samples, recording=str(p)))
     return out
+
+
+def training_swings(swings: list[SwingData]) -> tuple[list[SwingData], int]:
+    """The swings a hip predictor may learn from: without a trip (issue 14).
+
+    A tripped swing ends early, at a toe strike or a catch, with the hip still coming down: its thigh
+    angle and hip height are not the user's swing, and a GP trained on them forecasts trips as normal
+    walking.  Returns (kept swings, number excluded); refuses (UserError) when fewer than 2 remain.
+    """
+    from services.common.errors import UserError
+
+    kept = [s for s in swings if not s.trip]
+    n_out = len(swings) - len(kept)
+    if n_out and len(kept) < 2:
+        raise UserError(f"{n_out} of {len(swings)} training swings tripped and are not used to train the hip "
+                        "predictor; fewer than 2 remain (is the gait walkable? `swingsafe gait check CSV`)")
+    return kept, n_out

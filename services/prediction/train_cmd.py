@@ -8,7 +8,7 @@ from pathlib import Path
 from services.common import progress
 from services.common.errors import UserError
 from services.prediction import model_file
-from services.prediction.dataset import SOURCES, load_swings
+from services.prediction.dataset import SOURCES, load_swings, training_swings
 from services.prediction.hip_predictor import HipPredictor
 
 HELP = "train the swing-phase hip predictor on recorded swings"
@@ -29,6 +29,7 @@ def run(args, cfg) -> int:
     source = args.source or cfg["gp.pose_source"]
     swings = [s for p in progress.each_file(args.recordings, "reading swings")
               for s in load_swings([p], source, cfg["gp.min_swing_samples"])]
+    swings, n_tripped = training_swings(swings)      # never train on tripped swings (issue 14)
     if len(swings) < 2:
         raise UserError(f"{', '.join(map(str, args.recordings))}: found {len(swings)} complete swing(s) "
                         f"(toe_off → heel_strike/toe_strike with ≥ {cfg['gp.min_swing_samples']} pose samples); "
@@ -46,6 +47,7 @@ def run(args, cfg) -> int:
     pred.info["train_s"] = round(elapsed, 3)
     pred.info["source"] = swings[0].source
     pred.info["trip_swings"] = sum(s.trip for s in swings)
+    pred.info["excluded_trip_swings"] = n_tripped
     model_file.save(out, pred, recordings=[str(r) for r in args.recordings])
     summary = {"model": str(out), "swings": len(swings), "samples": pred.info["samples"],
                "source": swings[0].source, "trip_swings": pred.info["trip_swings"], "train_s": round(elapsed, 2),
