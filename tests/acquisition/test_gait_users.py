@@ -1,0 +1,161 @@
+"""Issue 14: the rig, the baseline and the EKF on gaits they were not tuned on.
+
+The CSVs in ``tests/acquisition/data/`` are test-sized (4 strides) members of the gait family, written by
+``python -m services.acquisition.gait_family --tests`` (see data/README.md); they are numbers derived from
+``../shared/data`` and the default gait model, so these tests need no shared data.
+"""
+from __future__ import annotations
+
+import math
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.acquisition import gait_family as gf
+from services.acquisition import gait_fit
+from services.acquisition.user_gait_csv import load_user_gait_csv
+from services.common.config import Config
+
+DATA = Path(__file__).with_name("data")
+HARD = ["young-rt", "young-offsets", "older-offsets", "asym", "hip-10cm", "thigh-12", "thigh+12", "cadence-0.8",
+        "cadence-1.25"]
+
+
+def _cfg(csv, fit=True, **sets):
+    cfg = Config({})
+    cfg.update({"gait.user_gait_csv": str(csv), "rig.seed": 5, "rig.controller": "minjerk", "trip.enabled": False})
+    cfg.update(sets)
+    if fit:
+        gait_fit.apply_fit(cfg, csv)
+    return cfg
+
+
+def test_test_gaits_are_valid_and_short():
+    files = sorted(DATA.glob("*.csv"))
+    assert {f.stem for f in files} >= set(HARD)
+    for f in files:
+        d = load_user_gait_csv(f)
+        st = gait_fit.strides(d)
+        assert 3 <= len(st.start) <= 6, f
+        assert d["time_s"][-1] < 8.0
+
+
+@pytest.mark.skipif(not gf.NONAN.exists(), reason="needs ../shared/data")
+def test_derivation_reproduces_the_example_csv():
+    ex = load_user_gait_csv(gf.SHARED / "user_gait_example.csv")
+    d = gf.derive_nonan(gf.NONAN, "rt")
+    n = min(len(ex["time_s"]), len(d["time_s"]))
+    assert np.sqrt(np.mean((ex["hip_height_m"][:n] - d["hip_height_m"][:n]) ** 2)) < 1e-4
+    assert np.array_equal(ex["stance"][:n], d["stance"][:n])
+
+
+def test_fit_finds_the_thigh_offset_and_the_swing_timing():
+    off = gait_fit.fit(load_user_gait_csv(DATA / "young-offsets.csv"))
+    assert 5.0 < off.thigh_offset_deg < 10.0          # the data were shifted by −12° (thigh) and −20° (shank)
+    plus = gait_fit.fit(load_user_gait_csv(DATA / "thigh+12.csv"))
+    assert -13.5 < plus.thigh_offset_deg < -10.5
+    asym = gait_fit.fit(load_user_gait_csv(DATA / "asym.csv"))
+    assert asym.swing_fraction > 0.75                 # stance 55 %: swing ≈ 0.82 × stance, not the thesis' 0.6
+    assert asym.min_swing_s < asym.swing_s < asym.max_swing_s
+    fast = gait_fit.fit(load_user_gait_csv(DATA / "cadence-1.25.csv"))
+    assert fast.max_swing_s < 0.45
+
+
+def test_kinematic_check_sees_the_offset_gait_and_the_fit_repairs_it():
+    f = gait_fit.fit(load_user_gait_csv(DATA / "young-offsets.csv"))
+    assert f.clearance_unfitted["strides_touching"] >= 3      # unfitted: the toe meets the ground in swing
+    assert f.clearance["strides_touching"] == 0
+    assert f.clearance["clearance_m"] > 0.005
+    assert gait_fit.warnings(f) == []
+
+
+def test_unwalkable_gait_is_named_with_the_reason():
+    d = gf.head(gf.transform(gf.from_model(strides=6), gf.Variant(swing_hip_drop_m=0.09)), 4)
+    with tempfile.TemporaryDirectory() as tmp:
+        csv = gf.write_csv(d, Path(tmp) / "low.csv")
+        from services.acquisition.gait_cmd import check
+
+        r = check(Config({}), csv, seconds=0)
+    assert not r["walks_cleanly"]
+    w = " ".join(r["warnings"])
+    assert "hip drops to" in w and "the leg needs" in w
+
+
+def test_apply_fit_keeps_what_the_user_set():
+    cfg = Config({})
+    cfg.update({"minjerk.swing_fraction": 0.6001, "leg.shank_length_m": 0.45})
+    res = gait_fit.apply_fit(cfg, DATA / "asym.csv")
+    assert cfg["minjerk.swing_fraction"] == 0.6001 and cfg["leg.shank_length_m"] == 0.45
+    assert "minjerk.swing_fraction" in res["kept"] and "gait.thigh_offset_deg" in res["applied"]
+    off = Config({})
+    off.set("gait.fit", False)
+    assert gait_fit.apply_fit(off, DATA / "asym.csv")["applied"] == {}
+    assert off["minjerk.swing_fraction"] == 0.6
+
+
+@pytest.mark.parametrize("name", HARD)
+def test_fitted_baseline_walks_each_hard_gait_cleanly(name):
+    from services.acquisition.calibrate_trips import run_minjerk
+
+    r = run_minjerk(_cfg(DATA / f"{name}.csv"), 10.0 / 60.0)
+    assert r["swings"] >= 7
+    assert r["tripped_swings"] == 0, r
+    assert 0.0 <= r["landing_knee_median_deg"] <= 4.0, r
+
+
+@pytest.mark.parametrize("name", ["young-offsets", "asym"])
+def test_unfitted_baseline_trips_on_them(name):
+    """The regression this guards against: without the fit these gaits trip on (nearly) every swing."""
+    from services.acquisition.calibrate_trips import run_minjerk
+
+    r = run_minjerk(_cfg(DATA / f"{name}.csv", fit=False), 10.0 / 60.0)
+    assert r["trip_rate"] > 0.5, r
+
+
+def _sim_ekf_rmse(csv, seconds=8.0):
+    from services.acquisition.simulate_cmd import simulate
+    from services.common import mcap_io
+    from services.estimation import offline
+
+    cfg = _cfg(csv)
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "s.mcap"
+        simulate(cfg, seconds / 60.0, p, progress=False)
+        s = offline.extract_samples(mcap_io.read_messages(p, topics=offline.INPUT_TOPICS))
+    return offline.rmse_samples(offline.run_samples(s, cfg), s)[0]
+
+
+@pytest.mark.parametrize("name", ["young-rt", "young-offsets", "older-offsets", "asym"])
+def test_ekf_heel_toe_rmse_on_hard_gaits(name):
+    assert _sim_ekf_rmse(DATA / f"{name}.csv") <= 10.0
+
+
+def test_gravity_tracker_follows_a_rotating_frame():
+    from services.estimation.tilt import GravityTracker
+
+    tr = GravityTracker(0.5)
+    w = 1.5                                             # rad/s about y
+    for i in range(3000):
+        t = i * 1e-3
+        a = 0.6 * w * t                                  # the frame's pitch
+        g = [-9.81 * math.sin(a), 0.0, 9.81 * math.cos(a)]
+        wob = 3.0 * math.sin(2 * math.pi * 1.0 * t)      # a zero-mean linear acceleration
+        tr.update((0.0, 0.6 * w, 0.0), (g[0] + wob, 0.0, g[2]), 1e-3)
+    est = tr.accel()
+    ang = math.degrees(math.acos(sum(x * y for x, y in zip(est, g)) / (math.hypot(*est) * 9.81)))
+    assert ang < 6.0                                     # the frame turned by 155° meanwhile
+
+
+def test_training_swings_exclude_trips():
+    from services.common.errors import UserError
+    from services.prediction.dataset import SwingData, training_swings
+
+    def sw(i, trip):
+        return SwingData(np.arange(3.0), np.zeros(3), np.zeros(3), i, "minjerk", "truth", 0.0, 0.4, trip)
+
+    kept, n = training_swings([sw(0, False), sw(1, True), sw(2, False)])
+    assert [s.swing for s in kept] == [0, 2] and n == 1
+    with pytest.raises(UserError, match="tripped"):
+        training_swings([sw(0, True), sw(1, True), sw(2, False)])
