@@ -12,11 +12,12 @@ user-gait CSV (:func:`services.acquisition.user_gait_csv.load_user_gait_csv`) :f
   the offset fitted, 0 of 18).
 * **leg lengths** (``leg.thigh_length_m``, ``leg.shank_length_m``): the stance hip height at
   single-support mid-stance over the flat-footed leg with ``rig.midstance_knee_deg`` of flexion at the
-  (corrected) thigh angle; both segments scale together, within ±15 %.  The rig's one-constant fitting
+  (corrected) thigh angle; both segments scale together, within ±15 %, when the difference exceeds 5 %.  The rig's one-constant fitting
   (``RigSimulator.hip_fit_offset_m``) takes up what remains.
 * **swing timing** (``minjerk.swing_fraction``, ``min_swing_s``, ``max_swing_s``, ``default_swing_s``):
-  the thesis' rule is "swing = 60 % of the previous stance", which is the default user's own ratio
-  only by luck (0.67 measured); the median of the user's swing/stance ratios is used, and the planned
+  the thesis' rule is "swing = 60 % of the previous stance", i.e. 0.9 × the reference walker's own
+  swing/stance ratio (0.667); 0.9 × the median of *this user's* ratios is used (a 55 % stance makes it
+  0.74, and with 0.6 the knee was extended 0.13 s before the user's swing ended: scuffs on 18 of 18), and the planned
   swing is kept within the user's own swing range (so a trip, which lengthens the rig's stance, cannot
   lengthen the next planned swing beyond what the user does).
 * **minimum-jerk targets** the thesis states as the able-bodied reference (knee 65° at 25 % of swing,
@@ -45,6 +46,8 @@ from services.acquisition.gait_model import DEFAULT_GAIT_PATH
 CLEARANCE_M = 0.010          # the toe/heel should stay this far above the ground before the landing window
 KNEE_PEAK_MAX_DEG = 75.0
 LANDING_WINDOW_FRAC = 0.75
+LEG_SCALE_TOL = 0.05
+SWING_OF_USER = 0.9          # planned swing / the user's swing (thesis: 0.6 × stance = 0.9 × 0.667 × stance)
 
 
 def reference_thigh_mean_deg() -> float:
@@ -195,9 +198,14 @@ def fit(data: dict[str, np.ndarray], cfg=None) -> Fit:
     ss = np.concatenate([np.arange(len(t))[_single_support(st, i)] for i in range(len(st.start))])
     reach = -model.planar(th_rad[ss], 0.0, k, k - th_rad[ss])["heel"][:, 2]
     scale = float(np.median((hip[ss] - lp.ankle_height_m) / (reach - lp.ankle_height_m)))
-    scale = float(np.clip(scale, 0.85, 1.15)) if abs(scale - 1.0) > 0.01 else 1.0
+    # Only a clearly different body (> 5 %): a few per cent are within what the recording's angle offsets put
+    # into a derived hip height, and the rig's one-constant fitting takes those up.  (Scaling by 0.976 for
+    # young-offsets lowered the fitted hip by 9 mm and the toe scuffed right after toe-off on 5 of 18 swings.)
+    scale = float(np.clip(scale, 0.85, 1.15)) if abs(scale - 1.0) > LEG_SCALE_TOL else 1.0
     ratio = st.swing_s / st.stance_s
-    frac = float(np.clip(np.median(ratio), 0.3, 1.0))
+    # The thesis' 60 % of stance is 0.9 × the reference walker's own swing/stance ratio (0.667): the baseline
+    # lands a little before the user's heel strike.  Keep that proportion for this user.
+    frac = float(np.clip(SWING_OF_USER * np.median(ratio), 0.3, 1.0))
     lo = float(np.clip(0.85 * np.min(st.swing_s), 0.1, 0.5))
     hi = float(np.clip(1.15 * np.max(st.swing_s), max(lo + 0.05, 0.3), 1.5))
     default_sw = float(np.clip(np.median(st.swing_s), 0.2, 0.8))
