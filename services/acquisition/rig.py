@@ -95,7 +95,7 @@ from services.acquisition.trip_elicitation import NO_DROP, HipDrop, TripElicitat
 from services.common.knobs import Configurable, knob
 from services.common.leg_model import LegModel, LegParams
 from services.common.urdf import link_indices, write_leg_urdf
-from services.planning.safety import CommandLimiter
+from services.common.safety import CommandLimiter
 
 DT = 1.0 / RIG_HZ
 G = 9.81

@@ -30,7 +30,7 @@ from services.acquisition.trip_elicitation import ElicitationParams, TripElicita
 from services.acquisition.user_gait_csv import CsvGait
 from services.common.errors import UserError
 from services.common.leg_model import LegParams, rot_to_quat
-from services.planning.safety import CommandLimiter
+from services.common.safety import CommandLimiter
 
 R2D = 180.0 / math.pi
 Command = Callable[[float], tuple]      # swing time (s) → knee, knee rate, ankle, ankle rate (rad, rad/s)

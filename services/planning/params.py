@@ -1,6 +1,6 @@
 """Configuration keys of the planning service: minimum-jerk baseline, command limits, reactive planner.
 
-Joint limits (``planner.limits.*``) are enforced by :class:`services.planning.safety.CommandLimiter`
+Joint limits (``planner.limits.*``) are enforced by :class:`services.common.safety.CommandLimiter`
 on every command the rig applies.  Their defaults are plausible for a powered knee-and-ankle
 prosthesis like the paper's (Thatte 2019): the knee's range of motion 0–120° flexion and the
 ankle's −30° plantarflexion to +25° dorsiflexion cover level-ground swing (peak knee flexion

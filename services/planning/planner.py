@@ -39,7 +39,7 @@ from services.common.leg_model import LegParams, foot_heights, foot_heights_grad
 from services.planning.ik_bounds import JointBoundSet, clip_intervals, joint_bounds
 from services.planning.minjerk import MinJerkParams, MinJerkPlanner, SwingPlan
 from services.planning.regions import RegionPath, apply_buffer, choose_path
-from services.planning.safety import JointLimits, limits_from_config
+from services.common.safety import JointLimits, limits_from_config
 from services.planning.spline import PiecewiseQuintic
 from services.common.qp import SolverPool
 from services.planning.spline_qp import (SLACK_TOL, AngleBounds, BoundaryConditions, HeelFirst, LinearClearance,

@@ -35,7 +35,7 @@ import numpy as np
 from services.common.leg_model import LegParams
 from services.planning.minjerk import MinJerkParams, MinJerkPlanner
 from services.planning.planner import PlannerParams, SwingPlanner
-from services.planning.safety import JointLimits
+from services.common.safety import JointLimits
 from services.planning.scenarios import (TOE_OFF_ANKLE, TOE_OFF_ANKLE_VEL, TOE_OFF_KNEE, TOE_OFF_KNEE_VEL,
                                          synthetic_swing)
 

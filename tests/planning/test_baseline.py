@@ -7,7 +7,7 @@ import pytest
 
 from schemas.messages import Spline
 from services.planning.minjerk import MinJerkParams, MinJerkPlanner
-from services.planning.safety import CommandLimiter, JointLimits
+from services.common.safety import CommandLimiter, JointLimits
 from services.planning.spline import PiecewiseQuintic, quintic_boundary
 
 D = math.radians
