@@ -69,7 +69,7 @@ def run_gait(name: str, csv: Path, out: Path, args, say) -> dict:
         return row
     from services.analysis import metrics
     from services.analysis.analyze_cmd import load_sessions
-    from services.analysis.experiment_cmd import _simulate, _train_gp
+    from services.analysis.protocol import fit_gp as _train_gp, simulate_session as _simulate
 
     d = out / name
     d.mkdir(parents=True, exist_ok=True)

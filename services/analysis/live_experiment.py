@@ -183,7 +183,7 @@ def live_health(path: str | Path, period_s: float = 0.01) -> dict:
 def live_experiment(cfg, out_dir: str | Path, *, minutes: float = 3.0, train_minutes: float = 1.0, seed: int = 0,
                     user_gait: str | None = None, progress: bool = True, say=_say) -> dict:
     """Run the protocol live (see the module docstring); writes DIR/summary.json and returns it."""
-    from services.analysis import experiment_cmd
+    from services.analysis.protocol import fit_gp
     from services.analysis.analyze_cmd import analyze_files
 
     if not (minutes > 0 and train_minutes > 0):
@@ -208,7 +208,7 @@ def live_experiment(cfg, out_dir: str | Path, *, minutes: float = 3.0, train_min
     # the GP learns are the user's, not an estimator's start-up transient
     tcfg = cfg.copy()
     tcfg.set("gp.pose_source", "truth")
-    gp = experiment_cmd._train_gp(tcfg, [training], model)
+    gp = fit_gp(tcfg, [training], model)
     timing["gp_s"] = time.perf_counter() - t
     t = time.perf_counter()
     say(f"3/4 trial: {minutes:g} min, ab, trip elicitation on every swing, live → {trial}")

@@ -22,16 +22,18 @@ def add_arguments(p) -> None:
     p.add_argument("--json", action="store_true", help="print the fit summary as JSON")
 
 
-def run(args, cfg) -> int:
-    out = Path(args.out)
+def train(recordings, out, cfg, source: str | None = None) -> dict:
+    """Fit the hip predictor on the swings of ``recordings`` (never tripped ones) and save it to ``out``;
+    returns the fit's summary (what ``--json`` prints).  ``source``: the pose topic (default ``gp.pose_source``)."""
+    out = Path(out)
     if not out.parent.exists():
         raise UserError(f"--out {out}: directory {out.parent} does not exist")
-    source = args.source or cfg["gp.pose_source"]
-    swings = [s for p in progress.each_file(args.recordings, "reading swings")
+    source = source or cfg["gp.pose_source"]
+    swings = [s for p in progress.each_file(recordings, "reading swings")
               for s in load_swings([p], source, cfg["gp.min_swing_samples"])]
     swings, n_tripped = training_swings(swings)      # never train on tripped swings (issue 14)
     if len(swings) < 2:
-        raise UserError(f"{', '.join(map(str, args.recordings))}: found {len(swings)} complete swing(s) "
+        raise UserError(f"{', '.join(map(str, recordings))}: found {len(swings)} complete swing(s) "
                         f"(toe_off → heel_strike/toe_strike with ≥ {cfg['gp.min_swing_samples']} pose samples); "
                         "need at least 2")
     t0 = time.perf_counter()
@@ -48,16 +50,22 @@ def run(args, cfg) -> int:
     pred.info["source"] = swings[0].source
     pred.info["trip_swings"] = sum(s.trip for s in swings)
     pred.info["excluded_trip_swings"] = n_tripped
-    model_file.save(out, pred, recordings=[str(r) for r in args.recordings])
-    summary = {"model": str(out), "swings": len(swings), "samples": pred.info["samples"],
-               "source": swings[0].source, "trip_swings": pred.info["trip_swings"], "train_s": round(elapsed, 2),
-               "thigh_angle": _summ(pred.thigh, "rad"), "hip_height": _summ(pred.height, "m")}
+    model_file.save(out, pred, recordings=[str(r) for r in recordings])
+    return {"model": str(out), "swings": len(swings), "samples": pred.info["samples"],
+            "source": swings[0].source, "trip_swings": pred.info["trip_swings"],
+            "excluded_trip_swings": n_tripped, "train_s": round(elapsed, 2),
+            "recordings": len(recordings), "thigh_angle": _summ(pred.thigh, "rad"),
+            "hip_height": _summ(pred.height, "m")}
+
+
+def run(args, cfg) -> int:
+    summary = train(args.recordings, args.out, cfg, args.source)
     if args.json:
         print(json.dumps(summary, indent=1))
     else:
-        print(f"trained on {len(swings)} swings ({summary['samples']} samples, {swings[0].source}/leg, "
-              f"{summary['trip_swings']} with trips) from {len(args.recordings)} recording(s) "
-              f"in {elapsed:.1f} s -> {out}")
+        print(f"trained on {summary['swings']} swings ({summary['samples']} samples, {summary['source']}/leg, "
+              f"{summary['trip_swings']} with trips) from {summary['recordings']} recording(s) "
+              f"in {summary['train_s']:.1f} s -> {summary['model']}")
         for k in ("thigh_angle", "hip_height"):
             s = summary[k]
             print(f"  {k:<12} FITC lengthscale {s['lengthscale_s']:.3f} s, noise std {s['noise_std']:.4g}; "
