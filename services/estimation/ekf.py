@@ -526,11 +526,13 @@ class LegEKF:
         toe_active = self.stance and (t - self.stance_onset_t) >= pr.toe_delay_s - 1e-9
         if toe_active and not self.anchored_this_stance:
             self.anchored_this_stance = True
-            # issue 14: the foot is flat 200 ms into stance, so the thigh pitch is knee − ankle.  Diverged, or
-            # tilted more than 15° from that (a start from one accelerometer sample taken under acceleration):
+            # issue 14: the foot is flat 200 ms into stance, so the thigh pitch is knee − ankle.  Diverged, or (first
+            # anchor) tilted more than 15° from that (a start from one accelerometer sample taken under acceleration):
             # start again from it (else from the tracked gravity).
-            q_flat = foot_flat_quat(self.model, knee, ankle) if joints_ok else None
-            if self.diverged or pitch_error_deg(self.model, self.x[0:4], q_flat) > 15.0:
+            # Checked at the first anchor of a session only; later a divergence (300 gated LIDAR samples) decides.
+            first, self.tilt.started = not self.tilt.started, True
+            q_flat = foot_flat_quat(self.model, knee, ankle) if joints_ok and (first or self.diverged) else None
+            if self.diverged or (first and pitch_error_deg(self.model, self.x[0:4], q_flat) > 15.0):
                 C["reinits"] += 1
                 if q_flat is not None:
                     self.reset(q=q_flat)

@@ -13,7 +13,7 @@ Over a stride the hip's mean acceleration is nearly zero, so the accelerometer's
 the *current* IMU frame by rotating the running mean with the gyro, is gravity: a first-order average
 with time constant ``tau_s`` (about a stride), rotated each step by the measured rate.  The EKF uses it
 in place of the single sample whenever it (re-)initialises once the average has run for ``tau_s``, and
-at a stance anchor (200 ms into stance, the foot flat) the EKF compares its tilt with the foot-flat pose,
+at the session's first stance anchor (200 ms into stance, the foot flat) the EKF compares its tilt with the foot-flat pose,
 thigh pitch = knee − ankle (:func:`foot_flat_quat`), and re-initialises from that pose when the two differ
 by more than 15° (a start from one bad sample would otherwise be caught only once the LIDAR had been gated
 for 300 samples, a stride later).  Measured on an 8 s walk of the example gait: the first swing's
@@ -47,12 +47,13 @@ def pitch_error_deg(model, q, q_ref) -> float:
 class GravityTracker:
     """Running mean of the specific force in the IMU frame, rotated with the gyro.  Pure, O(1) per step."""
 
-    __slots__ = ("tau", "g", "age")
+    __slots__ = ("tau", "g", "age", "started")
 
     def __init__(self, tau_s: float = 1.0):
         self.tau = float(tau_s)
         self.g: list[float] | None = None
         self.age = 0.0
+        self.started = False      # the EKF's first stance anchor has been checked against the foot-flat pose
 
     def update(self, gyro, accel, dt: float) -> None:
         a0, a1, a2 = accel
