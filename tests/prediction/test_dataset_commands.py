@@ -66,8 +66,10 @@ def test_train_and_eval_commands(recordings, capsys):
     rc = cli.main(["train-gp", str(train), "--out", str(model), "--set", "gp.n_inducing=12", "--json"])
     assert rc == 0
     summary = json.loads(capsys.readouterr().out)
-    assert summary["swings"] == 12 and summary["trip_swings"] == 6 and summary["source"] == "truth"
+    # issue 14: the 6 tripped swings of the 12 are not trained on
+    assert summary["swings"] == 6 and summary["trip_swings"] == 0 and summary["source"] == "truth"
     pred = model_file.load(model)
+    assert pred.info["excluded_trip_swings"] == 6
     assert pred.n_inducing == 12 and pred.info["provenance"]["recordings"] == [str(train)]
     assert cli.main(["eval-gp", "--model", str(model), str(test), "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
