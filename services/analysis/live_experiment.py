@@ -37,6 +37,7 @@ import numpy as np
 from services.common.errors import UserError
 
 GOOD = ("ok", "soft", "reused")
+ALL_SERVICES = "acquisition,estimation,prediction,planning,recorder,dashboard"      # what ``up`` starts
 
 
 def _say(msg: str) -> None:
@@ -48,9 +49,22 @@ def _walk(state: Path, minutes: float, sets: list[str], services: str | None, pr
     from services.lab.child import LabChild
     from services.lab.supervisor import descendants
 
+    want = set((services or ALL_SERVICES).split(","))
     with LabChild(state, services=services, port=_free_port(), router_port=_free_port(), sets=sets,
-                  max_s=minutes * 60 + 600) as lab:
+                  max_s=minutes * 60 + 900) as lab:
+        # the dashboard is announced first; the control services start once a GP model is ready
+        deadline = time.monotonic() + 300
         kids = _named_children(lab.pid, descendants)
+        while not want <= set(kids) and time.monotonic() < deadline:
+            if lab.proc.poll() is not None:
+                raise UserError(f"the live lab stopped early (exit {lab.proc.returncode}); its output ends:\n"
+                                f"{lab.output()}")
+            time.sleep(0.5)
+            kids = _named_children(lab.pid, descendants)
+        if not want <= set(kids):
+            raise UserError(f"the live lab did not start {', '.join(sorted(want - set(kids)))} within 300 s; "
+                            f"its output ends:\n{lab.output()}")
+        time.sleep(2.0)                 # the services' first heartbeats and subscriptions
         c0 = {n: _cpu_s(p) for n, p in kids.items()}
         t0 = time.monotonic()
         t_end = t0 + minutes * 60
