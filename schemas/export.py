@@ -33,7 +33,7 @@ OUT = Path(__file__).parent / "jsonschema"
 
 _BASE = [m.Imu, m.Lidar, m.Joints, m.Load, m.GaitEvent, m.TruthLeg, m.TruthTrip, m.EstimateLeg,
          m.PredictHip, m.PlanTrajectory, m.PlanBounds, m.ParamSet, m.ParamState, m.Status, m.RecorderState,
-         m.RawJson, fg.SceneUpdate, fg.FrameTransforms, fg.Log, fg.VizJoints]
+         m.RawJson, m.AuditEntry, fg.SceneUpdate, fg.FrameTransforms, fg.Log, fg.VizJoints]
 
 
 def _exported() -> list[type]:

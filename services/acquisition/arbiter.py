@@ -69,7 +69,7 @@ class CommandArbiter:
         except (ValueError, TypeError) as e:
             self.n_bad_plans += 1
             return f"bad plan for swing {msg.swing}: {e}"[:300]
-        if not (np.all(np.isfinite(s.k)) and np.all(np.isfinite(s.a))):
+        if not all(np.all(np.isfinite(x)) for x in (s.k, s.kv, s.a, s.av)):
             self.n_bad_plans += 1
             return f"bad plan for swing {msg.swing}: not finite"
         self.plan, self.plan_t, self.plan_swing = s, float(msg.t), msg.swing

@@ -140,10 +140,21 @@ class LabPlan:
         write_private(path, to_toml(values))
         return path
 
-    def env(self) -> dict[str, str]:
+    def env(self, service: str | None = None) -> dict[str, str]:
+        """A child's environment: the state folder, and only the secret it needs (least privilege,
+        deploy/SECURITY.md): the dashboard signs for every service, so it holds the lab secret; a
+        service holds its own derived request key; the router and the GP training hold neither."""
+        from services.common.auth import SECRET_FILE_ENV, SERVICE_KEY_ENV, SERVICE_KEY_FILE_ENV, STATE_ENV, service_key
+
         e = dict(os.environ)
         e.pop("NOTIFY_SOCKET", None)      # readiness is up's to tell, not a child's
-        e[SECRET_ENV] = self.lab_secret
+        for k in (SECRET_ENV, SECRET_FILE_ENV, SERVICE_KEY_ENV, SERVICE_KEY_FILE_ENV):
+            e.pop(k, None)
+        e[STATE_ENV] = str(self.state)
+        if service == "dashboard":
+            e[SECRET_ENV] = self.lab_secret
+        elif service is not None:
+            e[SERVICE_KEY_ENV] = service_key(self.lab_secret.encode(), service).hex()
         e.setdefault("PYTHONUNBUFFERED", "1")
         return e
 
@@ -155,10 +166,8 @@ class LabPlan:
     def specs(self):
         from services.lab.supervisor import ChildSpec
 
-        env = self.env()
-
-        def spec(name: str, argv: list[str], **kw) -> ChildSpec:
-            return ChildSpec(name, argv, env=env, priority=self.priority(name), **kw)
+        def spec(name: str, argv: list[str], service: str | None = None, **kw) -> ChildSpec:
+            return ChildSpec(name, argv, env=self.env(service), priority=self.priority(name), **kw)
 
         router = [sys.executable, "-m", "services.lab.router"]
         if self.security == "lab":
@@ -173,6 +182,6 @@ class LabPlan:
         for child, service, rig in self.children():
             # the first start trains the GP model before the control loop runs, with the CPU to itself
             out.append(spec(child, [sys.executable, "-m", "services.cli", "service", service,
-                                    "--config", str(self.child_config(child, rig))],
+                                    "--config", str(self.child_config(child, rig))], service=service,
                             deferred=self.gp_train and service in PER_RIG))
         return out
