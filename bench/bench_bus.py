@@ -76,9 +76,9 @@ def codec_costs(n: int = 2000) -> dict:
 
 
 def _cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        parts = f.read().rsplit(")", 1)[1].split()
-    return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
+    from services.lab.supervisor import cpu_seconds
+
+    return cpu_seconds(pid) or 0.0
 
 
 # ---------------------------------------------------------------- child roles

@@ -391,12 +391,9 @@ def _gp_model(tmp: Path) -> Path:
 
 
 def _cpu_s(pid: int) -> float | None:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return None
+    from services.lab.supervisor import cpu_seconds
+
+    return cpu_seconds(pid)
 
 
 def _children(up_pid: int) -> dict[str, int]:

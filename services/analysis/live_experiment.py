@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -47,7 +46,7 @@ def _say(msg: str) -> None:
 def _walk(state: Path, minutes: float, sets: list[str], services: str | None, progress: bool) -> dict[str, float]:
     """One live session of ``minutes`` after the lab is ready; returns each service's CPU % over it."""
     from services.lab.child import LabChild
-    from services.lab.supervisor import descendants
+    from services.lab.supervisor import cpu_seconds as _cpu_s, descendants
 
     want = set((services or ALL_SERVICES).split(","))
     with LabChild(state, services=services, port=_free_port(), router_port=_free_port(), sets=sets,
@@ -98,15 +97,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _cpu_s(pid: int) -> float | None:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            parts = f.read().rsplit(")", 1)[1].split()
-        return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return None
 
 
 def _named_children(pid: int, descendants) -> dict[str, int]:

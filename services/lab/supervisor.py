@@ -318,6 +318,16 @@ def process_group_members(pgid: int) -> list[int]:
     return [pid for pid, fields in _proc_stats() if int(fields[2]) == pgid]
 
 
+def cpu_seconds(pid: int) -> float | None:
+    """CPU time (user + system, s) a live process has used so far (from /proc); None if it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def descendants(pid: int) -> list[int]:
     """Every live descendant of ``pid`` (from /proc)."""
     children: dict[int, list[int]] = {}
