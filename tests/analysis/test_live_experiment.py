@@ -36,6 +36,9 @@ def test_both_sessions_are_recorded_by_the_recorder_and_complete(live_run):
     keys = {k.split("/", 2)[2] for k in info.counts}
     assert {"sensors/batch", "estimate/batch", "truth/batch", "plan/trajectory", "predict/hip",
             "gait/events"} <= keys
+    # the estimator answered (nearly) every sensor batch: the recorder and the estimator start together
+    n = {k.split("/", 2)[2]: c for k, c in info.counts.items()}
+    assert n["estimate/batch"] >= 0.98 * n["sensors/batch"], n
     assert (out / "gp-model.npz").exists() or doc["experiment"]["gp"].get("model")
 
 
@@ -52,6 +55,8 @@ def test_the_live_health_says_the_reactive_planner_steered(live_run):
     lv = doc["live"]
     assert lv["reactive_plans"] > 50
     assert lv["good_fraction"] >= 0.9, lv
-    assert lv["estimator"]["backlog_max_batches"] <= 2, lv["estimator"]
-    assert lv["estimation_hop_ms"]["n"] > 1000
+    # the estimator keeps up: every sensor batch answered, the queue bounded (one batch = 10 ms of frames;
+    # before the batches it grew without bound, by seconds)
+    assert lv["estimator"]["backlog_max_batches"] <= 10, lv["estimator"]
+    assert lv["estimation_hop_ms"]["n"] > 1000 and lv["estimation_hop_ms"]["p50"] < 50, lv["estimation_hop_ms"]
     assert set(lv["cpu_percent"]) >= {"router", "acquisition", "estimation", "prediction", "planning", "recorder"}

@@ -4,10 +4,10 @@ well-formed plans with absurd coefficients, for the swing in progress, against t
 The real ``acquisition`` service (pybullet rig, 1 kHz, reactive controller, so it takes every fresh
 plan) on a loopback router; the test plays the planner: at each toe-off it publishes, every 5 ms
 of the swing, plans whose splines reach ±1e6 deg (finite: taken, then clamped by the command
-limiter), or have an infinite velocity (a 1e-12 s segment: the rig's plan check looks at angles
-only, so the limiter must refuse those commands).  The rig's
+limiter), or have an infinite velocity (a 1e-12 s segment, refused by the rig's plan check, which
+looks at angles and velocities).  The rig's
 measured joints must stay within the limiter's limits (a small allowance for the PD loop) and be
-finite; the rig's counters must show that the plans were taken, clamped and the commands refused.
+finite; the rig's counters must show that the plans were taken and clamped, or refused.
 """
 from __future__ import annotations
 
@@ -127,9 +127,10 @@ def test_the_command_limiter_holds_against_absurd_plans(tmp_path):
     c = status[-1].counters
     assert c.get("plans", 0) > 0, f"no hostile plan was taken: {c}"
     assert c.get("limiter.clamped", 0) > 0, f"the limiter never clamped the ±1e6 deg plans: {c}"
-    # the arbiter checks a plan's angles for finiteness, not its velocities: the infinite velocity
-    # reaches the limiter, which refuses the command and holds the last safe one
-    assert c.get("limiter.rejected", 0) > 0, f"no infinite-velocity command reached the limiter: {c}"
+    # the arbiter checks a plan's angles and velocities for finiteness: an infinite-velocity plan is
+    # refused before it is followed (a non-finite command that got past it would be the limiter's to
+    # refuse: tests/planning/test_baseline.py); none is followed
+    assert c.get("bad_plans", 0) >= 10, f"the infinite-velocity plans were not refused: {c}"
     assert frames
     for t, knee, ankle in frames:
         assert math.isfinite(knee) and math.isfinite(ankle), t
