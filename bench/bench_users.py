@@ -1,9 +1,10 @@
 """The experiment protocol on every gait of the family (issue 14): does the system hold for users it was not tuned on?
 
     .venv/bin/python -m bench.bench_users [--gaits NAME ...] [--minutes 1] [--training-min 1] [--trials 1]
-                                          [--baseline-min 1] [--seed 7] [--out DIR] [--no-trials]
+                                          [--baseline-min 1] [--seed 7] [--out DIR] [--no-trials] [--data DIR]
 
-Per gait (:mod:`services.acquisition.gait_family`; members needing ``../shared/data`` are skipped without it):
+Per gait (:mod:`services.acquisition.gait_family`; members derived from the reference data are skipped unless
+``--data DIR`` names that folder):
 
 1. its CSV is written to ``DIR/<name>.csv`` and the rig fitted to it (:func:`services.acquisition.gait_fit.apply_fit`,
    as ``simulate`` and ``experiment`` do);
@@ -16,7 +17,7 @@ Per gait (:mod:`services.acquisition.gait_family`; members needing ``../shared/d
    statuses; and the median peak swing knee flexion per controller, from truth.
 
 Writes ``DIR/users.json`` and ``DIR/users.md`` (the table) and prints the table.  Heavy: run it through
-``../shared/tools/one-at-a-time``.
+the machine's one-heavy-job queue (``one-at-a-time``).
 """
 from __future__ import annotations
 
@@ -143,6 +144,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="bench_users_out")
     ap.add_argument("--no-trials", action="store_true", help="only the fit and the baseline walk")
     ap.add_argument("--set", action="append", default=[], help="key=value for every run")
+    ap.add_argument("--data", default=None, metavar="DIR",
+                    help=f"the reference data folder (holding {gf.NONAN_FILE}) for the members derived from it")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -155,9 +158,9 @@ def main(argv=None) -> int:
             csv = Path(name)
             name = csv.stem
         else:
-            d = gf.build(members[name], seed=args.seed)
+            d = gf.build(members[name], seed=args.seed, data_dir=args.data)
             if d is None:
-                say(f"{name}: skipped (needs {gf.NONAN})")
+                say(f"{name}: skipped (needs --data DIR with {gf.NONAN_FILE})")
                 continue
             csv = gf.write_csv(d, out / f"{name}.csv")
         say(f"{name}:")

@@ -4,18 +4,25 @@ Every member is a user-gait CSV table (ARCHITECTURE.md: ``time_s, thigh_angle_de
 stance``) built from what this machine has:
 
 * the calibrated default user (:class:`~services.acquisition.gait_model.GaitModel`), sampled;
-* the NONAN young adult of ``../shared/data/gait/nonan_healthy_young.csv``, derived exactly as
-  ``user_gait_example.csv`` was (``../shared/data/README.md``), for the right *or the left* leg
-  (:func:`derive_nonan`);
+* the NONAN young adult of ``gait/nonan_healthy_young.csv`` in the reference data folder (outside the
+  project; given as ``--data DIR``), derived exactly as that folder's ``gait/user_gait_example.csv`` was
+  (its README), for the right *or the left* leg (:func:`derive_nonan`);
 
 each then re-timed (cadence), offset and scaled (thigh offset and range, hip-height excursion) and
-made asymmetric (a shorter prosthesis-side stance, the hip lower in that side's swing) by
-:func:`transform`.  :func:`family` lists the members the bench runs (``bench/bench_users.py``).
+made asymmetric (a shorter prosthesis-side stance, the hip lower in that side's swing, at mid- or late
+swing) by :func:`transform`.  :func:`members` lists the members the bench runs (``bench/bench_users.py``).
 
-The shared data never go into the project: ``python -m services.acquisition.gait_family --tests``
-writes *test-sized* derived gaits (a few strides, numbers only) for the family's extremes into
-``tests/acquisition/data/`` when ``../shared/data`` is present; otherwise the family is made from
-the default user alone.
+**Held-out members** (``Member.held_out``, issue 22): the failure signature of two real walkers' gaits
+that the baseline of issue 14 tripped on — late-swing thigh flexion limited to +24…29°, the hip
+1.5–3 cm below the straight-leg (mid-stance) height at 55–75 % of swing, stance 60–61 %,
+0.95–1.12 strides/s, hip excursion 3.5–8 cm (:func:`signature` measures these).  Nothing is tuned on
+them (the baseline search runs per user on that user's own strides; the defaults and the bench's
+choices are made on the other members); they are reported separately.
+
+The reference data never go into the project:
+``python -m services.acquisition.gait_family --data DIR --tests`` writes *test-sized* derived gaits (a few
+strides, numbers only) for the family's extremes into ``tests/acquisition/data/``; without ``--data``
+only the members made from the default user are built.
 """
 from __future__ import annotations
 
@@ -26,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-SHARED = Path(__file__).resolve().parents[3] / "shared" / "data" / "gait"
-NONAN = SHARED / "nonan_healthy_young.csv"
+NONAN_FILE = Path("gait") / "nonan_healthy_young.csv"     # inside the reference data folder (--data DIR)
+EXAMPLE_FILE = Path("gait") / "user_gait_example.csv"
 TEST_DATA = Path(__file__).resolve().parents[2] / "tests" / "acquisition" / "data"
 OUT_HZ = 200.0
 
@@ -42,7 +49,15 @@ def _lowpass(x: np.ndarray, fs: float, fc: float = 8.0) -> np.ndarray:
     return filtfilt(b, a, x)
 
 
-def derive_nonan(path: str | Path = NONAN, leg: str = "rt", thigh_offset_deg: float = 0.0,
+def nonan_path(data_dir: str | Path | None) -> Path | None:
+    """The NONAN file in the reference data folder ``data_dir``, or None when it is not given or not there."""
+    if not data_dir:
+        return None
+    p = Path(data_dir) / NONAN_FILE
+    return p if p.exists() else None
+
+
+def derive_nonan(path: str | Path, leg: str = "rt", thigh_offset_deg: float = 0.0,
                  shank_offset_deg: float = 0.0) -> dict[str, np.ndarray]:
     """The user-gait columns of one leg of the NONAN file, derived as ``user_gait_example.csv`` was.
 
@@ -106,7 +121,8 @@ class Variant:
     thigh_scale: float = 1.0        # thigh excursion about its mean
     hip_scale: float = 1.0          # hip-height excursion about its median
     stance_frac: float | None = None  # prosthesis-side stance fraction (asymmetry); None = as recorded
-    swing_hip_drop_m: float = 0.0   # the hip lower by this at mid-swing of the prosthesis side (asymmetry)
+    swing_hip_drop_m: float = 0.0   # the hip lower by this in the prosthesis side's swing (asymmetry)
+    swing_hip_drop_at: float = 0.5  # ... deepest at this fraction of that swing (0.5: mid-swing)
 
     def label(self) -> str:
         parts = []
@@ -121,7 +137,8 @@ class Variant:
         if self.stance_frac is not None:
             parts.append(f"stance {self.stance_frac:g}")
         if self.swing_hip_drop_m:
-            parts.append(f"swing hip −{100 * self.swing_hip_drop_m:g} cm")
+            parts.append(f"swing hip −{100 * self.swing_hip_drop_m:g} cm"
+                         + (f" at {100 * self.swing_hip_drop_at:g}%" if self.swing_hip_drop_at != 0.5 else ""))
         return ", ".join(parts) or "as recorded"
 
 
@@ -162,7 +179,11 @@ def transform(data: dict[str, np.ndarray], v: Variant) -> dict[str, np.ndarray]:
         hpi = hp_med + v.hip_scale * (hpi - hp_med)
         if v.swing_hip_drop_m:
             us = np.clip((u - sf) / (1 - sf), 0.0, 1.0)
-            hpi = hpi - v.swing_hip_drop_m * np.sin(np.pi * us) ** 2 * (u >= sf)
+            # sin² over the swing, its peak moved to swing_hip_drop_at (a piecewise-linear phase map: C¹,
+            # the profile's slope is zero at the joint)
+            at = float(np.clip(v.swing_hip_drop_at, 0.05, 0.95))
+            w = np.where(us < at, 0.5 * us / at, 0.5 + 0.5 * (us - at) / (1 - at))
+            hpi = hpi - v.swing_hip_drop_m * np.sin(np.pi * w) ** 2 * (u >= sf)
         ts.append(t0 + g)
         ths.append(thi)
         hps.append(hpi)
@@ -203,6 +224,24 @@ def stats(data: dict[str, np.ndarray]) -> dict[str, float]:
             "thigh_max_deg": float(np.percentile(th, 99.5)),
             "hip_excursion_m": float(np.percentile(hp, 95) - np.percentile(hp, 5))}
 
+def signature(data: dict[str, np.ndarray]) -> dict[str, float]:
+    """The failure signature of issue 22, per stride then the median over strides.
+
+    * ``late_swing_thigh_deg``: the largest thigh flexion in the second half of the swing;
+    * ``late_hip_below_m``: how far the hip is below the straight-leg height at 55–75 % of swing (the lowest
+      sample there), the straight-leg height being the median hip height at single-support mid-stance
+      (30–70 % of stance), where a gait table's hip height is the stance leg's length.
+    """
+    t, th, hp = (np.asarray(data[k], float) for k in ("time_s", "thigh_angle_deg", "hip_height_m"))
+    late, below = [], []
+    for a, o, b in _strides(np.asarray(data["stance"]) > 0.5):
+        u = (t[o:b] - t[o]) / (t[b] - t[o])
+        late.append(float(np.max(th[o:b][u >= 0.5])))
+        straight = float(np.median(hp[a + int(0.3 * (o - a)):a + int(0.7 * (o - a)) + 1]))
+        m = (u >= 0.55) & (u <= 0.75)
+        below.append(straight - float(np.min(hp[o:b][m])))
+    return {"late_swing_thigh_deg": float(np.median(late)), "late_hip_below_m": float(np.median(below))}
+
 
 @dataclass
 class Member:
@@ -211,6 +250,7 @@ class Member:
     variant: Variant = field(default_factory=Variant)
     extreme: bool = False           # one of the family's extremes (a test-sized copy goes to the tests)
     derive_offsets_deg: tuple[float, float] = (0.0, 0.0)   # (thigh, shank) IMU offsets of derive_nonan
+    held_out: bool = False          # a failure-signature member: never tuned on, reported separately (issue 22)
 
 
 def members() -> list[Member]:
@@ -237,18 +277,42 @@ def members() -> list[Member]:
                                            swing_hip_drop_m=0.01), True),
          # the same from IMU offsets: thigh −12°, shank −20° before the derivation (7.5 cm of excursion)
          Member("older-offsets", "young-lt", V(stance_frac=0.57), True, (-12.0, -20.0)),
-         Member("young-offsets", "young-rt", V(), True, (-12.0, -20.0))]
+         Member("young-offsets", "young-rt", V(), True, (-12.0, -20.0)),
+         # held out (issue 22): the failure signature of the middle-aged and the older walker.  The young data,
+         # thigh range compressed about a mean near the reference walker's (late-swing flexion +24…29°, as
+         # those walkers reach), the shank IMU offset's lower stance hip, and the hip lower at 60–70 % of
+         # the prosthesis side's swing (the other leg's flexed late stance), re-timed to their cadences.
+         *SIGNATURE_MEMBERS]
     return m
 
 
-def build(member: Member, seed: int = 0) -> dict[str, np.ndarray] | None:
-    """The member's gait table, or None when its base needs the shared data and they are absent."""
+V_ = Variant
+SIGNATURE_MEMBERS = [
+    Member("late-low-mid", "young-rt", V_(cadence=1.12 / 0.885, thigh_scale=0.85, thigh_offset_deg=-5.0,
+                                          stance_frac=0.605, swing_hip_drop_m=0.02, swing_hip_drop_at=0.65),
+           True, (0.0, -15.0), held_out=True),
+    Member("late-low-old", "young-lt", V_(cadence=0.95 / 0.885, thigh_scale=0.8, thigh_offset_deg=-6.0, hip_scale=1.9,
+                                          stance_frac=0.61, swing_hip_drop_m=0.015, swing_hip_drop_at=0.72),
+           True, (0.0, -15.0), held_out=True),
+    Member("late-low-mid-lt", "young-lt", V_(cadence=1.05 / 0.885, thigh_scale=0.85, thigh_offset_deg=-7.0, hip_scale=1.15,
+                                             stance_frac=0.60, swing_hip_drop_m=0.025, swing_hip_drop_at=0.6),
+           False, (0.0, -15.0), held_out=True),
+    Member("late-low-old-rt", "young-rt", V_(cadence=1.0 / 0.885, thigh_scale=0.8, thigh_offset_deg=-4.0, hip_scale=1.6,
+                                             stance_frac=0.61, swing_hip_drop_m=0.01, swing_hip_drop_at=0.72),
+           False, (0.0, -15.0), held_out=True),
+]
+
+
+def build(member: Member, seed: int = 0, data_dir: str | Path | None = None) -> dict[str, np.ndarray] | None:
+    """The member's gait table, or None when its base needs the reference data folder and ``data_dir`` does
+    not hold it."""
     if member.base == "model":
         base = from_model(seed=seed)
     else:
-        if not NONAN.exists():
+        path = nonan_path(data_dir)
+        if path is None:
             return None
-        base = derive_nonan(NONAN, member.base.split("-")[1], *member.derive_offsets_deg)
+        base = derive_nonan(path, member.base.split("-")[1], *member.derive_offsets_deg)
     return transform(base, member.variant)
 
 
@@ -257,20 +321,26 @@ def main(argv=None) -> int:
     import json
 
     ap = argparse.ArgumentParser(description="write the gait family's CSVs (or, with --tests, test-sized extremes)")
+    ap.add_argument("--data", default=None, metavar="DIR",
+                    help=f"the reference data folder (holding {NONAN_FILE}); without it only the members made "
+                         "from the default user are built")
     ap.add_argument("--out", default=None, help="directory for the full-length CSVs")
     ap.add_argument("--tests", action="store_true", help=f"write 4-stride extremes into {TEST_DATA}")
     ap.add_argument("--strides", type=int, default=4)
     args = ap.parse_args(argv)
+    if args.data is not None and nonan_path(args.data) is None:
+        ap.error(f"--data {args.data}: no {NONAN_FILE} there")
     for mem in members():
-        d = build(mem)
+        d = build(mem, data_dir=args.data)
         if d is None:
-            print(f"{mem.name}: skipped (no {NONAN})")
+            print(f"{mem.name}: skipped (needs --data DIR with {NONAN_FILE})")
             continue
         if args.out:
             write_csv(d, Path(args.out) / f"{mem.name}.csv")
         if args.tests and mem.extreme:
             write_csv(head(d, args.strides), TEST_DATA / f"{mem.name}.csv")
-        print(json.dumps({"name": mem.name, "variant": mem.variant.label(), **{k: round(v, 3) for k, v in stats(d).items()}}))
+        print(json.dumps({"name": mem.name, "variant": mem.variant.label(), "held_out": mem.held_out,
+                          **{k: round(v, 3) for k, v in {**stats(d), **signature(d)}.items()}}))
     return 0
 
 

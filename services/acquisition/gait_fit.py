@@ -4,7 +4,7 @@ A person's prosthesis is built for their body and the baseline is tuned to their
 user-gait CSV (:func:`services.acquisition.user_gait_csv.load_user_gait_csv`) :func:`fit` derives:
 
 * **thigh-angle offset** (``gait.thigh_offset_deg``): IMU recordings carry a mounting offset in the
-  global thigh angle (``../shared/data/README.md``: "the angle offsets differ per recording").  The
+  global thigh angle (the reference data's README: "the angle offsets differ per recording").  The
   offset is the difference between the file's stride-mean thigh angle and the reference walker's
   (``default_gait.json``: 7.0°, matched to OpenSim's subject01).  Left in, an offset of −12° makes the
   user carry the thigh 12° more extended through swing than a person does, and the baseline's toe

@@ -1,12 +1,15 @@
 """Issue 14: the rig, the baseline and the EKF on gaits they were not tuned on.
 
 The CSVs in ``tests/acquisition/data/`` are test-sized (4 strides) members of the gait family, written by
-``python -m services.acquisition.gait_family --tests`` (see data/README.md); they are numbers derived from
-``../shared/data`` and the default gait model, so these tests need no shared data.
+``python -m services.acquisition.gait_family --data DIR --tests`` (see data/README.md); they are numbers derived
+from the reference data folder (outside the project) and the default gait model, so these tests need no
+reference data.  The one test that re-derives from the reference data takes the folder from the environment
+variable ``SWINGSAFE_REFERENCE_DATA`` and is skipped, saying so, without it.
 """
 from __future__ import annotations
 
 import math
+import os
 import tempfile
 from pathlib import Path
 
@@ -19,6 +22,8 @@ from services.acquisition.user_gait_csv import load_user_gait_csv
 from services.common.config import Config
 
 DATA = Path(__file__).with_name("data")
+REFERENCE_DATA = os.environ.get("SWINGSAFE_REFERENCE_DATA", "")
+SIGNATURE = ["late-low-mid", "late-low-old"]      # held-out failure-signature members (issue 22)
 HARD = ["young-rt", "young-offsets", "older-offsets", "asym", "hip-10cm", "thigh-12", "thigh+12", "cadence-0.8",
         "cadence-1.25"]
 
@@ -42,13 +47,54 @@ def test_test_gaits_are_valid_and_short():
         assert d["time_s"][-1] < 8.0
 
 
-@pytest.mark.skipif(not gf.NONAN.exists(), reason="needs ../shared/data")
+@pytest.mark.skipif(gf.nonan_path(REFERENCE_DATA) is None,
+                    reason="set SWINGSAFE_REFERENCE_DATA to the reference data folder (it must hold "
+                           "gait/nonan_healthy_young.csv and gait/user_gait_example.csv) to check the derivation")
 def test_derivation_reproduces_the_example_csv():
-    ex = load_user_gait_csv(gf.SHARED / "user_gait_example.csv")
-    d = gf.derive_nonan(gf.NONAN, "rt")
+    ex = load_user_gait_csv(Path(REFERENCE_DATA) / gf.EXAMPLE_FILE)
+    d = gf.derive_nonan(gf.nonan_path(REFERENCE_DATA), "rt")
     n = min(len(ex["time_s"]), len(d["time_s"]))
     assert np.sqrt(np.mean((ex["hip_height_m"][:n] - d["hip_height_m"][:n]) ** 2)) < 1e-4
     assert np.array_equal(ex["stance"][:n], d["stance"][:n])
+
+
+def test_derivation_script_takes_the_data_folder_as_an_argument(capsys):
+    with tempfile.TemporaryDirectory() as tmp:
+        with pytest.raises(SystemExit) as e:
+            gf.main(["--data", tmp])
+        assert e.value.code == 2
+        assert "no gait/nonan_healthy_young.csv there" in capsys.readouterr().err
+        assert gf.main(["--out", tmp]) == 0                  # without --data: the default user's members only
+        out = capsys.readouterr().out
+        assert "late-low-mid: skipped (needs --data DIR" in out
+        written = {p.stem for p in Path(tmp).glob("*.csv")}
+        assert "default" in written and "asym" in written and "young-rt" not in written
+    assert gf.build(gf.members()[-1], data_dir=None) is None
+
+
+@pytest.mark.parametrize("name", SIGNATURE)
+def test_signature_members_have_the_real_failure_signature(name):
+    d = load_user_gait_csv(DATA / f"{name}.csv")
+    s = {**gf.stats(d), **gf.signature(d)}
+    assert 24.0 <= s["late_swing_thigh_deg"] <= 29.0, s
+    assert 0.015 <= s["late_hip_below_m"] <= 0.03, s
+    assert 0.595 <= s["stance_frac"] <= 0.615 and 0.95 <= s["cadence_hz"] <= 1.12, s
+    assert 0.035 <= s["hip_excursion_m"] <= 0.08, s
+    assert all(m.held_out for m in gf.members() if m.name.startswith("late-low"))
+    # the reference walkers the defaults were calibrated on do not have it
+    y = load_user_gait_csv(DATA / "young-rt.csv")
+    assert gf.signature(y)["late_swing_thigh_deg"] > 32.0 and gf.signature(y)["late_hip_below_m"] < 0.01
+
+
+@pytest.mark.parametrize("name", SIGNATURE)
+def test_issue14_baseline_trips_on_the_signature_members(name):
+    """The baseline as issue 14 fitted it (offset, legs, timing, knee peak; no profile search) trips on the
+    held-out signature, as it did on the two real walkers (15 of 23 and 19 of 19 swings)."""
+    from services.acquisition.calibrate_trips import run_minjerk
+
+    r = run_minjerk(_cfg(DATA / f"{name}.csv"), 10.0 / 60.0)
+    assert r["swings"] >= 7
+    assert r["trip_rate"] > 0.5, r
 
 
 def test_fit_finds_the_thigh_offset_and_the_swing_timing():
