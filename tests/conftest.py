@@ -94,6 +94,42 @@ def router():
     proc.stop()
 
 
+# ---------------------------------------------------------------- nothing written outside the test's own folders
+CHECKOUT_STATE = ROOT / "recordings" / ".lab"        # the developer's own lab (auth.DEFAULT_STATE_DIR)
+
+
+def _tree(folder: Path) -> dict[str, int]:
+    if not folder.exists():
+        return {}
+    return {str(f.relative_to(folder)): f.stat().st_mtime_ns for f in folder.rglob("*") if f.is_file()}
+
+
+# module- and session-scoped fixtures start before any test's own folder exists: they get the run's
+import shutil  # noqa: E402
+import tempfile  # noqa: E402
+RUN_STATE = tempfile.mkdtemp(prefix="swingsafe-test-state-")
+os.environ["SWINGSAFE_STATE_DIR"] = RUN_STATE
+
+
+@pytest.fixture(autouse=True)
+def own_state_dir(tmp_path_factory, monkeypatch):
+    """Every test, and every process it starts (they inherit the environment), keeps its lab state —
+    audit log, request counters, accounts — in a folder of its own, never in the checkout's."""
+    monkeypatch.setenv("SWINGSAFE_STATE_DIR", str(tmp_path_factory.mktemp("lab-state")))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def checkout_state_untouched():
+    before = _tree(CHECKOUT_STATE)
+    yield
+    shutil.rmtree(RUN_STATE, ignore_errors=True)
+    after = _tree(CHECKOUT_STATE)
+    changed = sorted(k for k in after if before.get(k) != after[k])
+    if changed:
+        pytest.fail(f"the tests wrote into the checkout's {CHECKOUT_STATE}: {', '.join(changed[:10])} "
+                    "(give the service or lab a state folder of its own)", pytrace=False)
+
+
 @pytest.fixture
 def artifacts() -> Path:
     ARTIFACTS.mkdir(parents=True, exist_ok=True)

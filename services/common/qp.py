@@ -24,12 +24,22 @@ A pool keeps one dense solver per problem shape.  Two ways to reuse it:
 """
 from __future__ import annotations
 
+import importlib
 import math
+import os
+import subprocess
+import sys
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import piqp
+
+# piqp ships one extension per instruction set; ``import piqp`` picks the widest the CPU has.
+# Their solves agree only to the solver's tolerances (not bit for bit), so tests and
+# diagnostics choose one explicitly: ``SWINGSAFE_PIQP_BUILD`` or :func:`use_piqp_build`.
+PIQP_BUILDS = {"plain": "piqp_python", "avx2": "piqp_python_avx2", "avx512": "piqp_python_avx512"}
+_piqp = piqp
 
 
 @dataclass
@@ -92,9 +102,43 @@ class Solution:
         return self.x is not None
 
 
-def new_solver(eps: float, max_iter: int | None, preconditioner_iter: int | None = None) -> "piqp.DenseSolver":
-    """A dense piqp solver; None leaves piqp's own default."""
-    solver = piqp.DenseSolver()
+def piqp_build_loads(name: str) -> bool:
+    """Whether piqp's build ``name`` (a key of :data:`PIQP_BUILDS`) imports on this CPU.
+
+    Asked in a child process: importing a build whose instructions the CPU lacks kills the
+    interpreter with SIGILL rather than raising."""
+    mod = f"piqp.{PIQP_BUILDS[name]}"
+    r = subprocess.run([sys.executable, "-c", f"import {mod}"], capture_output=True, timeout=60)
+    return r.returncode == 0
+
+
+def use_piqp_build(name: str | None):
+    """Solve every later QP with piqp's build ``name`` (``None``: piqp's own choice); returns the module.
+
+    Only import a build that :func:`piqp_build_loads` said loads."""
+    global _piqp
+    _piqp = piqp if name is None else importlib.import_module(f"piqp.{PIQP_BUILDS[name]}")
+    return _piqp
+
+
+def piqp_build() -> str:
+    """The build in use: a key of :data:`PIQP_BUILDS`, or ``"auto"`` (piqp's own choice)."""
+    for k, v in PIQP_BUILDS.items():
+        if _piqp.__name__.endswith("." + v):
+            return k
+    return "auto"
+
+
+if os.environ.get("SWINGSAFE_PIQP_BUILD"):
+    _name = os.environ["SWINGSAFE_PIQP_BUILD"]
+    if _name not in PIQP_BUILDS:
+        raise ValueError(f"SWINGSAFE_PIQP_BUILD={_name!r}: expected one of {', '.join(PIQP_BUILDS)}")
+    use_piqp_build(_name)
+
+
+def new_solver(eps: float, max_iter: int | None, preconditioner_iter: int | None = None):
+    """A dense piqp solver (of the build in use); None leaves piqp's own default."""
+    solver = _piqp.DenseSolver()
     solver.settings.eps_abs = eps
     solver.settings.eps_rel = eps
     if max_iter is not None:
@@ -122,8 +166,11 @@ class SolverPool:
         self.reuse = reuse
         self._solvers: dict = {}
         self._set_up: set = set()
+        # called as on_solve(problem, piqp result, status name) after every solve: how tests check
+        # each QP against piqp's optimality conditions (None in the control path)
+        self.on_solve = None
 
-    def get(self, shape) -> "piqp.DenseSolver":
+    def get(self, shape):
         s = self._solvers.get(shape)
         if s is None:
             if len(self._solvers) > 64:
@@ -152,7 +199,9 @@ class SolverPool:
         status = solver.solve()
         ms = (time.perf_counter() - t) * 1e3
         res = solver.result
-        if status != piqp.PIQP_SOLVED:
+        if self.on_solve is not None:
+            self.on_solve(prob, res, status.name)
+        if status.name != "PIQP_SOLVED":        # the enum of whichever build made this solver
             return Solution(None, getattr(status, "name", str(status)), ms, int(res.info.iter))
         x = np.array(res.x, dtype=float)
         slack = float(x[-prob.n_soft:].max()) if prob.n_soft else 0.0

@@ -36,6 +36,7 @@ from services.common.leg_model import LegParams
 from services.planning.minjerk import MinJerkParams, MinJerkPlanner
 from services.planning.planner import PlannerParams, SwingPlanner
 from services.common.safety import JointLimits
+from services.planning.spline import PiecewiseQuintic
 from services.planning.scenarios import (TOE_OFF_ANKLE, TOE_OFF_ANKLE_VEL, TOE_OFF_KNEE, TOE_OFF_KNEE_VEL,
                                          synthetic_swing)
 
@@ -269,19 +270,33 @@ def expected(index: dict, arrays: dict, name: str) -> dict:
     return out
 
 
-def replay_cases(index: dict, arrays: dict, name: str):
+def recorded_plan(out: dict, joint: str) -> PiecewiseQuintic:
+    """A joint's plan as recorded in a cycle's outputs (knots, then the τ-coefficients; eqs. 30–33)."""
+    v = np.asarray(out[joint], float)
+    n = (v.size - 1) // 7
+    return PiecewiseQuintic(v[:n + 1], v[n + 1:].reshape(n, 6))
+
+
+def replay_cases(index: dict, arrays: dict, name: str, forced: bool = False, planner=None):
     """Replay one recorded case on a fresh planner: yields (cycle, outputs now, outputs recorded), then the
-    planner (its counters) as the last item."""
+    planner (its counters) as the last item.
+
+    ``forced``: before each cycle the plans the planner carries (the plan in force, the C² start of the
+    next QP) are set to the *recorded* ones of the cycle before, so that every cycle sees the recorded
+    inputs and nothing of the replay's own earlier solves: a difference within the solver's tolerance
+    then stays in its cycle instead of travelling down the swing.  ``planner``: replay on this one."""
     entry = index[name]
     want = expected(index, arrays, name)
-    sp = replay(entry["setup"])
+    sp = planner if planner is not None else replay(entry["setup"])
     c = 0
     for si, swing in enumerate(entry["swings"]):
         arr = {k: arrays[f"{name}/swing{si}/{k}"] for k in ("t", "thigh", "hip", "nominal", "rate", "duration")}
         if swing["reset"]:
             sp.reset()
             sp.start_swing(float(arr["duration"]), START_KNEE, START_ANKLE)
-        for cyc in swing["cycles"]:
+        for k, cyc in enumerate(swing["cycles"]):
+            if forced and (k or not swing["reset"]) and c:
+                sp.knee, sp.ankle = recorded_plan(want[c - 1], "knee"), recorded_plan(want[c - 1], "ankle")
             res = sp.plan(**plan_kwargs(arr, cyc, entry["opt"]))
             yield c, outputs(res, cyc["t"], cyc["bounds"]), want[c]
             c += 1

@@ -1,37 +1,53 @@
-"""The planner cycle returns what the recorded planner returned (issue 6: faster, same results).
+"""The planner cycle returns what the recorded planner returned, within what piqp guarantees — on every
+piqp build this CPU can load (issue 21: green on every machine, not only on the recording's).
 
-``data/plan_cycles.npz`` holds seeded closed-loop cycles of both modes recorded with the
-planner before its speed work (see :mod:`tests.planning.plan_fixture`): each cycle is
-replayed on a fresh planner built from the recorded parameters, and the plan (both
-joints' knots and τ-coefficients, eqs. 30–33), the status, QP count, predicted
-clearance, SQP violation and the ``plan/bounds`` data (IK roots eqs. 27–28, intervals,
-regions, path and buffered bounds eq. 29) must agree with the recording to 1e-9.
+``data/plan_cycles.npz`` holds seeded closed-loop cycles of both modes
+(:mod:`tests.planning.plan_fixture`).  Each case is replayed once per piqp build (``plain``,
+``avx2``, ``avx512``: each imported explicitly with :func:`services.common.qp.use_piqp_build`),
+and :func:`tests.planning.plan_check.check_case` compares it with the recording: each QP against
+piqp's own optimality conditions, the discrete outcomes exactly (but at the named ties of
+:data:`~tests.planning.plan_check.TIES`), the plans, IK bounds and clearances within the distance
+that piqp's tolerances allow between two accepted solves (derived in
+:mod:`tests.planning.qp_tolerance`).
 
-The outputs were re-recorded on the same inputs for issue 17's exact-penalty soft rows
-(:func:`~tests.planning.plan_fixture.rerecord`); agreement to 1e-9 holds for one piqp build
-(these solves differ by up to ~1e-4 between piqp's avx2 and avx512 builds).
+Why not 1e-9, as before: an interior-point solve's result depends on every rounding on the way, so
+any change of bits in the problem data (numpy's SIMD paths differ between CPUs) or in the solver
+(piqp's builds) moves the solution anywhere within the solver's tolerance — up to ~1e-2 rad on the
+soft problems, whose 1e6 penalty loosens the relative tests.  On this repository's recording
+machine the ``plain`` build differs from the recording by up to 1.9e-2 rad on soft cycles and
+6.8e-5 rad on ok ones, and turns one accepted solve into an iteration-limit failure (the named tie);
+the ``avx2`` build reproduces it bit for bit.
 """
 import numpy as np
 import pytest
 
+import services.planning.spline_qp as spline_qp
+from services.common import qp
 from services.planning.planner import SwingPlanner
-from tests.planning.plan_fixture import CASES, STATUS, expected, load, replay_cases
+from tests.planning.plan_check import TIES, check_case
+from tests.planning.plan_fixture import CASES, STATUS, expected, load, replay, replay_cases
+from tests.planning.qp_tolerance import Capture, at_tie
 
-TOL = 1e-9
 INDEX, ARRAYS = load()
+LOADABLE = [b for b in qp.PIQP_BUILDS if qp.piqp_build_loads(b)]
 
 
-def _close(name, c, key, got, want):
-    got = np.asarray(got, float)
-    assert got.shape == want.shape, f"{name} cycle {c} {key}: shape {got.shape} != recorded {want.shape}"
-    nan_g, nan_w = np.isnan(got), np.isnan(want)
-    assert np.array_equal(nan_g, nan_w), f"{name} cycle {c} {key}: NaN pattern differs"
-    ok = ~nan_w
-    inf_w = np.isinf(want) & ok
-    assert np.array_equal(got[inf_w], want[inf_w]), f"{name} cycle {c} {key}: inf differs"
-    fin = ok & ~inf_w
-    err = float(np.max(np.abs(got[fin] - want[fin]), initial=0.0))
-    assert err <= TOL, f"{name} cycle {c} {key}: differs from the recording by {err:.3g}"
+@pytest.fixture(params=LOADABLE)
+def piqp_build(request):
+    """Every solve of the test with one piqp build, imported explicitly; piqp's own choice after."""
+    qp.use_piqp_build(request.param)
+    assert qp.piqp_build() == request.param
+    yield request.param
+    qp.use_piqp_build(None)
+
+
+def test_the_builds_under_test_include_the_plain_one_and_piqps_choice():
+    import piqp
+    import piqp.instruction_set as isa
+    assert "plain" in LOADABLE
+    chosen = "avx512" if isa.avx512f and "avx512" in LOADABLE else "avx2" if isa.avx2 else "plain"
+    assert chosen in LOADABLE, f"piqp picks {chosen} on this CPU, and it does not load"
+    assert piqp.DenseSolver.__module__.endswith(qp.PIQP_BUILDS[chosen])
 
 
 def test_fixture_covers_both_modes_and_every_status():
@@ -46,15 +62,64 @@ def test_fixture_covers_both_modes_and_every_status():
 
 
 @pytest.mark.parametrize("name", sorted(INDEX))
-def test_replayed_cycles_match_the_recording(name):
-    *cycles, sp = replay_cases(INDEX, ARRAYS, name)
+def test_replayed_cycles_agree_within_what_piqp_guarantees(piqp_build, name):
+    fails = check_case(INDEX, ARRAYS, name)
+    assert not fails, f"{len(fails)} disagreements under piqp {piqp_build}, first: " + "; ".join(fails[:5])
+
+
+@pytest.mark.parametrize("tie", sorted(TIES))
+def test_each_named_tie_is_at_piqps_threshold(piqp_build, tie):
+    """A named tie is no blanket excuse: on every build, some solve of that cycle is within the tie band."""
+    name, cycle = tie
+    sp = replay(INDEX[name]["setup"])
     assert isinstance(sp, SwingPlanner)
-    for c, got, rec in cycles:
-        assert sorted(got) == sorted(rec), f"{name} cycle {c}: recorded fields {sorted(rec)}, got {sorted(got)}"
-        g, w = got["scalars"], rec["scalars"]
-        assert STATUS[int(g[0])] == STATUS[int(w[0])], f"{name} cycle {c}: status"
-        assert int(g[1]) == int(w[1]), f"{name} cycle {c}: QPs {int(g[1])} != recorded {int(w[1])}"
-        for key in sorted(rec):
-            _close(name, c, key, got[key], rec[key])
-    assert len(cycles) == len(expected(INDEX, ARRAYS, name))
-    assert {"qp_failures": sp.qp_failures, "soft_count": sp.soft_count, "cycles": sp.cycles} == INDEX[name]["end"]
+    cap = Capture(sp._pool)
+    for item in replay_cases(INDEX, ARRAYS, name, forced=True, planner=sp):
+        c, _, _ = item
+        solves = cap.take()
+        if c == cycle:
+            assert any(at_tie(s) for s in solves), [(s.status, s.iterations, s.ratios()) for s in solves]
+            return
+    pytest.fail(f"{name} has no cycle {cycle}")
+
+
+def _without_rows(cls):
+    rows = cls.rows
+
+    def none(self, b):
+        r = rows(self, b)
+        return spline_qp.Constraint(r.G[:0], r.lo[:0], r.hi[:0], r.soft, r.penalty, r.penalty_l1)
+    return none
+
+
+# a constraint dropped from the QP, and recorded cases where it is active
+DROPPED = {"VelocityLimits": ("alt_drop9", "joint_c61cade_drop6"),       # eqs. 37–38
+           "HeelFirst": ("joint_drop9",),                                 # the heel-first landing row
+           "AngleBounds": ("alt_nodrop", "joint_c61cade_drop6")}          # eqs. 35–36
+
+
+@pytest.mark.parametrize("constraint", sorted(DROPPED))
+def test_a_dropped_constraint_fails_the_equivalence(piqp_build, constraint, monkeypatch):
+    """The tolerances are not so loose that a real change to the planner passes."""
+    monkeypatch.setattr(getattr(spline_qp, constraint), "rows", _without_rows(getattr(spline_qp, constraint)))
+    for name in DROPPED[constraint]:
+        fails = check_case(INDEX, ARRAYS, name)
+        assert fails, f"{name} agrees with the recording without {constraint} under piqp {piqp_build}"
+
+
+def test_the_replay_is_forced_with_the_recorded_plans():
+    """Forcing hands each cycle the recorded plan of the cycle before: on a planner whose solves all
+    fail, every cycle still starts from the recording (it returns the recorded plans, reused)."""
+    name = "alt_drop5"
+    sp = replay(INDEX[name]["setup"])
+    sp._pool.solve = lambda prob: qp.Solution(None, "refused by the test")
+    want = expected(INDEX, ARRAYS, name)
+    for item in replay_cases(INDEX, ARRAYS, name, forced=True, planner=sp):
+        c, got, rec = item
+        if c == 0:
+            continue
+        assert STATUS[int(got["scalars"][0])] == "reused"
+        prev = want[c - 1]["knee"]
+        assert np.array_equal(got["knee"], prev), f"cycle {c}: not the recorded plan of cycle {c - 1}"
+        if c > 5:
+            break
