@@ -123,3 +123,45 @@ def test_the_replay_is_forced_with_the_recorded_plans():
         assert np.array_equal(got["knee"], prev), f"cycle {c}: not the recorded plan of cycle {c - 1}"
         if c > 5:
             break
+
+
+def test_the_divergence_finder_names_the_stage_that_changed(monkeypatch):
+    """``plan_diverge`` (how the cause of a disagreement is found on a new machine) names the first stage
+    whose bits change: recorded here on the fly, then replayed with one stage nudged by an ulp."""
+    import tests.planning.plan_diverge as pd
+    import tests.planning.plan_fixture as pf
+    name = "alt_drop5"
+    here = {name: pd.stages(INDEX, ARRAYS, name)}
+    assert pd.first_divergence(INDEX, ARRAYS, name, here) is None
+
+    kwargs = pf.plan_kwargs
+    def nudged_inputs(arr, cyc, opt):
+        kw = kwargs(arr, cyc, opt)
+        if cyc["i"] == 50:
+            kw["height_mean"] = np.nextafter(kw["height_mean"], 2.0)
+        return kw
+    with monkeypatch.context() as m:
+        m.setattr(pf, "plan_kwargs", nudged_inputs)
+        m.setattr(pd, "plan_kwargs", nudged_inputs)
+        assert pd.first_divergence(INDEX, ARRAYS, name, here) == (5, "inputs")
+
+    stack = spline_qp.stack
+    def nudged_qp(*a, **k):
+        p = stack(*a, **k)
+        p.c = np.nextafter(p.c, np.inf)
+        return p
+    with monkeypatch.context() as m:
+        m.setattr("services.planning.planner.stack", nudged_qp)
+        c, stage = pd.first_divergence(INDEX, ARRAYS, name, here)
+        assert (c, stage) == (0, "qp data")
+
+    if len(LOADABLE) >= 2:              # two builds: their first difference is piqp's own arithmetic
+        a, b = LOADABLE[:2]
+        qp.use_piqp_build(a)
+        try:
+            rec = {name: pd.stages(INDEX, ARRAYS, name)}
+            qp.use_piqp_build(b)
+            d = pd.first_divergence(INDEX, ARRAYS, name, rec)
+        finally:
+            qp.use_piqp_build(None)
+        assert d is None or d[1] == "qp solve", f"piqp {a} against {b}: {d}"
