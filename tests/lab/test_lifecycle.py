@@ -115,8 +115,11 @@ def test_one_lab_per_state_folder_status_and_stop_from_another_process(tmp_path)
 
 
 PARENT = """
-import json, sys, time
+import json, signal, sys, time
 from services.lab.child import LabChild
+# a terminal's process: SIGHUP at its default (a runner started under nohup would hand down SIG_IGN,
+# which LabChild rightly leaves alone)
+signal.signal(signal.SIGHUP, signal.SIG_DFL)
 folder, rec, rport = sys.argv[1:4]
 with LabChild(folder, services="planning,recorder", router_port=int(rport), ready_timeout_s=240,
               sets=[f"recorder.dir={rec}", "recorder.autostart=true"]) as lab:
