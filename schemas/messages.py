@@ -245,6 +245,21 @@ class PlanBounds(Msg):
     minjerk_ankle_deg: Annotated[list[float], _f("minimum-jerk reference at the samples, deg")] = msgspec.field(default_factory=list)
 
 
+# ---------------------------------------------------------------- the leg's safety (OSL source)
+LegSafetyState = Literal["homing", "walking", "passive", "hold", "estop"]
+
+
+class LegSafetyEvent(Msg):
+    """safety/leg, on change: the Open Source Leg's safety mode (services/acquisition/osl/safety.py)."""
+    t: T
+    state: Annotated[LegSafetyState, _f("mode the joints are driven in from this tick on")]
+    fault: Annotated[str, _f("why: nan_sensor, frozen_encoder, over_current, lost_lab, estop source, reset; "
+                             "empty when none")] = ""
+    detail: str = ""
+    detected_t: Annotated[float, _f("rig time the fault's rule fired, s")] = 0.0
+    safe_t: Annotated[float, _f("rig time the first command of this mode went to the actuators, s")] = 0.0
+
+
 # ---------------------------------------------------------------- params and status
 class ParamSet(Msg):
     """params/{service}/set: a request to change one key (from an authorised dashboard session)."""

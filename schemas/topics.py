@@ -52,6 +52,7 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
     Topic("predict/hip", m.PredictHip, 100, True),
     Topic("plan/trajectory", m.PlanTrajectory, 100, True),
     Topic("plan/bounds", m.PlanBounds, 100, False),
+    Topic("safety/leg", m.LegSafetyEvent, 0, True),
 ]}
 
 # v1 per-sample topic → the live message that carries it (its samples, at their own t)

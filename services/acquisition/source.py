@@ -14,15 +14,13 @@ changes.
 from __future__ import annotations
 
 import math
-from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from schemas.batching import SENSOR_PARTS, FrameAssembler
 from schemas.messages import GaitEvent, SensorFrame, TruthLeg, TruthTrip
+from services.acquisition.source_base import AcquisitionSource, Command, Tick  # noqa: F401 (API)
 from services.acquisition.gait_model import GaitModel, GaitParams
 from services.acquisition.rig import DT, RigParams, RigSimulator
 from services.acquisition.sensors import SensorParams, SensorSuite
@@ -33,39 +31,6 @@ from services.common.leg_model import LegParams, rot_to_quat
 from services.common.safety import CommandLimiter
 
 R2D = 180.0 / math.pi
-Command = Callable[[float], tuple]      # swing time (s) → knee, knee rate, ankle, ankle rate (rad, rad/s)
-
-
-@dataclass
-class Tick:
-    """What one tick read: the sensor frame, ground truth (sim only) and what happened."""
-    t: float
-    frames: list[SensorFrame] = field(default_factory=list)     # one per tick (a replay may hold more)
-    truths: list[TruthLeg] = field(default_factory=list)
-    events: list[GaitEvent] = field(default_factory=list)
-    trips: list[TruthTrip] = field(default_factory=list)
-
-
-class AcquisitionSource(ABC):
-    @abstractmethod
-    def read(self) -> Tick | None:
-        """Run one tick with the command in force and read it; None once the source has nothing more."""
-
-    def write_command(self, command: Command) -> None:
-        """The trajectory the joints follow from the next tick on (a source without actuators ignores it)."""
-
-    def start(self) -> None:
-        """Open the device."""
-
-    def stop(self) -> None:
-        """Release the device (idempotent)."""
-
-    def __enter__(self) -> "AcquisitionSource":
-        self.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
 
 
 def build_rig(cfg) -> RigSimulator:
