@@ -58,12 +58,34 @@ FALLBACK_HELP = {
 }
 
 
+OWN_PACKAGES = ("services", "web", "schemas", "bench")
+
+
+class Unavailable:
+    """A command whose third-party dependency this environment lacks (the leg's .venv-osl has no
+    pybullet, viser, piqp...): listed, and refused with the package's name when run."""
+
+    def __init__(self, name: str, package: str):
+        self.name, self.package = name, package
+        self.HELP = f"{FALLBACK_HELP[name]} (not in this environment: needs {package!r})"
+
+    def add_arguments(self, p) -> None:
+        p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+
+    def run(self, args, cfg) -> int:
+        raise UserError(f"not available in this environment: it needs the Python package {self.package!r} "
+                        f"(the main environment, `make venv`)")
+
+
 def _load(name: str):
     try:
         return importlib.import_module(COMMANDS[name])
     except ModuleNotFoundError as e:
         if e.name and COMMANDS[name].startswith(e.name):
             return None
+        top = (e.name or "").split(".", 1)[0]
+        if top and top not in OWN_PACKAGES:
+            return Unavailable(name, top)
         raise
 
 

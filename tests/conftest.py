@@ -192,3 +192,10 @@ def no_process_outlives_the_run():
     if left:
         pytest.fail(f"{len(left)} process(es) started by the tests outlived them (killed now):\n"
                     + "\n".join(f"  pid {p}: {c}" for p, c in sorted(left.items())), pytrace=False)
+
+
+# The leg's tests need opensourceleg (numpy < 2), which the main environment does not have: they run
+# in .venv-osl, started by tests/acquisition/test_osl_env.py (which fails when it is missing).
+import importlib.util as _ilu  # noqa: E402
+
+collect_ignore = [] if _ilu.find_spec("opensourceleg") else ["acquisition/osl_env"]

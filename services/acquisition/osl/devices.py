@@ -13,17 +13,28 @@ to ``_offline_method_stub(name, *args)``, which the fed actuator records instead
 from __future__ import annotations
 
 import math
+import os
+import tempfile
 from collections import deque
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
-from opensourceleg.actuators.base import CONTROL_MODES
-from opensourceleg.actuators.dephy import DephyActuator
-from opensourceleg.logging import LOGGER, LogLevel
-from opensourceleg.sensors.encoder import AS5048B
-from opensourceleg.sensors.imu import LordMicrostrainIMU
-from opensourceleg.sensors.loadcell import DephyLoadcellAmplifier
+from opensourceleg.logging import LOGGER, Logger, LogLevel
+
+# The SDK's logger (a singleton) opens a log file in the working directory at its first message,
+# and some modules log when imported (the Lord IMU's "no mscl"): its documented constructor
+# re-configures it, before those imports, to warnings only, in a folder of its own.
+SDK_LOG_DIR = os.path.join(tempfile.gettempdir(), f"swingsafe-osl-sdk-{os.getuid()}")
+os.makedirs(SDK_LOG_DIR, exist_ok=True)
+Logger(log_path=SDK_LOG_DIR, file_level=LogLevel.WARNING, stream_level=LogLevel.WARNING, enable_csv_logging=False)
+LOGGER.setLevel(LogLevel.WARNING.value)      # (a logging.Logger: records below it are not even made)
+
+from opensourceleg.actuators.base import CONTROL_MODES  # noqa: E402
+from opensourceleg.actuators.dephy import DephyActuator  # noqa: E402
+from opensourceleg.sensors.encoder import AS5048B  # noqa: E402
+from opensourceleg.sensors.imu import LordMicrostrainIMU  # noqa: E402
+from opensourceleg.sensors.loadcell import DephyLoadcellAmplifier  # noqa: E402
 
 from services.acquisition.osl.lidar import FedRange, LidarLiteV3HP, RangeSensor
 from services.acquisition.osl.units import Readings
@@ -135,10 +146,6 @@ class LegDevices:
     """The SDK devices of one leg and how one tick reads them (SDK units, :class:`Readings`)."""
 
     def __init__(self, cfg):
-        # the SDK logs each offline stub call at DEBUG: at 1 kHz only warnings and errors
-        LOGGER.set_file_level(LogLevel.WARNING)
-        LOGGER.set_stream_level(LogLevel.WARNING)
-        LOGGER.setLevel(LogLevel.WARNING.value)      # (a logging.Logger: records below it are not even made)
         off = bool(cfg["osl.offline"])
         self.offline = off
         ratio = {"knee": float(cfg["osl.knee_gear_ratio"]), "ankle": float(cfg["osl.ankle_gear_ratio"])}

@@ -20,7 +20,7 @@ hold       a non-finite joint encoder, a frozen one (unchanged  safe impedance a
            IMU samples for ``osl.imu_fault_ms``, motor current
            over ``osl.*_current_limit_a``
 estop      ``osl.estop`` (dashboard, clinician role, audited)  safe impedance about the measured pose,
-           or the leg's own computer (SIGUSR1)                  latched; ``osl.estop = false`` resets
+           or the leg's own computer (SIGUSR1)                  latched; ``osl.estop = false`` homes again
 ========== ==================================================== =====================================
 
 Plans beyond the limits are not a mode: every command passes the command limiter (joint and
@@ -112,10 +112,12 @@ class LegSafety:
         self.estop_source = source or "estop"
 
     def reset(self) -> None:
-        """``osl.estop = false``: clear the e-stop and a latched hold (their causes are re-checked every tick)."""
+        """``osl.estop = false``: clear the e-stop and a latched hold, and home again (their causes are
+        re-checked every tick: a fault still present holds again at once)."""
         self.estop_source = ""
         if self.mode in ("estop", "hold"):
-            self.mode, self.fault = "passive", "reset"
+            self.mode, self.fault = "homing", "reset"
+            self.t0 = None
 
     def step(self, t: float, phase: str, h: Health, lab_age_s: float, estimate_age_s: float) -> list[Transition]:
         p = self.p

@@ -109,6 +109,8 @@ class OSLSource(AcquisitionSource):
 
     def reset(self) -> None:
         self.safety.reset()
+        if self.safety.mode == "homing":
+            self.home_from = None           # home again from wherever the leg is now
 
     # ------------------------------------------------------------ AcquisitionSource
     def write_command(self, command: Command) -> None:
@@ -196,7 +198,7 @@ class OSLSource(AcquisitionSource):
                 self.devices.home_motor("knee", self.units.knee.sign * kd * D2R)
                 self.devices.home_motor("ankle", self.units.ankle.sign * ad * D2R)
                 self.limiter.reset(kd * D2R, ad * D2R)
-            w = homing_blend(t, cfg["osl.homing_s"])
+            w = homing_blend(t - (self.safety.t0 if self.safety.t0 is not None else t), cfg["osl.homing_s"])
             k0, b0 = cfg["osl.safe_stiffness_nm_per_rad"], cfg["osl.safe_damping_nms_per_rad"]
             tk, ta = cfg["osl.stance_knee_deg"], cfg["osl.stance_ankle_deg"]
             c = self.limiter.apply_deg(self.home_from[0] + w * (tk - self.home_from[0]), 0.0,
