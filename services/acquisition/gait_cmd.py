@@ -1,8 +1,10 @@
 """``swingsafe gait check CSV``: is this user's gait one the rig and the baseline can walk? (issue 14)
 
 Reports the file's stride statistics, what :mod:`services.acquisition.gait_fit` fits to it (thigh
-offset, leg lengths, swing timing, knee peak), the kinematic check of the fitted baseline against the
-recorded hip (the toe/heel clearance of the worst stride), and a short walk of the rig with the
+offset, leg lengths, swing timing) and the minimum-jerk profile tuned to it
+(:mod:`services.acquisition.baseline_tune`: knee peak and its time, when the knee extends, ankle peak and
+its time, swing rule), the kinematic check of the tuned baseline against the recorded hip (the toe/heel
+clearance of the worst stride) beside the untuned one's (the thesis' shape with the same fit), and a short walk of the rig with the
 minimum-jerk baseline and no trip elicitation (``--seconds``, default 30): how many swings tripped,
 the landing knee, the peak knee.  A gait that cannot be walked gets a warning naming the reason; the
 same warnings are printed when ``simulate`` or ``experiment`` is given the file.  Exit code 0 when the
@@ -43,6 +45,8 @@ def check(cfg, csv: str | Path, seconds: float = 30.0, seed: int = 0) -> dict:
            "fitted": res["applied"], "kept": res["kept"], "fit_summary": f.summary(),
            "clearance": {k: (round(v, 4) if isinstance(v, float) else v) for k, v in f.clearance.items()},
            "clearance_unfitted": {k: (round(v, 4) if isinstance(v, float) else v) for k, v in f.clearance_unfitted.items()},
+           "clearance_untuned": {k: (round(v, 4) if isinstance(v, float) else v) for k, v in f.clearance_untuned.items()},
+           "tuned": f.tuned, "profile": f.profile_label(), "profiles_evaluated": f.profiles_evaluated,
            "warnings": list(res["warnings"]), "walk": None}
     if seconds > 0:
         from services.acquisition.calibrate_trips import run_minjerk
@@ -68,9 +72,16 @@ def format_report(r: dict) -> str:
              f"  fitted: {r['fit_summary']}"]
     if r["kept"]:
         lines.append("  kept as set: " + ", ".join(f"{k}={v}" for k, v in r["kept"].items()))
+    if r.get("tuned"):
+        lines.append(f"  tuned baseline profile ({r['profiles_evaluated']} profiles searched): {r['profile']}, swing "
+                     f"{r['fitted'].get('minjerk.swing_fraction', float('nan')):.2f} × stance")
+    u = r.get("clearance_untuned") or {}
     lines.append(f"  baseline clearance (kinematic, worst stride): {1000 * c['clearance_m']:.0f} mm at "
-                 f"{100 * c['swing_frac']:.0f}% of swing (p10 over strides {1000 * c['p10_clearance_m']:.0f} mm); "
-                 f"unfitted: {1000 * r['clearance_unfitted']['clearance_m']:.0f} mm, touching in "
+                 f"{100 * c['swing_frac']:.0f}% of swing (p10 over strides {1000 * c['p10_clearance_m']:.0f} mm)"
+                 + (f"; untuned (thesis profile, same fit): {1000 * u['clearance_m']:.0f} mm at "
+                    f"{100 * u['swing_frac']:.0f}% of swing, touching in {u['strides_touching']} of {u['strides']} strides"
+                    if r.get("tuned") and u else "")
+                 + f"; unfitted: {1000 * r['clearance_unfitted']['clearance_m']:.0f} mm, touching in "
                  f"{r['clearance_unfitted']['strides_touching']} of {r['clearance_unfitted']['strides']} strides")
     w = r["walk"]
     if w:

@@ -47,6 +47,11 @@ CLEARANCE_M = 0.010          # the toe/heel should stay this far above the groun
 KNEE_PEAK_MAX_DEG = 75.0
 LANDING_WINDOW_FRAC = 0.75
 LEG_SCALE_TOL = 0.05
+# The plan starts at rest from this toe-off pose: the rig's push-off gives 29–41° of knee at 30–130 °/s and −10°
+# of ankle (measured on the default, young-offsets and late-low-mid users); at rest from the low end is the
+# conservative case (the knee has the furthest to go, from standstill).
+TOE_OFF_KNEE_DEG = 40.0
+TOE_OFF_ANKLE_DEG = -10.0
 SWING_OF_USER = 0.9          # planned swing / the user's swing (thesis: 0.6 × stance = 0.9 × 0.667 × stance)
 
 
@@ -95,6 +100,14 @@ class Fit:
     hip_excursion_m: float
     clearance: dict = field(default_factory=dict)     # the kinematic check with the fit
     clearance_unfitted: dict = field(default_factory=dict)   # and with the defaults
+    # the profile (issue 22): tuned by baseline_tune, or the thesis' shape with the issue-14 knee peak
+    knee_peak_frac: float = 0.25
+    knee_hold_frac: float = 0.0
+    ankle_peak_deg: float = 2.0
+    ankle_peak_frac: float = 0.5
+    tuned: bool = False
+    profiles_evaluated: int = 0
+    clearance_untuned: dict = field(default_factory=dict)    # the fit's offset, legs and timing, the thesis' shape
 
     def config(self) -> dict:
         """The configuration keys this fit sets."""
@@ -102,12 +115,21 @@ class Fit:
                 "leg.thigh_length_m": round(self.thigh_length_m, 4), "leg.shank_length_m": round(self.shank_length_m, 4),
                 "minjerk.swing_fraction": round(self.swing_fraction, 3), "minjerk.min_swing_s": round(self.min_swing_s, 3),
                 "minjerk.max_swing_s": round(self.max_swing_s, 3), "minjerk.default_swing_s": round(self.default_swing_s, 3),
-                "minjerk.knee_peak_deg": round(self.knee_peak_deg, 1)}
+                "minjerk.knee_peak_deg": round(self.knee_peak_deg, 1),
+                "minjerk.knee_peak_frac": round(self.knee_peak_frac, 3), "minjerk.knee_hold_frac": round(self.knee_hold_frac, 3),
+                "minjerk.ankle_peak_deg": round(self.ankle_peak_deg, 1),
+                "minjerk.ankle_peak_frac": round(self.ankle_peak_frac, 3)}
+
+    def profile_label(self) -> str:
+        hold = f", held {100 * self.knee_hold_frac:.0f}% of swing" if self.knee_hold_frac > 0 else ""
+        return (f"knee {self.knee_peak_deg:.0f}° at {100 * self.knee_peak_frac:.0f}%{hold}, ankle "
+                f"{self.ankle_peak_deg:+.0f}° at {100 * self.ankle_peak_frac:.0f}%")
 
     def summary(self) -> str:
         return (f"thigh offset {self.thigh_offset_deg:+.1f}°, leg {self.thigh_length_m:.3f}/{self.shank_length_m:.3f} m "
                 f"(×{self.leg_scale:.3f}), swing {self.swing_fraction:.2f} × stance "
-                f"({self.min_swing_s:.2f}–{self.max_swing_s:.2f} s), knee peak {self.knee_peak_deg:.0f}°")
+                f"({self.min_swing_s:.2f}–{self.max_swing_s:.2f} s), "
+                + (f"tuned profile: {self.profile_label()}" if self.tuned else f"knee peak {self.knee_peak_deg:.0f}°"))
 
 
 def _leg(cfg=None, scale: float = 1.0):
@@ -134,17 +156,12 @@ def _fit_offset(model, th: np.ndarray, hip: np.ndarray, st: StrideTable, knee_ms
     return -float(rel["heel"][2]) - float(hip[i])
 
 
-def clearance(data: dict[str, np.ndarray], *, thigh_offset_deg: float = 0.0, leg_scale: float = 1.0,
-              swing_fraction: float = 0.6, min_swing_s: float = 0.2, max_swing_s: float = 0.8,
-              knee_peak_deg: float = 65.0, midstance_knee_deg: float = 5.0, cfg=None) -> dict:
-    """The baseline, followed perfectly, over the user's recorded strides: toe/heel clearance in swing.
-
-    Per stride: the thigh angle (with the offset) and the hip height (with the rig's fitting constant)
-    as recorded; the knee and ankle of the minimum-jerk plan from a toe-off pose of knee 40°, ankle −10°
-    at rest (the rig's push-off; planned at rest is the less flexed, conservative case); the lowest of
-    toe and heel over the swing until the landing window.  Returns the worst stride's figures.
-    """
-    from services.planning.minjerk import MinJerkParams, MinJerkPlanner
+def stride_set(data: dict[str, np.ndarray], *, thigh_offset_deg: float = 0.0, leg_scale: float = 1.0,
+               midstance_knee_deg: float = 5.0, cfg=None, samples: int = 60):
+    """The user's strides on the kinematic check's grid (:class:`services.acquisition.baseline_tune.Strides`)
+    and the leg model: per stride, from 60 ms after toe-off (the rig's first clearing) to the landing window,
+    the recorded thigh angle (with the offset) and hip height (with the rig's fitting constant)."""
+    from services.acquisition.baseline_tune import Strides
 
     th = np.radians(np.asarray(data["thigh_angle_deg"], float) + thigh_offset_deg)
     hip = np.asarray(data["hip_height_m"], float)
@@ -152,34 +169,56 @@ def clearance(data: dict[str, np.ndarray], *, thigh_offset_deg: float = 0.0, leg
     st = strides(data)
     model, _ = _leg(cfg, leg_scale)
     off = _fit_offset(model, th, hip, st, math.radians(midstance_knee_deg))
-    mj = MinJerkPlanner(MinJerkParams(swing_fraction=swing_fraction, min_swing_s=min_swing_s, max_swing_s=max_swing_s,
-                                      knee_peak=math.radians(knee_peak_deg)))
-    worst = None
-    lows = []
-    for i in range(len(st.start)):
-        o, b = int(st.toe_off[i]), int(st.end[i])
-        user_sw = t[b] - t[o]
-        D = mj.swing_duration(float(st.stance_s[i]))
-        plan = mj.plan(D, math.radians(40.0), 0.0, math.radians(-10.0), 0.0)
-        s = np.linspace(0.06, LANDING_WINDOW_FRAC * user_sw, 60)   # after the foot first clears (rig: 60 ms)
-        tt = t[o] + s
-        thi = np.interp(tt, t, th)
-        hz = np.interp(tt, t, hip) + off
-        rel = model.planar(thi, 0.0, plan.knee.eval(s), plan.ankle.eval(s))
-        low = np.minimum(rel["toe"][:, 2], rel["heel"][:, 2]) + hz
-        j = int(np.argmin(low))
-        lows.append(float(low[j]))
-        if worst is None or low[j] < worst["clearance_m"]:
-            worst = {"stride": i, "clearance_m": float(low[j]), "swing_frac": float(s[j] / user_sw),
-                     "hip_m": float(hz[j]), "needs_hip_m": float(hz[j] - low[j] + CLEARANCE_M),
-                     "thigh_deg": float(math.degrees(thi[j])), "knee_deg": float(math.degrees(plan.knee.eval(s[j]))),
-                     "planned_swing_s": float(D), "user_swing_s": float(user_sw)}
-    lows = np.array(lows)
-    worst["strides_below"] = int(np.sum(lows < CLEARANCE_M))
-    worst["strides_touching"] = int(np.sum(lows < 0.0))
-    worst["strides"] = len(lows)
-    worst["p10_clearance_m"] = float(np.percentile(lows, 10))
-    return worst
+    user_sw = st.swing_s
+    s = np.array([np.linspace(0.06, max(LANDING_WINDOW_FRAC * w, 0.07), samples) for w in user_sw])
+    tt = t[st.toe_off][:, None] + s
+    return Strides(s=s, thigh=np.interp(tt, t, th), hip=np.interp(tt, t, hip) + off, stance_s=st.stance_s,
+                   user_swing_s=user_sw, ratio=float(np.median(st.swing_s / st.stance_s))), model
+
+
+def _limits(cfg):
+    """((knee min, max °, vel °/s), (ankle ...)): the command limits, the velocity the lower of the planner's
+    and the rig actuator's."""
+    from services.common.config import Config
+
+    c = cfg if cfg is not None and "planner.limits.knee_min_deg" in cfg else Config({})
+    kv = min(float(c["planner.limits.knee_vel_dps"]), math.degrees(float(c["rig.knee_vel_rad_s"])))
+    av = min(float(c["planner.limits.ankle_vel_dps"]), math.degrees(float(c["rig.ankle_vel_rad_s"])))
+    return ((float(c["planner.limits.knee_min_deg"]), float(c["planner.limits.knee_max_deg"]), kv),
+            (float(c["planner.limits.ankle_min_deg"]), float(c["planner.limits.ankle_max_deg"]), av))
+
+
+def _check_dict(e: dict, ss, min_swing_s: float, max_swing_s: float) -> dict:
+    """An evaluation in the check's terms (what the hip would need, the planned and user swing of the worst)."""
+    i = e["stride"]
+    D = float(np.clip(e["swing_fraction"] * ss.stance_s[i], min_swing_s, max_swing_s))
+    return {**e, "needs_hip_m": e["hip_m"] - e["clearance_m"] + CLEARANCE_M, "planned_swing_s": D,
+            "user_swing_s": float(ss.user_swing_s[i]), "strides_below": int(e.get("strides_below", 0))}
+
+
+def clearance(data: dict[str, np.ndarray], *, thigh_offset_deg: float = 0.0, leg_scale: float = 1.0,
+              swing_fraction: float = 0.6, min_swing_s: float = 0.2, max_swing_s: float = 0.8,
+              knee_peak_deg: float = 65.0, midstance_knee_deg: float = 5.0, cfg=None, profile=None) -> dict:
+    """The baseline, followed perfectly, over the user's recorded strides: toe/heel clearance in swing.
+
+    Per stride: the thigh angle (with the offset) and the hip height (with the rig's fitting constant)
+    as recorded; the knee and ankle of the minimum-jerk plan from the toe-off pose ``TOE_OFF_KNEE_DEG``,
+    ``TOE_OFF_ANKLE_DEG`` at rest (the rig's push-off, its less flexed end: the conservative case); the lowest of
+    toe and heel over the swing until the landing window.  ``profile`` (a
+    :class:`~services.acquisition.baseline_tune.Profile`) gives the whole shape; without it the thesis'
+    shape with ``knee_peak_deg`` and ``swing_fraction``.  Returns the worst stride's figures.
+    """
+    from services.acquisition import baseline_tune as bt
+
+    ss, model = stride_set(data, thigh_offset_deg=thigh_offset_deg, leg_scale=leg_scale,
+                           midstance_knee_deg=midstance_knee_deg, cfg=cfg)
+    p = profile or bt.Profile(swing_of_user=swing_fraction / ss.ratio, knee_peak_deg=knee_peak_deg)
+    e = bt.evaluate(p, ss, model, min_swing_s=min_swing_s, max_swing_s=max_swing_s, knee0_rad=math.radians(TOE_OFF_KNEE_DEG),
+                    ankle0_rad=math.radians(TOE_OFF_ANKLE_DEG), limits=_limits(cfg))
+    per = e.pop("per_stride_m")
+    out = _check_dict(e, ss, min_swing_s, max_swing_s)
+    out["strides_below"] = int(np.sum(per < CLEARANCE_M))
+    return out
 
 
 def fit(data: dict[str, np.ndarray], cfg=None) -> Fit:
@@ -211,11 +250,29 @@ def fit(data: dict[str, np.ndarray], cfg=None) -> Fit:
     default_sw = float(np.clip(np.median(st.swing_s), 0.2, 0.8))
     kw = dict(thigh_offset_deg=offset, leg_scale=scale, swing_fraction=frac, min_swing_s=lo, max_swing_s=hi,
               midstance_knee_deg=knee_ms, cfg=cfg)
-    knee_peak = 65.0
-    c = clearance(data, knee_peak_deg=knee_peak, **kw)
-    while c["p10_clearance_m"] < CLEARANCE_M and knee_peak < KNEE_PEAK_MAX_DEG:
-        knee_peak += 1.0
-        c = clearance(data, knee_peak_deg=knee_peak, **kw)
+    c_thesis = clearance(data, knee_peak_deg=65.0, **kw)
+    prof = {}
+    n_eval = 0
+    tune = bool(cfg["gait.tune_baseline"]) if cfg is not None and "gait.tune_baseline" in cfg else True
+    if tune:
+        # issue 22: search the whole profile on the user's own strides (baseline_tune)
+        from services.acquisition import baseline_tune as bt
+
+        ss, model = stride_set(data, thigh_offset_deg=offset, leg_scale=scale, midstance_knee_deg=knee_ms, cfg=cfg)
+        best, _, n_eval = bt.tune(ss, model, min_swing_s=lo, max_swing_s=hi, knee0_rad=math.radians(TOE_OFF_KNEE_DEG),
+                                  ankle0_rad=math.radians(TOE_OFF_ANKLE_DEG), limits=_limits(cfg))
+        c = clearance(data, **{**kw, "swing_fraction": best.swing_of_user * ss.ratio}, profile=best)
+        frac = float(np.clip(best.swing_of_user * ss.ratio, 0.3, 1.0))
+        knee_peak = best.knee_peak_deg
+        prof = dict(knee_peak_frac=best.knee_peak_frac, knee_hold_frac=best.knee_hold_frac,
+                    ankle_peak_deg=best.ankle_peak_deg, ankle_peak_frac=best.ankle_peak_frac)
+    else:
+        # issue 14: the thesis' shape, the knee peak raised only as far as clearance needs
+        knee_peak = 65.0
+        c = c_thesis
+        while c["p10_clearance_m"] < CLEARANCE_M and knee_peak < KNEE_PEAK_MAX_DEG:
+            knee_peak += 1.0
+            c = clearance(data, knee_peak_deg=knee_peak, **kw)
     c0 = clearance(data, midstance_knee_deg=knee_ms, cfg=cfg)
     return Fit(thigh_offset_deg=offset, leg_scale=scale, thigh_length_m=lp.thigh_length_m * scale,
                shank_length_m=lp.shank_length_m * scale, swing_fraction=frac, min_swing_s=lo, max_swing_s=hi,
@@ -223,7 +280,8 @@ def fit(data: dict[str, np.ndarray], cfg=None) -> Fit:
                stride_s=float(np.median(st.stance_s + st.swing_s)), stance_s=float(np.median(st.stance_s)),
                swing_s=float(np.median(st.swing_s)), stance_frac=float(np.median(st.stance_s / (st.stance_s + st.swing_s))),
                thigh_range_deg=(float(np.percentile(thigh, 0.5)), float(np.percentile(thigh, 99.5))),
-               hip_excursion_m=float(np.percentile(hip, 95) - np.percentile(hip, 5)), clearance=c, clearance_unfitted=c0)
+               hip_excursion_m=float(np.percentile(hip, 95) - np.percentile(hip, 5)), clearance=c, clearance_unfitted=c0,
+               tuned=tune, profiles_evaluated=n_eval, clearance_untuned=c_thesis, **prof)
 
 
 def warnings(f: Fit) -> list[str]:
@@ -232,9 +290,15 @@ def warnings(f: Fit) -> list[str]:
     out = []
     if c["strides_touching"] > 0.02 * c["strides"] or c["p10_clearance_m"] < 0.0:
         where = "mid-swing" if 0.3 <= c["swing_frac"] <= 0.7 else ("early swing" if c["swing_frac"] < 0.3 else "late swing")
-        out.append(f"hip drops to {c['hip_m']:.3f} m at {where} ({100 * c['swing_frac']:.0f}% of swing, stride "
+        lead = (f"no minimum-jerk profile walks this gait cleanly: stride {c['stride']} misses "
+                f"{1000 * -c['clearance_m']:.0f} mm at {100 * c['swing_frac']:.0f}% of swing; " if f.tuned else "")
+        out.append(f"{lead}hip drops to {c['hip_m']:.3f} m at {where} ({100 * c['swing_frac']:.0f}% of swing, stride "
                    f"{c['stride']}); the leg needs {c['needs_hip_m']:.3f} m: the baseline's foot touches the ground "
                    f"in {c['strides_touching']} of {c['strides']} strides even with the fit ({f.summary()})")
+    if f.tuned and not (c.get("within_limits", True) and c.get("landing_ok", True)):
+        out.append(f"no minimum-jerk profile lands this gait at {2:.0f}° within the joint and velocity limits: the best "
+                   f"found needs {c['knee_vel_max_dps']:.0f} °/s at the knee and {c['ankle_vel_max_dps']:.0f} °/s at the "
+                   f"ankle, and lands within 2° in {100 * c['landing_share']:.0f}% of strides ({f.profile_label()})")
     if not 0.3 <= f.stance_frac <= 0.8:
         out.append(f"stance is {100 * f.stance_frac:.0f}% of the stride; a walking gait has 55–70%")
     if f.leg_scale in (0.85, 1.15):

@@ -27,6 +27,10 @@ PARAMS = [
     Param("gait.variability", 1.0, "", "multiplies the calibrated stride-to-stride standard deviations", 0.0, 5.0, service=A),
     Param("gait.fit", True, "", "fit the rig to a user-gait CSV (services/acquisition/gait_fit.py: thigh offset, leg lengths, "
           "swing timing, knee peak) wherever the configuration leaves those keys at their defaults", service=A),
+    Param("gait.tune_baseline", True, "", "gait.fit also searches the minimum-jerk profile (knee peak and its time, "
+          "when the knee extends, ankle peak and its time, swing rule) for the largest worst-stride clearance on the "
+          "user's strides (services/acquisition/baseline_tune.py); false: the thesis' shape, knee peak only (issue 14)",
+          service=A),
     Param("gait.thigh_offset_deg", 0.0, "deg", "added to a user-gait CSV's thigh angle (the recording's IMU mounting "
           "offset; fitted by gait.fit)", -30.0, 30.0, service=A),
     # trip elicitation

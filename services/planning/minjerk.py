@@ -2,7 +2,10 @@
 
 The swing lasts a fraction (60%) of the previous stance.  The knee flexes to a
 peak (65°) at 25% of swing and extends to 2° at heel strike; the ankle goes to
-a 2° dorsiflexion peak at 50% and to −5° at heel strike.  Each segment is a
+a 2° dorsiflexion peak at 50% and to −5° at heel strike.  ``knee_hold_frac``
+(0 for the thesis) keeps the knee at its peak for that share of the swing before
+it extends: when the knee extends is one of the profile's choices that
+:mod:`services.acquisition.gait_fit` tunes to a user (issue 22).  Each segment is a
 minimum-jerk quintic (:func:`services.planning.spline.quintic_boundary`); via
 points are passed at rest (zero velocity and acceleration), which makes the
 joined trajectory C² and reproduces the thesis' point-to-point segments.
@@ -33,6 +36,7 @@ class MinJerkParams(Configurable):
     max_swing_s: float = knob("minjerk.max_swing_s")
     knee_peak: float = knob("minjerk.knee_peak_deg", math.radians)
     knee_peak_frac: float = knob("minjerk.knee_peak_frac")
+    knee_hold_frac: float = knob("minjerk.knee_hold_frac")     # at the peak this long (fraction of swing)
     knee_final: float = knob("minjerk.knee_final_deg", math.radians)
     ankle_peak: float = knob("minjerk.ankle_peak_deg", math.radians)
     ankle_peak_frac: float = knob("minjerk.ankle_peak_frac")
@@ -74,12 +78,17 @@ class MinJerkPlanner:
         return float(np.clip(p.swing_fraction * prev_stance_s, p.min_swing_s, p.max_swing_s))
 
     def _joint(self, t0: float, D: float, x0: tuple[float, float, float],
-               peak: float, peak_frac: float, final: float) -> PiecewiseQuintic:
+               peak: float, peak_frac: float, final: float, hold_frac: float = 0.0) -> PiecewiseQuintic:
         p = self.p
         t_peak = peak_frac * D
         knots, states = [t0], [x0]
         if t_peak - t0 >= p.min_segment_s:
             knots.append(t_peak)
+            states.append((peak, 0.0, 0.0))
+        # held at the peak until the extension starts (a via point at rest: the hold is exact)
+        t_ext = (peak_frac + max(hold_frac, 0.0)) * D
+        if hold_frac > 0 and t_ext - knots[-1] >= p.min_segment_s and D - t_ext >= p.min_segment_s:
+            knots.append(t_ext)
             states.append((peak, 0.0, 0.0))
         # Past (or at) the landing time: still approach the final angle over a short
         # segment instead of jumping to it.
@@ -111,6 +120,7 @@ class MinJerkPlanner:
         _finite("knee state", *ks)
         _finite("ankle state", *as_)
         p = self.p
-        knee = self._joint(swing_time_s, swing_duration_s, ks[:3], p.knee_peak, p.knee_peak_frac, p.knee_final)
+        knee = self._joint(swing_time_s, swing_duration_s, ks[:3], p.knee_peak, p.knee_peak_frac, p.knee_final,
+                           p.knee_hold_frac)
         ankle = self._joint(swing_time_s, swing_duration_s, as_[:3], p.ankle_peak, p.ankle_peak_frac, p.ankle_final)
         return SwingPlan(knee=knee, ankle=ankle, duration_s=float(swing_duration_s))

@@ -17,6 +17,9 @@ PARAMS = [
     Param("minjerk.max_swing_s", 0.80, "s", "longest planned swing", 0.3, 1.5, service="planning"),
     Param("minjerk.knee_peak_deg", 65.0, "deg", "knee flexion peak in swing", 20.0, 90.0, service="planning"),
     Param("minjerk.knee_peak_frac", 0.25, "", "time of the knee peak, fraction of swing", 0.1, 0.7, service="planning"),
+    Param("minjerk.knee_hold_frac", 0.0, "", "the knee stays at its peak for this fraction of swing before it extends "
+          "(0: it extends at once, the thesis; a user whose thigh comes forward late needs it later, issue 22)",
+          0.0, 0.5, service="planning"),
     Param("minjerk.knee_final_deg", 2.0, "deg", "knee angle at heel strike (target landing angle)", -5.0, 20.0, service="planning"),
     Param("minjerk.ankle_peak_deg", 2.0, "deg", "ankle dorsiflexion peak in swing", -10.0, 20.0, service="planning"),
     Param("minjerk.ankle_peak_frac", 0.50, "", "time of the ankle peak, fraction of swing", 0.1, 0.9, service="planning"),

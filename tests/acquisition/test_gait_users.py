@@ -28,9 +28,10 @@ HARD = ["young-rt", "young-offsets", "older-offsets", "asym", "hip-10cm", "thigh
         "cadence-1.25"]
 
 
-def _cfg(csv, fit=True, **sets):
+def _cfg(csv, fit=True, tune=True, **sets):
     cfg = Config({})
-    cfg.update({"gait.user_gait_csv": str(csv), "rig.seed": 5, "rig.controller": "minjerk", "trip.enabled": False})
+    cfg.update({"gait.user_gait_csv": str(csv), "rig.seed": 5, "rig.controller": "minjerk", "trip.enabled": False,
+                "gait.tune_baseline": tune})
     cfg.update(sets)
     if fit:
         gait_fit.apply_fit(cfg, csv)
@@ -92,9 +93,49 @@ def test_issue14_baseline_trips_on_the_signature_members(name):
     held-out signature, as it did on the two real walkers (15 of 23 and 19 of 19 swings)."""
     from services.acquisition.calibrate_trips import run_minjerk
 
-    r = run_minjerk(_cfg(DATA / f"{name}.csv"), 10.0 / 60.0)
+    r = run_minjerk(_cfg(DATA / f"{name}.csv", tune=False), 10.0 / 60.0)
     assert r["swings"] >= 7
     assert r["trip_rate"] > 0.5, r
+
+
+@pytest.mark.parametrize("name", SIGNATURE)
+def test_tuned_baseline_walks_the_signature_members(name):
+    """Issue 22: the profile searched on the user's own strides clears them (kinematically, where the thesis'
+    profile with the same fit touches the ground), and the rig walks it without a trip, landing at 0–4°."""
+    from services.acquisition.calibrate_trips import run_minjerk
+
+    cfg = _cfg(DATA / f"{name}.csv")
+    f = gait_fit.fit(load_user_gait_csv(DATA / f"{name}.csv"), cfg)
+    assert f.tuned and f.profiles_evaluated > 20
+    assert f.clearance_untuned["clearance_m"] < 0.0 < f.clearance["clearance_m"]
+    assert f.clearance["landing_ok"] and f.clearance["within_limits"]
+    assert f.knee_hold_frac != 0.0 or f.ankle_peak_deg != 2.0 or f.knee_peak_frac != 0.25   # not the thesis' shape
+    r = run_minjerk(cfg, 10.0 / 60.0)
+    assert r["swings"] >= 7 and r["tripped_swings"] == 0, r
+    assert 0.0 <= r["landing_knee_median_deg"] <= 4.0, r
+
+
+def test_profile_search_keeps_within_the_limits_and_what_the_user_set():
+    from services.acquisition import baseline_tune as bt
+
+    d = load_user_gait_csv(DATA / "late-low-mid.csv")
+    slow = Config({})
+    slow.set("planner.limits.knee_vel_dps", 480.0)
+    f = gait_fit.fit(d, slow)
+    assert f.clearance["knee_vel_max_dps"] <= bt.VEL_MARGIN * 480.0 + 1e-6
+    assert f.clearance["within_limits"]
+    cfg = Config({})
+    cfg.update({"minjerk.knee_hold_frac": 0.05, "minjerk.ankle_peak_deg": 3.0})
+    res = gait_fit.apply_fit(cfg, DATA / "late-low-mid.csv")
+    assert cfg["minjerk.knee_hold_frac"] == 0.05 and cfg["minjerk.ankle_peak_deg"] == 3.0
+    assert {"minjerk.knee_hold_frac", "minjerk.ankle_peak_deg"} <= set(res["kept"])
+    assert "minjerk.knee_peak_frac" in res["applied"]
+    # the search is no worse than where it starts, on the same strides
+    ss, model = gait_fit.stride_set(d, thigh_offset_deg=f.thigh_offset_deg)
+    kw = dict(min_swing_s=f.min_swing_s, max_swing_s=f.max_swing_s, knee0_rad=math.radians(gait_fit.TOE_OFF_KNEE_DEG),
+              ankle0_rad=math.radians(gait_fit.TOE_OFF_ANKLE_DEG), limits=gait_fit._limits(None))
+    best, e, n = bt.tune(ss, model, **kw)
+    assert bt._score(e) >= bt._score(bt.evaluate(bt.THESIS, ss, model, **kw))
 
 
 def test_fit_finds_the_thigh_offset_and_the_swing_timing():
@@ -127,6 +168,8 @@ def test_unwalkable_gait_is_named_with_the_reason():
     assert not r["walks_cleanly"]
     w = " ".join(r["warnings"])
     assert "hip drops to" in w and "the leg needs" in w
+    # issue 22: not even the searched profile clears it, and the report says where and by how much
+    assert "no minimum-jerk profile walks this gait cleanly: stride" in w and "mm at" in w and "% of swing" in w
 
 
 def test_apply_fit_keeps_what_the_user_set():

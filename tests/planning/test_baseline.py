@@ -169,6 +169,27 @@ def test_replan_mid_swing_is_continuous_and_lands():
     assert p.knee.eval(0.1) == pytest.approx(D(65))
 
 
+def test_knee_hold_keeps_the_peak_then_extends_to_land():
+    """minjerk.knee_hold_frac (issue 22): the knee stays at its peak, then extends, still landing at 2° at rest."""
+    Dur = 0.4
+    mj = MinJerkPlanner(MinJerkParams(knee_hold_frac=0.2))
+    p = mj.plan(Dur, D(40), 0.0, D(-10), 0.0)
+    hold = np.linspace(0.25 * Dur, 0.45 * Dur, 20)
+    assert np.allclose(p.knee.eval(hold), D(65), atol=1e-9)
+    assert p.knee.eval(Dur) == pytest.approx(D(2)) and p.knee.eval(Dur, 1) == pytest.approx(0, abs=1e-9)
+    # the extension is later than without the hold: more flexion all through it
+    p0 = MinJerkPlanner().plan(Dur, D(40), 0.0, D(-10), 0.0)
+    t = np.linspace(0.26 * Dur, 0.99 * Dur, 50)
+    assert np.all(p.knee.eval(t) > p0.knee.eval(t))
+    # a replan inside the hold goes to the peak by the hold's end, then lands
+    r = mj.replan(0.12, Dur, (D(60), D(50), 0.0), (D(0), 0.0, 0.0))
+    assert r.knee.eval(0.12) == pytest.approx(D(60)) and r.knee.eval(0.45 * Dur) == pytest.approx(D(65))
+    assert r.knee.eval(Dur) == pytest.approx(D(2))
+    # hold 0 is the thesis' plan exactly
+    p00 = MinJerkPlanner(MinJerkParams(knee_hold_frac=0.0)).plan(Dur, D(40), 0.0, D(-10), 0.0)
+    assert np.allclose(p00.knee.eval(t), p0.knee.eval(t))
+
+
 def test_minjerk_bad_input():
     mj = MinJerkPlanner()
     with pytest.raises(ValueError):
