@@ -13,7 +13,12 @@ machine it is the figure to compare across runs; the wall p99 there mostly measu
   those projections, and ``piqp_solve_*`` the ``update`` + ``solve`` calls only — what the projection would
   cost with ``ekf.projection_solver = piqp`` on every step instead of the closed-form solves;
 * ``runner_sample_*``: the four sensor messages of a sample through :class:`EstimationRunner`;
-* the heel/toe RMSE in swing of that walk with and without the LIDAR (not in quick mode).
+* the heel/toe RMSE in swing of that walk with and without the LIDAR (not in quick mode);
+* issue 23, reference against compiled, in the same run: ``compiled_step_cpu_*`` one kernel call per sample
+  (``ekf_step_cpu_*`` is the reference's), ``{reference,compiled}_batch10_cpu_*`` a 10-frame sensor batch
+  (ten ``LegEKF.step`` in a row against one ``CompiledLegEKF.step_frames``), and
+  ``{reference,compiled}_runner_batch_cpu_*`` the service's whole per-batch work (frames in, ten
+  ``EstimateLeg`` out, :meth:`EstimationRunner.on_frames`).
 
 The garbage collector is off while timing (a collection pause is the runtime's, not the filter's).
 """
@@ -145,6 +150,7 @@ def run(quick: bool = False) -> dict:
         wall, cpu = _timed(sample, msgs)
         out.update(_pct(wall, "runner_sample"))
         out.update(_pct(cpu, "runner_sample_cpu"))
+        out.update(_compiled_vs_reference(args, w))
     finally:
         if gc_was:
             gc.enable()
@@ -155,6 +161,56 @@ def run(quick: bool = False) -> dict:
         for use_lidar, key in ((True, "synthetic_heel_toe_rmse_mm"), (False, "synthetic_heel_toe_rmse_mm_no_lidar")):
             est = run_ekf(LegEKF(), w, use_lidar=use_lidar)
             out[key] = round(swing_rmse_mm(w, {k: v[n0:] for k, v in est.items()}, start=n0), 2)
+    return out
+
+
+def _compiled_vs_reference(args, w) -> dict:
+    """The compiled kernel against the reference on the same samples (issue 23)."""
+    from schemas.messages import SensorFrame
+    from services.common.config import Config
+    from services.estimation import kernel_layout as K
+    from services.estimation.compiled import CompiledLegEKF, frame_row
+    from services.estimation.ekf import LegEKF
+    from services.estimation.runner import EstimationRunner
+
+    out: dict = {}
+    n = len(args)
+    inp = np.zeros((n, K.NI))
+    for i, a in enumerate(args):
+        frame_row(inp[i], *a, False)
+    res = np.zeros((n, K.NO))
+    c = CompiledLegEKF()
+    batch = c._batch
+    one = [(c.sf, c.si, c.cnt, c.pa, c.md, inp[i:i + 1], res[i:i + 1], 0) for i in range(n)]
+    _, cpu = _timed(batch, one)
+    out.update(_pct(cpu, "compiled_step_cpu"))
+    r = LegEKF()
+    step = r.step
+
+    def ten_ref(lo, hi):
+        for a in args[lo:hi]:
+            step(*a)
+
+    c2 = CompiledLegEKF()
+
+    def ten_compiled(lo, hi):
+        c2.step_frames(inp[lo:hi], res[lo:hi])
+
+    spans = [(lo, lo + 10) for lo in range(0, n - 9, 10)]
+    for name, fn in (("reference", ten_ref), ("compiled", ten_compiled)):
+        _, cpu = _timed(fn, spans)
+        out.update(_pct(cpu, f"{name}_batch10_cpu"))
+    deg = 180 / math.pi
+    frames = [SensorFrame(t=float(w.t[i]), gyro=w.gyro[i].tolist(), accel=w.accel[i].tolist(),
+                          range_m=float(w.lidar[i]), lidar_valid=True, knee_deg=float(w.knee[i]) * deg,
+                          knee_vel_dps=0.0, ankle_deg=float(w.ankle[i]) * deg, ankle_vel_dps=0.0,
+                          force_n=[0.0, 0.0, float(w.fz[i])]) for i in range(n)]
+    for kernel in ("reference", "compiled"):
+        cfg = Config()
+        cfg.set("ekf.kernel", kernel)
+        run_frames = EstimationRunner(cfg).on_frames
+        _, cpu = _timed(run_frames, [(frames[lo:hi],) for lo, hi in spans])
+        out.update(_pct(cpu, f"{kernel}_runner_batch_cpu"))
     return out
 
 

@@ -21,8 +21,11 @@ COPY web ./web
 COPY bench ./bench
 COPY deploy ./deploy
 COPY recordings ./recordings
+# services.common.jit compiles the numba kernels once, into the image (the services then only load them)
 RUN pip install --no-cache-dir . \
+ && python -m services.common.jit \
  && useradd --create-home --uid 1000 swingsafe \
+ && chown -R swingsafe:swingsafe "$(python -c 'import sys; print(sys.prefix)')/var/swingsafe-numba" \
  && mkdir -p /recordings /etc/swingsafe/secrets \
  && chown swingsafe:swingsafe /recordings /etc/swingsafe/secrets
 

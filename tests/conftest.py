@@ -194,6 +194,15 @@ def no_process_outlives_the_run():
                     + "\n".join(f"  pid {p}: {c}" for p, c in sorted(left.items())), pytrace=False)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels():
+    """The numba kernels, compiled once for the whole run (``make venv`` normally has: then they only load),
+    before any test or service process needs them (services/common/jit.py)."""
+    from services.common.jit import warm
+
+    warm()
+
+
 # The leg's tests need opensourceleg (numpy < 2), which the main environment does not have: they run
 # in .venv-osl, started by tests/acquisition/test_osl_env.py (which fails when it is missing).
 import importlib.util as _ilu  # noqa: E402

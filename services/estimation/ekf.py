@@ -58,10 +58,14 @@ from typing import Mapping
 import numpy as np
 
 from services.common.knobs import Configurable, fixed, knob
-from services.common.leg_model import (LegModel, LegParams, drot_vec_dq_rows, drot_vec_dq_z, gravity_direction_rows,
-                                       quat_to_rot, quat_to_rot9, rot9_apply, rot_to_quat, rpy_matrix)
+from services.common.leg_model import (LegModel, LegParams, drot_vec_dq_rows, drot_vec_dq_z, quat_to_rot, quat_to_rot9,
+                                       rot9_apply, rot_to_quat, rpy_matrix)
 from services.estimation.tilt import GravityTracker, foot_flat_quat, pitch_error_deg
-from services.estimation.projection import Projector, spd_solve
+from services.estimation.predict import (_FB_BLOCKS, _M_IDX, _Block, _m_index, _m_scale, _quat_step, dynamics,  # noqa: F401
+                                        predict_values, quat_exp, quat_exp_jacobian, quat_left, quat_right)
+from services.estimation.projection import Projector, spd_solve  # noqa: F401
+from services.estimation.update import (_EPS_RADIAL, _P_ROWS, _ZERO6, _inv_norm, _mahalanobis,  # noqa: F401
+                                       _mahalanobis3, gate_blocks, stacked_update)
 
 G = 9.81
 N = 10
@@ -113,139 +117,6 @@ def ekf_leg_params(cfg: Mapping[str, object]) -> LegParams:
     rpy = np.add(lp.lidar_rpy_deg, cfg.get("ekf.lidar_rpy_corr_deg", (0.0, 0.0, 0.0)))
     off = np.add(lp.lidar_offset_m, cfg.get("ekf.lidar_offset_corr_m", (0.0, 0.0, 0.0)))
     return lp.replace(lidar_rpy_deg=tuple(float(v) for v in rpy), lidar_offset_m=tuple(float(v) for v in off))
-
-
-# ---------------------------------------------------------------- quaternion algebra for f_gyro
-
-def quat_exp(phi) -> tuple[float, float, float, float]:
-    """exp of the pure quaternion (0, φ): (cos‖φ‖, sin‖φ‖ φ/‖φ‖)."""
-    th = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
-    s = math.sin(th) / th if th > 1e-8 else 1.0 - th * th / 6.0
-    return (math.cos(th), s * phi[0], s * phi[1], s * phi[2])
-
-
-def quat_exp_jacobian(phi) -> np.ndarray:
-    """∂ exp(φ) / ∂φ, shape (4, 3)."""
-    p0, p1, p2 = phi
-    th2 = p0 * p0 + p1 * p1 + p2 * p2
-    th = math.sqrt(th2)
-    if th > 1e-4:
-        s = math.sin(th) / th
-        c2 = (math.cos(th) - s) / th2
-    else:  # series: sin θ/θ ≈ 1 − θ²/6, (cos θ − sin θ/θ)/θ² ≈ −1/3 + θ²/30
-        s = 1.0 - th2 / 6.0
-        c2 = -1.0 / 3.0 + th2 / 30.0
-    return np.array([[-s * p0, -s * p1, -s * p2],
-                     [s + c2 * p0 * p0, c2 * p0 * p1, c2 * p0 * p2],
-                     [c2 * p1 * p0, s + c2 * p1 * p1, c2 * p1 * p2],
-                     [c2 * p2 * p0, c2 * p2 * p1, s + c2 * p2 * p2]])
-
-
-def quat_left(q) -> list:
-    """M_L(q): q ⊗ r = M_L(q) r (Hamilton product, matches ``quat_to_rot``)."""
-    w, x, y, z = q
-    return [[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]]
-
-
-def quat_right(r) -> list:
-    """M_R(r): q ⊗ r = M_R(r) q."""
-    w, x, y, z = r
-    return [[w, -x, -y, -z], [x, w, z, -y], [y, -z, w, x], [z, y, -x, w]]
-
-
-# ---------------------------------------------------------------- the dynamics (eq. 1)
-
-def _quat_step(q, phi):
-    """q ⊗ exp(φ); M_R(exp φ) = ∂(q ⊗ exp φ)/∂q as a row-major 16-tuple; ∂(q ⊗ exp φ)/∂φ as its 3 columns."""
-    w, a, b, c = q
-    p0, p1, p2 = phi
-    th2 = p0 * p0 + p1 * p1 + p2 * p2
-    th = math.sqrt(th2)
-    d0 = math.cos(th)
-    s = math.sin(th) / th if th > 1e-8 else 1.0 - th2 / 6.0
-    d1, d2, d3 = s * p0, s * p1, s * p2
-    qn = (w * d0 - a * d1 - b * d2 - c * d3, w * d1 + a * d0 + b * d3 - c * d2,
-          w * d2 - a * d3 + b * d0 + c * d1, w * d3 + a * d2 - b * d1 + c * d0)
-    MR = (d0, -d1, -d2, -d3, d1, d0, d3, -d2, d2, -d3, d0, d1, d3, d2, -d1, d0)
-    # ∂ exp(φ)/∂φ (as quat_exp_jacobian), then M_L(q) times it: the columns are q ⊗ (∂exp/∂φ_j)
-    if th > 1e-4:
-        sj = s
-        c2 = (d0 - s) / th2
-    else:  # series: sin θ/θ ≈ 1 − θ²/6, (cos θ − sin θ/θ)/θ² ≈ −1/3 + θ²/30
-        sj = 1.0 - th2 / 6.0
-        c2 = -1.0 / 3.0 + th2 / 30.0
-    # column j of ∂exp/∂φ is (−s_j φ_j, c₂ φ φ_j + s_j e_j); the columns of ∂(q ⊗ exp φ)/∂φ are q ⊗ that
-    cols = []
-    for e0, e1, e2, e3 in ((-sj * p0, c2 * p0 * p0 + sj, c2 * p1 * p0, c2 * p2 * p0),
-                           (-sj * p1, c2 * p0 * p1, c2 * p1 * p1 + sj, c2 * p2 * p1),
-                           (-sj * p2, c2 * p0 * p2, c2 * p1 * p2, c2 * p2 * p2 + sj)):
-        cols.append((w * e0 - a * e1 - b * e2 - c * e3, a * e0 + w * e1 - c * e2 + b * e3,
-                     b * e0 + c * e1 + w * e2 - a * e3, c * e0 - b * e1 + a * e2 + w * e3))
-    return qn, MR, cols
-
-
-def dynamics(x, gyro, accel, dt: float, g: float = G):
-    """f(x, u) of eq. 1 and its Jacobians F = ∂f/∂x (10, 10) and B = ∂f/∂u (10, 6).
-
-    f_gyro is q ⊗ exp(ω Δt / 2), the exact integral of a constant body rate;
-    position and velocity use R_OI(q_{t−1}) as eq. 1 does.  (The reference form of
-    :meth:`LegEKF._predict`, which fills the same F and B into its buffer.)
-    """
-    xl = x.tolist() if isinstance(x, np.ndarray) else [float(v) for v in x]
-    xn, vals = LegEKF._predict_values(xl, [float(v) for v in gyro], [float(v) for v in accel], dt, g)
-    F = np.eye(N)
-    B = np.zeros((N, 6))
-    full = np.zeros((N, N + 6))
-    full.reshape(-1)[_M_IDX] = np.multiply(vals, _m_scale(dt))
-    F[:, 0:4] = full[:, 0:4]
-    F[IP, IV] = dt * np.eye(3)
-    B[:] = full[:, N:]
-    return np.array(xn), F, B
-
-
-@dataclass(frozen=True)
-class _Block:
-    """One block of the prediction's [F B] (10 × 16) that depends on (x, u) (eqs. 1, 4)."""
-
-    name: str
-    rows: slice
-    cols: slice            # columns of [F B]: 0–9 the state, 10–12 ω, 13–15 a
-    factor: str            # "1", "dt", "dt/2" or "dt²/2": the power of Δt it is scaled by
-    by_columns: bool = False   # its values are listed column by column
-
-    def index(self) -> list[int]:
-        W = N + 6
-        r, c = range(self.rows.start, self.rows.stop), range(self.cols.start, self.cols.stop)
-        if self.by_columns:
-            return [i * W + j for j in c for i in r]
-        return [i * W + j for i in r for j in c]
-
-
-# The blocks, in the order :meth:`LegEKF._predict_values` lists their values (one table, so the
-# indices, the factors and the values cannot drift apart).
-_FB_BLOCKS = (
-    _Block("∂q/∂q = M_R(exp φ)", IQ, slice(0, 4), "1"),
-    _Block("∂p/∂q = ½Δt² ∂(R a)/∂q", IP, slice(0, 4), "dt²/2"),
-    _Block("∂v/∂q = Δt ∂(R a)/∂q", IV, slice(0, 4), "dt"),
-    _Block("∂q/∂ω = ½Δt ∂(q ⊗ exp φ)/∂φ", IQ, slice(N, N + 3), "dt/2", by_columns=True),
-    _Block("∂p/∂a = ½Δt² R", IP, slice(N + 3, N + 6), "dt²/2"),
-    _Block("∂v/∂a = Δt R", IV, slice(N + 3, N + 6), "dt"),
-)
-
-
-def _m_index() -> np.ndarray:
-    """Flat indices into the (10, 16) buffer [F B] of the entries :meth:`LegEKF._predict_values` fills."""
-    return np.array([i for blk in _FB_BLOCKS for i in blk.index()], dtype=np.intp)
-
-
-def _m_scale(dt: float) -> np.ndarray:
-    """The factor of each of those entries (1, ½Δt², Δt, Δt/2 by block)."""
-    f = {"1": 1.0, "dt": dt, "dt/2": 0.5 * dt, "dt²/2": 0.5 * dt * dt}
-    return np.array([f[blk.factor] for blk in _FB_BLOCKS
-                     for _ in range((blk.rows.stop - blk.rows.start) * (blk.cols.stop - blk.cols.start))])
-
-
-_M_IDX = _m_index()
 
 
 # ---------------------------------------------------------------- stance detection
@@ -300,11 +171,6 @@ COUNTERS = ("steps", "imu_rejected", "imu_saturated", "joints_rejected", "lidar_
             "divergences", "reinits", "projection_qp_calls", "projection_qp_failures", "projection_unconverged",
             "projection_active_set", "projection_skipped")
 
-_ZERO6 = [0.0] * 6
-_EPS_RADIAL = 1e-12          # variance kept along q itself so Σ stays positive definite
-_P_ROWS = ([1.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
-_QQ_IDX = np.array([i * N + j for i in range(4) for j in range(4)], dtype=np.intp)   # the q block of a (10, 10)
-_DIAG = {n: np.arange(0, n * n, n + 1) for n in range(1, N + 1)}                    # flat diagonal of an (n, n)
 
 
 class LegEKF:
@@ -563,128 +429,8 @@ class LegEKF:
         xl = self._predict((g0, g1, g2), (a0, a1, a2), pr.dt, grav)
         Sigma = self._predict_cov(sg, sa)
 
-        # ---- updates (eqs. 5–15), stacked; each block gated on its own first
-        q = xl[0:4]
-        R = quat_to_rot9(q)
-        H: list = []                                       # stacked rows, flat (m × 10)
-        ys: list = []
-        rs: list = []
-        blocks: list = []                                  # [name, first row, rows, accepted, gate]
-
-        if imu_ok and not sat and an > 0.2 * grav:
-            # eq. 8: normalised accelerometer against the third row of R_OI, expressed in thigh axes
-            # (R_TI z vs R_TI h, a constant rotation) so that R can be diagonal there: the thigh's own
-            # acceleration (swing about the hip, stance about the ankle) lies in its sagittal x–z plane,
-            # so only those two axes get the dynamic inflation; the lateral axis keeps σ_a/g.
-            # The sensor noise is white (σ_a/g per sample); the dynamic part is correlated over
-            # accel_corr_time_s, hence its √(τ/Δt) scaling.
-            s_lat = pr.sigma_accel / grav
-            s_dyn = (pr.accel_dyn_gain * abs(an - grav) + pr.accel_gyro_gain * gn) / grav * self._corr
-            v_sag = s_lat * s_lat + s_dyn * s_dyn
-            v_lat = s_lat * s_lat
-            Jg0, Jg1, Jg2 = gravity_direction_rows(q)
-            e = (a0 / an - R[6], a1 / an - R[7], a2 / an - R[8])
-            if self._rti_identity:
-                H += Jg0 + _ZERO6 + Jg1 + _ZERO6 + Jg2 + _ZERO6
-                ys += e
-            else:
-                T = self.model.R_TI9
-                for i in (0, 3, 6):
-                    t0, t1, t2 = T[i], T[i + 1], T[i + 2]
-                    H += [t0 * Jg0[j] + t1 * Jg1[j] + t2 * Jg2[j] for j in range(4)] + _ZERO6
-                ys += rot9_apply(T, e)
-            rs += (v_sag, v_lat, v_sag)
-            blocks.append(["accel", 0, 3, True, pr.gate_accel])
-        else:
-            C["accel_skipped"] += 1
-
-        lidar_ok = False
-        if pr.use_lidar and lidar_range is not None:
-            try:
-                lr = float(lidar_range)
-            except (TypeError, ValueError):
-                lr = math.nan
-            if not lidar_valid:
-                C["lidar_invalid"] += 1                    # dropout: skip this update
-            elif not (isfinite(lr) and pr.lidar_min_m <= lr <= pr.lidar_max_m):
-                C["lidar_rejected"] += 1
-            else:
-                ell, dq_, dpz = self.model.lidar_length_fast(q, R, xl[6])   # eq. 10
-                if isfinite(ell):
-                    lidar_ok = True
-                    blocks.append(["lidar", len(ys), 1, True, pr.gate_lidar])
-                    H += dq_ + [0.0, 0.0, dpz, 0.0, 0.0, 0.0]
-                    ys.append(lr - ell)
-                    rs.append(pr.sigma_lidar ** 2)
-                else:
-                    C["lidar_rejected"] += 1
-
-        if toe_active:
-            toe = rot9_apply(R, c_toe)                     # eq. 12: toe at the origin, z3 = 0
-            Jt0, Jt1, Jt2 = drot_vec_dq_rows(q, c_toe)
-            blocks.append(["toe", len(ys), 3, True, pr.gate_toe])
-            H += Jt0 + _P_ROWS[0] + Jt1 + _P_ROWS[1] + Jt2 + _P_ROWS[2]
-            ys += (-(toe[0] + xl[4]), -(toe[1] + xl[5]), -(toe[2] + xl[6]))
-            vf = pr.sigma_foot ** 2
-            rs += (vf, vf, vf)
-
-        # Σ is kept on the tangent space of the unit quaternion, P = I − q qᵀ (q block).  The homogeneous
-        # R(q) of the leg model makes every Jacobian partly radial (∂(R c)/∂q · q = 2 R c), so p and v pick
-        # up correlations with the radial direction, whose variance is ~0; the Σ⁻¹-metric projection of
-        # eq. 16 would then "fix" |q| = 1 by moving p, v and the tilt.  With Σ q = ε q it is the plain
-        # radial normalisation.  P is folded into the Joseph form: P(I − KH) Σ (·)ᵀ + PK R (PK)ᵀ.
-        Kt = None
-        if blocks:
-            m = len(ys)
-            Hm = np.array(H, float).reshape(m, N)       # (lists convert 2× faster with the dtype given)
-            PHt = _dot(Sigma, Hm.T)                     # (np.dot: less call overhead than @ on tiny arrays)
-            S = _dot(Hm, PHt)
-            r_a = np.array(rs, float)
-            S.reshape(-1)[_DIAG[m]] += r_a
-            if not self._gate_all(S.tolist(), ys, blocks):
-                keep = [i for b in blocks if b[3] for i in range(b[1], b[1] + b[2])]
-                if keep:
-                    Hm, PHt, S = Hm[keep], PHt[:, keep], S[np.ix_(keep, keep)]
-                    ys = [ys[i] for i in keep]
-                    r_a = r_a[keep]
-                else:
-                    ys = []
-            if ys:
-                try:
-                    Kt = spd_solve(S, PHt.T)               # eq. 5, Kᵀ = S⁻¹ H Σ
-                except (np.linalg.LinAlgError, ValueError):
-                    self._diverge("innovation covariance not positive definite")
-        if Kt is not None:
-            dx = _dot(np.array(ys, float), Kt).tolist()   # eq. 6
-            xl = [u + d for u, d in zip(xl, dx)]
-        # |q| = 1 (eq. 16) by the radial move, the Σ⁻¹-nearest one with Σ q = ε q: the projection's first step
-        w, a, b, cq = xl[0:4]
-        s = _inv_norm(w * w + a * a + b * b + cq * cq)
-        w, a, b, cq = w * s, a * s, b * s, cq * s
-        xl[0:4] = w, a, b, cq
-        x = np.array(xl, float)
-        qq = (w * w, w * a, w * b, w * cq, a * w, a * a, a * b, a * cq,
-              b * w, b * a, b * b, b * cq, cq * w, cq * a, cq * b, cq * cq)
-        P = self._P
-        P.reshape(-1)[_QQ_IDX] = (1.0 - qq[0], -qq[1], -qq[2], -qq[3], -qq[4], 1.0 - qq[5], -qq[6], -qq[7],
-                                 -qq[8], -qq[9], 1.0 - qq[10], -qq[11], -qq[12], -qq[13], -qq[14], 1.0 - qq[15])
-        if Kt is not None:
-            PK = _dot(P, Kt.T)
-            A = P - _dot(PK, Hm)
-            Sigma = _dot(_dot(A, Sigma), A.T) + _dot(PK * r_a, PK.T)   # eq. 7, Joseph form (with P)
-        else:
-            Sigma = _dot(_dot(P, Sigma), P)
-        Sigma += (_EYE10 - P) * _EPS_RADIAL                # ε q qᵀ in the q block (I − P is q qᵀ there, 0 elsewhere)
-        Sigma = 0.5 * (Sigma + Sigma.T)
-        lidar_used = False
-        for b_ in blocks:
-            if b_[0] == "lidar":
-                lidar_used = lidar_ok and b_[3]
-                if lidar_used:
-                    C["lidar_used"] += 1
-            elif b_[0] == "toe" and b_[3]:
-                C["toe_used"] += 1
-
+        xl, x, Sigma, lidar_used = stacked_update(self, xl, Sigma, imu_ok, sat, an, gn, (a0, a1, a2), lidar_range,
+                                                  lidar_valid, toe_active, c_toe)
         # ---- constraint projection (eqs. 16–23)
         try:
             x = self._project_unit(x, Sigma, c_toe, c["heel"], toe_active)
@@ -721,45 +467,10 @@ class LegEKF:
         return est
 
     def _gate_all(self, S: list, ys: list, blocks: list) -> bool:
-        """Mahalanobis gate of each block, d² = yᵀ (H Σ Hᵀ + R)⁻¹ y ≤ gate (the diagonal block of S).
+        """:func:`~services.estimation.update.gate_blocks` of this filter."""
+        return gate_blocks(self, S, ys, blocks)
 
-        Marks rejected blocks and counts them; True when every block passed.
-        """
-        ok = True
-        for b in blocks:
-            name, i0, n, _, gate = b
-            if n == 1:
-                y = ys[i0]
-                d2 = y * y / S[i0][i0]
-            else:
-                d2 = _mahalanobis3(S[i0][i0:i0 + 3], S[i0 + 1][i0:i0 + 3], S[i0 + 2][i0:i0 + 3], ys[i0:i0 + 3])
-            if d2 <= gate:                                 # NaN fails too
-                self._consec[name] = 0
-            else:
-                b[3] = ok = False
-                self.counters[name + "_gated"] += 1
-                self._consec[name] += 1
-        return ok
-
-    @staticmethod
-    def _predict_values(xl: list, gyro, accel, dt: float, g: float):
-        """f(x, u) of eq. 1 (a list) and the 70 entries of [F B] that depend on (x, u), in ``_M_IDX`` order
-        and without their factors ``_m_scale(dt)``."""
-        q = xl[0:4]
-        qn, MR, Bq = _quat_step(q, (0.5 * dt * gyro[0], 0.5 * dt * gyro[1], 0.5 * dt * gyro[2]))
-        R = quat_to_rot9(q)
-        a0, a1, a2 = accel
-        aw0 = R[0] * a0 + R[1] * a1 + R[2] * a2
-        aw1 = R[3] * a0 + R[4] * a1 + R[5] * a2
-        aw2 = R[6] * a0 + R[7] * a1 + R[8] * a2 - g
-        hdt2 = 0.5 * dt * dt
-        px, py, pz, vx, vy, vz = xl[4:10]
-        xn = [*qn, px + dt * vx + hdt2 * aw0, py + dt * vy + hdt2 * aw1, pz + dt * vz + hdt2 * aw2,
-              vx + dt * aw0, vy + dt * aw1, vz + dt * aw2]
-        dRa = drot_vec_dq_rows(q, accel)                 # ∂(R(q) a)/∂q, three rows of 4
-        # the blocks of _FB_BLOCKS, in its order, without their factors: M_R (4×4), ∂(R a)/∂q for p and
-        # for v (3×4 each), ∂(q ⊗ exp φ)/∂φ (its 3 columns of 4), R for p and for v (3×3 each)
-        return xn, [*MR, *dRa[0], *dRa[1], *dRa[2], *dRa[0], *dRa[1], *dRa[2], *Bq[0], *Bq[1], *Bq[2], *R, *R]
+    _predict_values = staticmethod(predict_values)   # eq. 1 and [F B]: services/estimation/predict.py
 
     def _predict(self, gyro, accel, dt: float, g: float) -> list:
         """Eq. 1 from ``self.x``: returns f(x, u) as a list and fills the buffer ``_M`` = [F B] (eqs. 2, 4)."""
@@ -812,31 +523,3 @@ class LegEKF:
 _SAUG_DIAG = (np.arange(N, N + 6), np.arange(N, N + 6))
 _add_reduce = np.add.reduce
 _dot = np.dot
-
-
-def _inv_norm(n2: float) -> float:
-    """1/√n2, NaN (not an exception) for a zero or non-finite n2: the divergence checks then reset."""
-    return 1.0 / math.sqrt(n2) if 0.0 < n2 < math.inf else math.nan
-
-
-_EYE10 = np.eye(N)
-
-
-def _mahalanobis3(r0, r1, r2, y) -> float:
-    """yᵀ S⁻¹ y for a 3×3 SPD S given by its rows, in closed form (numpy's solve costs more than the rest)."""
-    a, b, c = r0
-    d, e, f = r1
-    g, h, i = r2
-    A, B, Cc = e * i - f * h, -(d * i - f * g), d * h - e * g
-    det = a * A + b * B + c * Cc
-    y0, y1, y2 = y
-    return (y0 * (A * y0 - (b * i - c * h) * y1 + (b * f - c * e) * y2)
-            + y1 * (B * y0 + (a * i - c * g) * y1 - (a * f - c * d) * y2)
-            + y2 * (Cc * y0 - (a * h - b * g) * y1 + (a * e - b * d) * y2)) / det
-
-
-def _mahalanobis(S: list, y: list) -> float:
-    """yᵀ S⁻¹ y for a 1×1 or 3×3 SPD S (lists), in closed form."""
-    if len(y) == 1:
-        return y[0] * y[0] / S[0][0]
-    return _mahalanobis3(S[0], S[1], S[2], y)

@@ -49,22 +49,22 @@ class EstimationNode(Node):
 
     def on_sensors(self, b: SensorBatch) -> None:
         out = []
-        for f in b.frames:
-            e = self.runner.on_frame(f)
-            if e is not None:
-                out.append(e)
-            if self.runner.ekf.diverged != self._degraded:
-                self._episode(f.t)
+        for e, diverged, steps in self.runner.on_frames(b.frames):     # one compiled call per batch
+            out.append(e)
+            if diverged != self._degraded:
+                self._episode(e.t, diverged, steps)
         if out:
             self.pub.put(EstimateBatch(t=out[-1].t, samples=out))
             self.published += len(out)
             self.batches += 1
 
-    def _episode(self, t: float) -> None:
-        """A degraded episode starts (the EKF diverged) or ends (it re-initialised)."""
+    def _episode(self, t: float, diverged: bool | None = None, steps: int | None = None) -> None:
+        """A degraded episode starts (the EKF diverged) or ends (it re-initialised) at sample ``t``, the
+        filter's ``steps``-th (by default: the filter's state now)."""
         ekf = self.runner.ekf
-        steps = ekf.counters["steps"]
-        if ekf.diverged:
+        if diverged is None:
+            diverged, steps = ekf.diverged, ekf.counters["steps"]
+        if diverged:
             self._degraded = True
             self.degraded_episodes += 1
             self._episode_steps0 = steps

@@ -54,6 +54,8 @@ PARAMS = [
     Param("ekf.projection_solver", "kkt", "", "inequality case of the projection QP (eqs. 21-23): exact "
           "closed-form active-set enumeration with piqp as fallback, or piqp always",
           choices=("kkt", "piqp"), tunable=True, service=_S),
+    Param("ekf.kernel", "compiled", "", "the EKF's implementation: the compiled kernel (numba, one call per sensor "
+          "batch) or the plain numpy reference it is tested against", choices=("compiled", "reference"), service=_S),
     Param("ekf.impact_sigma_v_mps", 0.5, "m/s", "velocity std added at each stance onset (landing impact "
           "beyond the IMU's bandwidth/range); 0 = the paper's filter", 0.0, 5.0, tunable=True, service=_S),
     # robustness

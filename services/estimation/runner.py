@@ -39,7 +39,9 @@ import numpy as np
 
 from schemas.messages import EstimateLeg, GaitEvent, Imu, Joints, Lidar, Load, SensorFrame
 from services.common.leg_model import LegModel
-from services.estimation.ekf import EKFParams, Estimate, LegEKF, StanceDetector, ekf_leg_params
+from services.estimation import kernel_layout as K
+from services.estimation.compiled import frame_row, make_ekf
+from services.estimation.ekf import EKFParams, Estimate, StanceDetector, ekf_leg_params
 
 RAD = math.pi / 180.0
 DEG = 180.0 / math.pi
@@ -55,6 +57,18 @@ def to_message(e: Estimate, sensor_t: float, knee_vel_dps: float = 0.0, ankle_ve
         phase="stance" if e.stance else "swing", knee_deg=e.knee * DEG, ankle_deg=e.ankle * DEG,
         lidar_used=e.lidar_used, sensor_t=sensor_t, knee_vel_dps=float(knee_vel_dps),
         ankle_vel_dps=float(ankle_vel_dps))
+
+
+def _leg_message(o: list, f: SensorFrame) -> EstimateLeg:
+    """:func:`to_message` of one row of the compiled kernel's output (as a list) for frame ``f``."""
+    def pt(k):
+        return o[K.O_PTS + 3 * k:K.O_PTS + 3 * k + 3]
+    return EstimateLeg(
+        t=f.t, q=o[0:4], p=o[4:7], v=o[7:10], hip=pt(4), knee=pt(0), ankle=pt(1), heel=pt(2), toe=pt(3),
+        thigh_angle_deg=o[K.O_THIGH] * DEG, hip_height_m=o[K.O_HIP_H], cov_diag=o[K.O_COV:K.O_COV + K.N],
+        phase="stance" if o[K.O_STANCE] else "swing", knee_deg=o[K.O_KNEE] * DEG, ankle_deg=o[K.O_ANKLE] * DEG,
+        lidar_used=bool(o[K.O_LIDAR_USED]), sensor_t=f.t, knee_vel_dps=float(f.knee_vel_dps),
+        ankle_vel_dps=float(f.ankle_vel_dps))
 
 
 class _Set:
@@ -82,7 +96,7 @@ class EstimationRunner:
 
     def __init__(self, cfg: Mapping[str, object], window: int = 10, max_pending: int = 1000):
         self.model = LegModel(ekf_leg_params(cfg))
-        self.ekf = LegEKF(self.model, EKFParams.from_config(cfg))
+        self.ekf = make_ekf(self.model, EKFParams.from_config(cfg), str(cfg.get("ekf.kernel", "compiled")))
         self.detector = StanceDetector(float(cfg["ekf.load_on_n"]), float(cfg["ekf.load_off_n"]))
         self.stance_source = str(cfg["ekf.stance_source"])
         self.event_stance = False
@@ -99,6 +113,9 @@ class EstimationRunner:
         self.missing_joints = 0
         self.missing_imu = 0            # sets dropped: no IMU sample, nothing to predict with
         self.step_us: deque[float] = deque(maxlen=2000)
+        self.batch_us: deque[float] = deque(maxlen=500)     # one sensor batch through the kernel (on_frames)
+        self._inp = np.zeros((16, K.NI))
+        self._out = np.zeros((16, K.NO))
         self._last_joints: Joints | None = None
 
     def set_config(self, cfg: Mapping[str, object]) -> None:
@@ -195,6 +212,51 @@ class EstimationRunner:
         return self._step_values(f.t, f.gyro, f.accel, f.saturated, f.knee_deg, f.knee_vel_dps, f.ankle_deg,
                                  f.ankle_vel_dps, f.range_m, bool(f.lidar_valid), fz)
 
+    def on_frames(self, frames) -> list[tuple[EstimateLeg, bool, int]]:
+        """A sensor batch's frames (the live path) in one kernel call: for each frame stepped, its estimate, the
+        filter's diverged flag after it and the step count then (the service's degraded episodes).  Frames at
+        or before the newest sample already stepped are dropped (``stale_dropped``), as in :meth:`on_frame`."""
+        ekf = self.ekf
+        if not getattr(ekf, "compiled", False):
+            out = []
+            for f in frames:
+                e = self.on_frame(f)
+                if e is not None:
+                    out.append((e, ekf.diverged, ekf.counters["steps"]))
+            return out
+        n = len(frames)
+        if n > self._inp.shape[0]:
+            self._inp = np.zeros((n, K.NI))
+            self._out = np.zeros((n, K.NO))
+        inp = self._inp
+        kept = []
+        for f in frames:
+            k = int(round(f.t * 1e6))
+            if k <= self.last_key:
+                self.stale_dropped += 1
+                continue
+            self.last_key = k
+            fz = f.force_n[2] if len(f.force_n) == 3 else math.nan
+            stance_load = self.detector.update(fz)
+            stance = self.event_stance if self.stance_source == "events" else stance_load
+            frame_row(inp[len(kept)], f.t, f.gyro, f.accel, f.knee_deg * RAD, f.ankle_deg * RAD, f.range_m,
+                      bool(f.lidar_valid), stance, bool(f.saturated))
+            kept.append(f)
+        m = len(kept)
+        if not m:
+            return []
+        steps0 = int(ekf.cnt[K.C_STEPS])
+        t0 = time.perf_counter()
+        out = ekf.step_frames(inp[:m], self._out[:m])
+        us = (time.perf_counter() - t0) * 1e6
+        self.batch_us.append(us)
+        self.step_us.extend([us / m] * m)
+        rows = out.tolist()
+        res = []
+        for i, (f, o) in enumerate(zip(kept, rows)):
+            res.append((_leg_message(o, f), bool(o[K.O_DIVERGED]), steps0 + i + 1))
+        return res
+
     def _step(self, s: _Set) -> EstimateLeg:
         """An assembled v1 sample set: what is missing is counted and stood in for."""
         if s.load is None:
@@ -238,6 +300,10 @@ class EstimationRunner:
             a = np.fromiter(self.step_us, float)
             c["step_us_p50"] = float(np.percentile(a, 50))
             c["step_us_p99"] = float(np.percentile(a, 99))
+        if self.batch_us:
+            a = np.fromiter(self.batch_us, float)
+            c["batch_us_p50"] = float(np.percentile(a, 50))
+            c["batch_us_p99"] = float(np.percentile(a, 99))
         c["diverged"] = float(self.ekf.diverged)
         c["stale_dropped"] = float(self.stale_dropped)
         c["incomplete_sets"] = float(self.incomplete)
