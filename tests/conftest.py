@@ -197,7 +197,12 @@ def no_process_outlives_the_run():
 @pytest.fixture(scope="session", autouse=True)
 def compiled_kernels():
     """The numba kernels, compiled once for the whole run (``make venv`` normally has: then they only load),
-    before any test or service process needs them (services/common/jit.py)."""
+    before any test or service process needs them (services/common/jit.py).  Not in an environment without
+    numba (the leg's .venv-osl runs only the acquisition source's tests)."""
+    import importlib.util
+
+    if importlib.util.find_spec("numba") is None:
+        return
     from services.common.jit import warm
 
     warm()
