@@ -32,7 +32,7 @@ venv-osl: $(OSL_STAMP)
 demo: $(STAMP)
 	$(BIN)/swingsafe up
 
-test: $(STAMP)
+test: $(STAMP) $(OSL_STAMP)
 	$(BIN)/python -m pytest -q -p no:cacheprovider tests
 
 bench: $(STAMP)
