@@ -21,6 +21,11 @@ extrapolation) and ``with_bounds`` (``plan/bounds``).  Per mode, from ``run(quic
   approach, joints following the plan perfectly and the forecast exact) next to
   ``minjerk_swings_touching``.
 
+Issue 23, before and after in the same run: ``<mode>_raw_eq_*`` are the same cycles with the equality rows
+handed to piqp as they were before (``spline_qp.EQUALITY_ROW_SCALING = False``: θ, θ̇, θ̈ rows of norm up to
+ΔT⁻², where piqp needed up to three times the iterations), and ``<mode>_piqp_iter_*`` piqp's iterations per
+QP, by the planner's own count.
+
 The garbage collector is off while timing (a collection pause is the runtime's, not the planner's).
 Goal (issue 6): cycle p99 ≤ 1 ms alternating, ≤ 2 ms joint.
 """
@@ -38,6 +43,7 @@ from services.planning.planner import PlannerParams, SwingPlanner
 from services.planning.scenarios import (TOE_OFF_ANKLE, TOE_OFF_ANKLE_VEL, TOE_OFF_KNEE, TOE_OFF_KNEE_VEL,
                                          follow, synthetic_swing)
 from services.common.qp import SolverPool
+from services.planning import spline_qp
 
 
 def _stats(prefix: str, xs) -> dict:
@@ -80,7 +86,15 @@ def _cycles(sp: SwingPlanner, swings, on_result=None):
 
 def _time_mode(params: PlannerParams, swings) -> dict:
     sp = SwingPlanner(params=params)
-    wall, cpu, piqp, per_qp, nqp = [], [], [], [], []
+    pool_solve = sp._pool.solve
+
+    def counted(prob):
+        sol = pool_solve(prob)
+        iters.append(sol.iterations)
+        return sol
+
+    sp._pool.solve = counted
+    wall, cpu, piqp, per_qp, nqp, iters = [], [], [], [], [], []
     statuses: Counter = Counter()
     loop = _cycles(sp, swings)
     item = next(loop, None)
@@ -104,6 +118,7 @@ def _time_mode(params: PlannerParams, swings) -> dict:
     out.update(_stats("cycle_cpu_ms", cpu))
     out.update(_stats("piqp_ms", piqp))
     out.update(_stats("piqp_per_qp_ms", per_qp))
+    out.update(_stats("piqp_iter", iters))
     out.update(_stats("overhead_ms", np.asarray(wall) - np.asarray(piqp)))
     out["piqp_share"] = round(float(np.sum(piqp) / np.sum(wall)), 3) if wall else 0.0
     out["qps_per_cycle"] = round(float(np.mean(nqp)), 2) if nqp else 0.0
@@ -223,6 +238,16 @@ def run(quick: bool = False) -> dict:
             if name in ("alternating", "joint"):
                 for k, v in _piqp_alone(p, swings, cpu).items():
                     res[f"{name}_{k}"] = v
+        # the same cycles with the equality rows as they were before issue 23 (no row scaling)
+        spline_qp.EQUALITY_ROW_SCALING = False
+        try:
+            for name in ("alternating", "joint"):
+                timed = _time_mode(modes[name], swings)
+                timed.pop("_cpu")
+                for k, v in timed.items():
+                    res[f"{name}_raw_eq_{k}"] = v
+        finally:
+            spline_qp.EQUALITY_ROW_SCALING = True
     finally:
         if gc_was:
             gc.enable()

@@ -216,6 +216,9 @@ class PlanTrajectory(Msg):
     fallbacks: Annotated[int, _f("cumulative safety fallbacks")] = 0
     sensor_t: Annotated[float, _f("rig time of the newest sensor sample behind it, s")] = 0.0
     mode: Annotated[str, _f("planner mode")] = ""
+    forecast_age_s: Annotated[float, _f("rig time from the hip forecast's conditioning pose to this plan's tick, s: "
+                                        "0 when it planned on its own tick's forecast, > 0 when the bounded wait for "
+                                        "it ran out (planner.forecast_wait_ms) and the newest one was used")] = 0.0
 
 
 OptFloat = float | None  # JSON has no NaN: an absent bound is null on the wire

@@ -326,7 +326,16 @@ def run_live(node_cls: type[Node], cfg: Config, stop: threading.Event | None = N
                 next_hb += hb_period
                 if now - next_hb > hb_period:
                     next_hb = now + hb_period
-            deadline = min(next_hb, next_tick)
+            wake_at = getattr(node, "wake_at", None)       # a node's own wall-clock deadline (issue 23)
+            wake = wake_at() if wake_at is not None else None
+            if wake is not None and clock() >= wake:
+                try:
+                    node.on_wake()
+                except Exception:  # noqa: BLE001 - counted and logged like a handler's failure
+                    node.errors += 1
+                    node.log.exception("on_wake failed")
+                wake = wake_at()
+            deadline = min(next_hb, next_tick, wake if wake is not None else math.inf)
             wait = deadline - clock()
             if wait > 0:
                 poll(min(wait, max_wait), until=deadline)

@@ -11,8 +11,10 @@ out every cycle.  The rules are the session's (swing timing, forecast splice, fa
 """
 from __future__ import annotations
 
-import numpy as np
+import time
 from collections import deque
+
+import numpy as np
 
 from schemas.messages import EstimateBatch, GaitEvent, Joints, PlanTrajectory, SensorBatch, TruthBatch
 from services.common.runtime import Node
@@ -50,7 +52,8 @@ class PlanningNode(Node):
         return {"cycle_p50_ms": float(np.median(c)), "cycle_p99_ms": float(np.percentile(c, 99)),
                 "qp_failures": s.planner.qp_failures, "soft": s.planner.soft_count,
                 "fallbacks": s.fallbacks, "stale_pose": s.stale, "plans": self.published,
-                "planner_errors": s.planner_errors, "forecast_waits_run_out": s.waited_out}
+                "planner_errors": s.planner_errors, "forecast_waits_run_out": s.waited_out,
+                "forecast_waits_timed_out": s.waits_timed_out}
 
     # ------------------------------------------------------------ inputs
     def on_poses(self, b: EstimateBatch | TruthBatch) -> None:
@@ -86,7 +89,16 @@ class PlanningNode(Node):
             self.set_state("ok", "")
 
     def _tick(self, t: float) -> None:
-        for out in self.session.clock(t, with_bounds=self.cfg["planner.publish_bounds"]):
+        for out in self.session.clock(t, with_bounds=self.cfg["planner.publish_bounds"], now=time.monotonic()):
+            self._done(out)
+
+    # the runtime calls on_wake once wake_at() has come (the bounded forecast wait, planner.forecast_wait_ms)
+    def wake_at(self) -> float | None:
+        return self.session.wake_at()
+
+    def on_wake(self) -> None:
+        out = self.session.expire(time.monotonic(), with_bounds=self.cfg["planner.publish_bounds"])
+        if out is not None:
             self._done(out)
 
     def _done(self, out: Outgoing) -> None:
@@ -115,4 +127,4 @@ class PlanningNode(Node):
             ankle=o.ankle.to_msg(), solve_ms=float(o.solve_ms), swing_time=o.swing_time,
             swing_duration_s=float(s.duration), qp_failures=int(s.planner.qp_failures), fallbacks=int(s.fallbacks),
             sensor_t=j.t if j is not None else o.t,
-            mode=s.planner.p.mode if s.controller == "reactive" else "minjerk"))
+            mode=s.planner.p.mode if s.controller == "reactive" else "minjerk", forecast_age_s=o.forecast_age_s))

@@ -97,6 +97,10 @@ PARAMS = [
     Param("planner.await_forecast", True, "", "a reactive cycle waits for the forecast conditioned on its tick's pose "
           "(one prediction step, a few ms; the next pose batch ends the wait) instead of planning on the previous "
           "one, 10 ms older (and none at all on a swing's first cycle)", service="planning"),
+    Param("planner.forecast_wait_ms", 4.0, "ms", "how long (wall clock) a reactive cycle waits for its tick's forecast "
+          "before it plans on the newest one there is and says so (PlanTrajectory.forecast_age_s, the heartbeat's "
+          "forecast_waits_timed_out); 0: no bound, the next pose batch ends the wait (issue 23)", 0.0, 10.0,
+          tunable=True, service="planning"),
     Param("planner.pose_source", "estimate", "", "estimate/leg, or truth/leg as a stand-in (sim only)",
           choices=("estimate", "truth"), service="planning"),
     Param("planner.swing_duration", "recent_swings", "",

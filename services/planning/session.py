@@ -15,8 +15,11 @@ the bus.  Rules:
   ``planner.await_forecast`` a reactive cycle waits (:meth:`clock`) for the forecast conditioned
   on its own tick's pose (:meth:`forecast` then returns the plan): the predictor answers each
   pose batch within a few milliseconds, and planning on the forecast before it would react to a
-  hip drop 10 ms later (and find no forecast at all on a swing's first cycle).  The wait ends
-  with the next pose batch: the cycle then runs on what there is.
+  hip drop 10 ms later (and find no forecast at all on a swing's first cycle).  The wait is
+  bounded (issue 23): after ``planner.forecast_wait_ms`` of wall clock (:meth:`expire`, called by
+  the node when :meth:`wake_at` has come) the cycle runs on the newest forecast there is, and says
+  so (``Outgoing.forecast_age_s`` > 0, counted in ``waits_timed_out``); the next pose batch ends it
+  at the latest.
 * **Inputs.** The pose (:meth:`pose`: thigh angle, hip height, and a short history for the
   hip rate), the encoders (:meth:`joints`: the newest finite reading from any source), the
   forecast (:meth:`forecast`).  The forecast the planner takes is the GP's with the current
@@ -52,6 +55,7 @@ class Outgoing:
     status: str
     solve_ms: float = 0.0
     result: PlanResult | None = None     # the reactive planner's result (bounds for plan/bounds)
+    forecast_age_s: float = 0.0          # the forecast's tick behind this cycle's (0: its own tick's)
     state: str = "ok"                    # ok or fallback
     why: str = ""
 
@@ -82,7 +86,9 @@ class PlanningSession:
         self.stale = 0
         self.planner_errors = 0
         self.pending_t: float | None = None      # a reactive cycle waiting for its forecast
-        self.waited_out = 0                        # cycles that ran before their forecast came
+        self.pending_until: float | None = None  # ... until this wall-clock time (monotonic s), if bounded
+        self.waited_out = 0                        # cycles that ran before their forecast came (next pose)
+        self.waits_timed_out = 0                   # ... because the bounded wait ran out
 
     def reconfigure(self, cfg) -> None:
         """Live tuning: new planners from ``cfg`` that keep the counters and the swing in progress."""
@@ -112,26 +118,42 @@ class PlanningSession:
         self.forecast_msg = fc
         t = self.pending_t
         if t is not None and fc.swing == self.swing and fc.t >= t - 1e-9:
-            self.pending_t = None
+            self.pending_t = self.pending_until = None
             return self.cycle(t, with_bounds)
         return None
 
-    def clock(self, t: float, with_bounds: bool = False) -> list[Outgoing]:
-        """The pose stream's rig time ``t``: the cycles due now (a waiting one that ran out of time
-        first), or none while a reactive cycle waits for its forecast (:meth:`forecast`)."""
+    def clock(self, t: float, with_bounds: bool = False, now: float | None = None) -> list[Outgoing]:
+        """The pose stream's rig time ``t`` (arrived at wall-clock ``now``, monotonic s): the cycles due now
+        (a waiting one that ran out of time first), or none while a reactive cycle waits for its forecast
+        (:meth:`forecast`; at most ``planner.forecast_wait_ms`` when ``now`` is given: :meth:`expire`)."""
         out = []
         if self.pending_t is not None:
             self.waited_out += 1
             out.append(self.cycle(self.pending_t, with_bounds))
-            self.pending_t = None
+            self.pending_t = self.pending_until = None
         if not self.due(t):
             return out
         if (self.controller == "reactive" and self.cfg["planner.await_forecast"]
                 and t - self.pose_t <= self.cfg["planner.pose_max_age_s"]):
             self.pending_t = t
+            wait_s = float(self.cfg["planner.forecast_wait_ms"]) * 1e-3
+            self.pending_until = now + wait_s if now is not None and wait_s > 0 else None
             return out
         out.append(self.cycle(t, with_bounds))
         return out
+
+    def wake_at(self) -> float | None:
+        """The wall-clock time (monotonic s) by which :meth:`expire` must be called, or None."""
+        return self.pending_until
+
+    def expire(self, now: float, with_bounds: bool = False) -> Outgoing | None:
+        """The waiting cycle, on the newest forecast there is, once its bounded wait has run out."""
+        if self.pending_t is None or self.pending_until is None or now < self.pending_until:
+            return None
+        t = self.pending_t
+        self.pending_t = self.pending_until = None
+        self.waits_timed_out += 1
+        return self.cycle(t, with_bounds)
 
     def pose_age(self, t: float) -> float:
         return t - self.pose_t
@@ -231,7 +253,8 @@ class PlanningSession:
             self.planner_errors += 1
             return self._fallback(t, st, ks, as_, "fallback_minjerk", f"planner refused input: {e}")
         self.fallback_plan = None
-        return Outgoing(t, st, res.knee, res.ankle, res.status, res.cycle_ms, res)
+        return Outgoing(t, st, res.knee, res.ankle, res.status, res.cycle_ms, res,
+                        forecast_age_s=max(0.0, round(t - fc.t, 6)))
 
     def forecast_arrays(self, fc: PredictHip, st: float):
         """Forecast arrays in rad/m, with the current pose prepended at the current swing time."""

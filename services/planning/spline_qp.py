@@ -54,6 +54,9 @@ _POW = np.arange(6)
 _A_POW = np.array([0, 1, 2] * 4)       # derivative order of each of a joint's 12 equality rows
 
 NX = 18                                 # coefficients of one joint
+# piqp gets the equalities with unit-norm rows (SplineBasis.As; issue 23).  False: the raw rows, as before
+# (kept for bench_planning's before/after figures)
+EQUALITY_ROW_SCALING = True
 _CONSTANTS: dict = {}                   # read-only per-sample bounds, by (samples, value)
 
 
@@ -91,6 +94,12 @@ class _Unit:
         joins = np.vstack([end[0, 1] - end[1, 0], end[1, 1] - end[2, 0]])
         # the 12 equality rows of one joint (eqs. 39–41, 42–44, 45–47), before their span powers _A_POW
         self.A_unit = np.vstack([end[0, 0], end[2, 1], joins])
+        # Each equality row divided by its norm (issue 23): the raw rows are θ, θ̇ and θ̈ at a knot, whose norms
+        # grow as ΔT⁻ᵈ (up to ~10⁴ late in a swing, with right-hand sides of ~10² rad/s²); piqp's two Ruiz
+        # passes do not even them out and its interior-point iterations tripled on those QPs.  Scaling a row
+        # and its right-hand side together leaves the feasible set, and so the solution, unchanged.
+        self.A_unit_n = self.A_unit / np.linalg.norm(self.A_unit, axis=1)[:, None]
+        self.AAT_unit_n = self.A_unit_n @ self.A_unit_n.T
         self.rows: dict = {}
 
     def sample_rows(self, u: np.ndarray, deriv: int) -> np.ndarray:
@@ -161,6 +170,18 @@ class SplineBasis:
                 self.A[12 * j:12 * j + 12, c] = A1
         self.AAT = self.A @ self.A.T
         self.Af = np.asfortranarray(self.A)
+        # the equalities as handed to piqp, each row of unit norm: As = diag(eq_scale) A (see _Unit)
+        es = (self.span ** np.arange(3.0))[_A_POW] / np.linalg.norm(u.A_unit, axis=1)
+        if joints == 1:
+            self.eq_scale = es
+            self.As, self.AsAT = u.A_unit_n, u.AAT_unit_n
+        else:
+            self.eq_scale = np.tile(es, joints)
+            self.As = np.zeros((12 * joints, self.nx))
+            for j in range(joints):
+                self.As[12 * j:12 * j + 12, self.cols(j)] = u.A_unit_n
+            self.AsAT = self.As @ self.As.T
+        self.Asf = np.asfortranarray(self.As)
 
     def constant(self, v: float) -> np.ndarray:
         """A read-only bound ``v`` at every sample (the joint and velocity limits recur in every cycle)."""
@@ -372,6 +393,8 @@ def stack(b: SplineBasis, cost: SplineCost, equalities: BoundaryConditions, cons
         (relaxed if soft and r.soft else hard).append(r)
     P0, c0 = cost.terms(b)
     A0, rhs = equalities.terms(b)
+    if A0 is b.A and EQUALITY_ROW_SCALING:      # unit-norm rows (SplineBasis.As)
+        A0, rhs = b.Asf, rhs * b.eq_scale
     m_hard = sum(r.lo.size for r in hard)
     if not relaxed:
         # every row fills all nx columns: no zeroing needed
@@ -379,7 +402,8 @@ def stack(b: SplineBasis, cost: SplineCost, equalities: BoundaryConditions, cons
         hl = np.empty(m_hard)
         hu = np.empty(m_hard)
         _put_hard(hard, G, hl, hu)
-        return Problem(P0, c0, b.Af if A0 is b.A else np.asfortranarray(A0), rhs, G, hl, hu)
+        return Problem(P0, c0, A0 if A0 is b.Asf else (b.Af if A0 is b.A else np.asfortranarray(A0)), rhs, G, hl,
+                       hu)
     upper = [np.isfinite(r.hi) for r in relaxed]
     lay = _SoftLayout.get(nx, m_hard, relaxed, upper)
     G = lay.G.copy(order="F")
@@ -421,7 +445,8 @@ def solve(pool: SolverPool, b: SplineBasis, prob: Problem) -> Solution:
     sol = pool.solve(prob)
     if not sol.ok:
         return sol
-    x, sol.eq_residual = project_onto_equalities(sol.x[:b.nx], b.A, prob.b, b.AAT)
+    A, AAT = (b.As, b.AsAT) if EQUALITY_ROW_SCALING else (b.A, b.AAT)     # the rows stack() handed piqp
+    x, sol.eq_residual = project_onto_equalities(sol.x[:b.nx], A, prob.b, AAT)
     if not np.isfinite(x).all():
         return Solution(None, "non-finite solution", sol.solve_ms, sol.iterations)
     sol.x = x

@@ -74,6 +74,8 @@ def _hstacked(b, cost, bc, cons, soft):
     """The problem by stacking each piece's rows and giving the soft ones slack columns (the reference)."""
     P, c = cost.terms(b)
     A, rhs = bc.terms(b)
+    norm = np.linalg.norm(A, axis=1)            # piqp gets each equality row (and its rhs) at unit norm
+    A, rhs = A / norm[:, None], rhs / norm
     rows = [con.rows(b) for con in cons]
     hard = [r for r in rows if not (soft and r.soft)]
     relaxed = [r for r in rows if soft and r.soft]
@@ -116,7 +118,10 @@ def test_stack_is_the_hstacked_problem(seed, kind):
     for name, g, w in zip(("P", "c", "A", "b", "G", "h_l", "h_u"), (prob.P, prob.c, prob.A, prob.b, prob.G,
                                                                    prob.h_l, prob.h_u), want):
         assert g.shape == w.shape, f"{name}: {g.shape} != {w.shape}"
-        np.testing.assert_array_equal(g, w, err_msg=name)
+        if name in ("A", "b"):                  # the row scale is formed another way (span powers): to rounding
+            np.testing.assert_allclose(g, w, rtol=1e-13, atol=1e-15, err_msg=name)
+        else:
+            np.testing.assert_array_equal(g, w, err_msg=name)
     assert prob.P.flags.f_contiguous and prob.A.flags.f_contiguous and prob.G.flags.f_contiguous
     if soft:
         assert prob.n_soft > 0 and prob.x_l is not None
