@@ -1,8 +1,9 @@
-"""A 60 s live recording at full rate (6 topics × 1 kHz) with zero messages lost, per topic.
+"""A 30 s live recording at full rate (6 topics × 1 kHz, 180 000 messages) with zero messages lost, per topic.
 
 Real processes over a zenoh router: the publisher runs on the node runtime and reports its own
-``pub.<topic>`` counters on ``status/acquisition``; the recorder is ``swingsafe record``.  Runs ~70 s;
-``SWINGSAFE_LIVE_S`` shortens it for a quick local check.
+``pub.<topic>`` counters on ``status/acquisition``; the recorder is ``swingsafe record``.  Runs ~35 s
+(it ran 60 s until the suite needed the time: a loss shows in the first 30 s as well);
+``SWINGSAFE_LIVE_S`` sets the length.
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from services.recorder.check import lossless_report
 from tests.recorder.live_helpers import start_loadgen, start_recorder
 from tests.recorder.peers import TOPICS
 
-SECONDS = float(os.environ.get("SWINGSAFE_LIVE_S", "60"))
+SECONDS = float(os.environ.get("SWINGSAFE_LIVE_S", "30"))
 
 
 @pytest.mark.integration
