@@ -36,6 +36,10 @@ over the period) and ``stale_pose`` (the planner found no pose under 20 ms old a
 ``deadline_misses`` is ``late + gap + stale_pose``.  Also: the load average before and after,
 each service's CPU use, and its heartbeat counters.
 
+``--pin-control-core`` (issue 23): the control services (router, estimation, prediction, planning) are pinned to
+CPU 0 and the rest (the rig's acquisition, recorder, dashboard, and this bench's watch and tap) to CPU 1, with
+``taskset -a`` (every thread) as soon as they run; ``pinned`` in the output says which process went where.
+
 ``quick``: 20 s of walking; otherwise 10 minutes (the issue's figure); or ``SWINGSAFE_BENCH_LAB_S``
 seconds, or ``python -m bench.bench_lab --seconds S``.  ``SWINGSAFE_BENCH_LAB_SETS`` (comma-separated
 ``k=v``) configures the lab of ``swingsafe bench``.
@@ -415,6 +419,21 @@ def _children(up_pid: int) -> dict[str, int]:
     return out
 
 
+CONTROL = ("router", "estimation", "prediction", "planning")
+
+
+def pin(pids: dict[str, int], control_cpu: int = 0, other_cpu: int = 1) -> dict[str, int]:
+    """``taskset -a -p``: the control services (:data:`CONTROL`) on ``control_cpu``, every other process named in
+    ``pids`` on ``other_cpu``; returns name → CPU for the processes pinned."""
+    done = {}
+    for name, pid in pids.items():
+        cpu = control_cpu if name in CONTROL else other_cpu
+        r = subprocess.run(["taskset", "-a", "-p", "-c", str(cpu), str(pid)], capture_output=True, text=True)
+        if r.returncode == 0:
+            done[name] = cpu
+    return done
+
+
 def _child_priority(p) -> None:          # between fork and exec
     from services.lab import priority
 
@@ -423,7 +442,7 @@ def _child_priority(p) -> None:          # between fork and exec
 
 def measure(duration_s: float, warmup_s: float = 10.0, extra_sets: list[str] = (), controller: str = "reactive",
             gp_model: str | None = None, services: str = SERVICES, lab_root: str | None = None,
-            rig_priority=None) -> dict:
+            rig_priority=None, pin_control_core: bool = False) -> dict:
     """One run; ``lab_root``: the source tree ``up`` runs from (another version of the lab, for a
     before/after comparison; the helpers are this one's), ``rig_priority``: the watch's priority
     (default: the rig's under this configuration)."""
@@ -471,7 +490,13 @@ def measure(duration_s: float, warmup_s: float = 10.0, extra_sets: list[str] = (
             ln = p.stdout.readline().strip()
             if not ln.startswith("ready"):
                 raise RuntimeError(f"a bench helper did not start: {ln!r}")
-        time.sleep(warmup_s)
+        t_warm = time.monotonic() + warmup_s
+        if pin_control_core:
+            want = set(services.split(",")) | {"router"}
+            while time.monotonic() < t_warm and not want <= set(_children(up.pid)):
+                time.sleep(0.2)
+            pinned = pin({**_children(up.pid), "bench_watch": watch.pid, "bench_tap": tap.pid})
+        time.sleep(max(0.0, t_warm - time.monotonic()))
         kids = _children(up.pid)
         c0 = {n: _cpu_s(p) for n, p in kids.items()}
         for p in (tap, watch):
@@ -518,6 +543,9 @@ def measure(duration_s: float, warmup_s: float = 10.0, extra_sets: list[str] = (
     out["unstamped_samples"] = unstamped + w["unstamped"]
     out["rig_priority"] = rig.describe()
     out["cpu_percent"] = cpu
+    out["cpu_percent_control"] = round(sum(v for k, v in cpu.items() if k in CONTROL), 1)
+    if pin_control_core:
+        out["pinned"] = pinned
     for svc in ("acquisition", "estimation", "prediction", "planning"):
         c = (status.get(svc) or {}).get("counters") or {}
         keep = {k: v for k, v in c.items() if k in ("overruns", "backlog", "handler_errors", "tick_errors", "fallbacks",
@@ -574,9 +602,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gp", default=None, help="GP model (default: the lab's cached one, or trained now)")
     ap.add_argument("--set", dest="sets", action="append", default=[])
     ap.add_argument("--services", default=SERVICES)
+    ap.add_argument("--pin-control-core", action="store_true",
+                    help="router, estimation, prediction, planning on CPU 0; the rig and the rest on CPU 1 (taskset)")
     a = ap.parse_args(argv)
     secs = a.seconds if a.seconds is not None else default_seconds(a.quick)
-    print(json.dumps(measure(secs, a.warmup, a.sets, gp_model=a.gp, services=a.services), indent=2, default=float))
+    print(json.dumps(measure(secs, a.warmup, a.sets, gp_model=a.gp, services=a.services,
+                             pin_control_core=a.pin_control_core), indent=2, default=float))
     return 0
 
 
