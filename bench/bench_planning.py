@@ -21,10 +21,11 @@ extrapolation) and ``with_bounds`` (``plan/bounds``).  Per mode, from ``run(quic
   approach, joints following the plan perfectly and the forecast exact) next to
   ``minjerk_swings_touching``.
 
-Issue 23, before and after in the same run: ``<mode>_raw_eq_*`` are the same cycles with the equality rows
-handed to piqp as they were before (``spline_qp.EQUALITY_ROW_SCALING = False``: θ, θ̇, θ̈ rows of norm up to
-ΔT⁻², where piqp needed up to three times the iterations), and ``<mode>_piqp_iter_*`` piqp's iterations per
-QP, by the planner's own count.
+Issue 23, before and after in the same run: ``<mode>_before_*`` are the same cycles as before issue 23: the
+numpy IK bounds (``planner.kernel = reference``) and the equality rows handed to piqp unscaled
+(``spline_qp.EQUALITY_ROW_SCALING = False``: θ, θ̇, θ̈ rows of norm up to ΔT⁻², where piqp needed up to three
+times the iterations); ``<mode>_*`` is the compiled IK and the unit-norm rows; ``<mode>_piqp_iter_*`` piqp's
+iterations per QP, by the planner's own count.
 
 The garbage collector is off while timing (a collection pause is the runtime's, not the planner's).
 Goal (issue 6): cycle p99 ≤ 1 ms alternating, ≤ 2 ms joint.
@@ -238,14 +239,14 @@ def run(quick: bool = False) -> dict:
             if name in ("alternating", "joint"):
                 for k, v in _piqp_alone(p, swings, cpu).items():
                     res[f"{name}_{k}"] = v
-        # the same cycles with the equality rows as they were before issue 23 (no row scaling)
+        # the same cycles as before issue 23: numpy IK bounds, unscaled equality rows
         spline_qp.EQUALITY_ROW_SCALING = False
         try:
             for name in ("alternating", "joint"):
-                timed = _time_mode(modes[name], swings)
+                timed = _time_mode(PlannerParams(mode=name, kernel="reference"), swings)
                 timed.pop("_cpu")
                 for k, v in timed.items():
-                    res[f"{name}_raw_eq_{k}"] = v
+                    res[f"{name}_before_{k}"] = v
         finally:
             spline_qp.EQUALITY_ROW_SCALING = True
     finally:

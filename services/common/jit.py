@@ -93,13 +93,9 @@ def warm(quiet: bool = False, stream=None) -> float:
     """
     from services.estimation.kernel_step import warm_up as ekf_warm_up
 
-    todo = [("ekf_batch", ekf_warm_up)]
-    try:
-        from services.planning.kernel_cycle import warm_up as plan_warm_up
+    from services.planning.kernel_ik import warm_up as ik_warm_up
 
-        todo.append(("plan_kernels", plan_warm_up))
-    except ImportError:
-        pass
+    todo = [("ekf_batch", ekf_warm_up), ("joint_bounds_kernel", ik_warm_up)]
     out = stream or sys.stderr
     t0 = time.perf_counter()
     for name, fn in todo:

@@ -332,3 +332,41 @@ def clip_intervals(lo: np.ndarray, hi: np.ndarray, floor: np.ndarray, ceil: np.n
     rows = np.arange(lo.shape[0])[:, None]
     width = max(1, int(valid.sum(axis=1).max()))
     return L[rows, order][:, :width], H[rows, order][:, :width]
+
+
+def joint_bounds_compiled(p: LegParams, joint: str, thigh, hip_h, other, lo: float, hi: float,
+                          ground: np.ndarray, margin=0.0) -> JointBoundSet:
+    """:func:`joint_bounds` on the compiled kernel (:mod:`services.planning.kernel_ik`): the same
+    :class:`JointBoundSet`, one compiled loop over the samples instead of ~40 numpy calls."""
+    from services.planning.kernel_ik import joint_bounds_kernel
+
+    if joint not in ("knee", "ankle"):
+        raise ValueError(f"joint must be 'knee' or 'ankle', got {joint!r}")
+    thigh = np.ascontiguousarray(thigh, float).reshape(-1)
+    n = thigh.size
+    zeff = np.asarray(hip_h, float) - margin
+    zeff = np.ascontiguousarray(zeff if zeff.shape == (n,) else zeff + np.zeros(n))
+    other = np.asarray(other, float)
+    other = np.ascontiguousarray(other if other.shape == (n,) else other + np.zeros(n))
+    ground = np.asarray(ground, bool)
+    ground = ground.copy() if ground.shape == (n,) else ground | np.zeros(n, bool)
+    leg = _leg_consts(p)
+    lower, upper = np.empty((n, 2)), np.empty((n, 2))
+    ilo, ihi = np.empty((n, 3)), np.empty((n, 3))
+    width = joint_bounds_kernel(joint == "knee", thigh, zeff, other, ground, float(lo), float(hi), leg, lower, upper,
+                                ilo, ihi)
+    nan_c = np.zeros(n, bool)
+    return JointBoundSet(joint, ground, ContactRoots(lower[:, 0], upper[:, 0], nan_c, nan_c),
+                         ContactRoots(lower[:, 1], upper[:, 1], nan_c, nan_c), ilo[:, :width], ihi[:, :width])
+
+
+_LEG_LAST: list = [None]
+
+
+def _leg_consts(p: LegParams) -> np.ndarray:
+    """(L_t, L_s, a_h, toe_forward, heel_back) of the last leg seen (kept by identity, as :func:`_feet`)."""
+    last = _LEG_LAST[0]
+    if last is None or last[0] is not p:
+        last = (p, np.array([p.thigh_length_m, p.shank_length_m, p.ankle_height_m, p.toe_forward_m, p.heel_back_m]))
+        _LEG_LAST[0] = last
+    return last[1]

@@ -36,6 +36,8 @@ PARAMS = [
     # reactive planner (planner.py); live-tunable keys are applied from the next cycle
     Param("planner.mode", "alternating", "", "alternating: the paper (ankle, then knee); joint: both joints in one SQP",
           choices=("alternating", "joint"), tunable=True, service="planning"),
+    Param("planner.kernel", "compiled", "", "the IK bounds (eqs. 27-29): the compiled kernel (numba) or the numpy "
+          "reference it is tested against (issue 23)", choices=("compiled", "reference"), service="planning"),
     Param("planner.n_samples", 20, "", "sample times over the remaining swing (bounds and velocity limits)", 6, 60,
           service="planning"),
     Param("planner.ground_fraction", 0.5, "", "toe/heel ground constraints over this share of the remaining swing",

@@ -36,7 +36,7 @@ import numpy as np
 from schemas.messages import JointBounds, PlanBounds
 from services.common.knobs import Configurable, knob
 from services.common.leg_model import LegParams, foot_heights, foot_heights_grads, foot_thigh_grads
-from services.planning.ik_bounds import JointBoundSet, clip_intervals, joint_bounds
+from services.planning.ik_bounds import JointBoundSet, clip_intervals, joint_bounds, joint_bounds_compiled
 from services.planning.minjerk import MinJerkParams, MinJerkPlanner, SwingPlan
 from services.planning.regions import RegionPath, apply_buffer, choose_path
 from services.common.safety import JointLimits, limits_from_config
@@ -54,6 +54,7 @@ class PlannerParams(Configurable):
     (``services/planning/params.py``), angles converted to radians."""
 
     mode: str = knob("planner.mode")
+    kernel: str = knob("planner.kernel")                      # IK bounds: compiled or the numpy reference
     n_samples: int = knob("planner.n_samples")               # sample times over the remaining swing
     ground_fraction: float = knob("planner.ground_fraction")  # ground rows over this share of it
     buffer: float = knob("planner.buffer_deg", math.radians)  # eq. 29 θ⁰_buf
@@ -192,6 +193,13 @@ class SwingPlanner:
         self.soft_count = 0
         self.cycles = 0
         self._pool = SolverPool()        # piqp solvers reused across cycles, one per QP shape
+        if self.p.kernel == "compiled":
+            from services.common.jit import warm
+
+            warm()                       # compiled at install; loaded here, never in a cycle
+            self._joint_bounds = joint_bounds_compiled
+        else:
+            self._joint_bounds = joint_bounds
         self.reset()
 
     @classmethod
@@ -399,7 +407,7 @@ class SwingPlanner:
         the cost's Gauss–Legendre nodes, where the reference is evaluated in one go.
         """
         lim = self.knee_lim if joint == "knee" else self.ankle_lim
-        bset = joint_bounds(self.leg, joint, thigh, zh, other_vals, lim.lo, lim.hi, ground, margin)
+        bset = self._joint_bounds(self.leg, joint, thigh, zh, other_vals, lim.lo, lim.hi, ground, margin)
         if hf is not None and hf.any():
             # heel first, given the other joint: ankle ≥ φ_min − θh + θk, knee ≤ θh + θa − φ_min
             if joint == "ankle":
@@ -567,8 +575,9 @@ class SwingPlanner:
             # IK bounds of each joint given the other's new plan: for the dashboard, not the QP
             kvals, avals = knee_lin, ankle_lin
             m0 = np.zeros_like(ts)
-            bk = joint_bounds(self.leg, "knee", thigh, zh, avals, self.knee_lim.lo, self.knee_lim.hi, ground, m0)
-            ba = joint_bounds(self.leg, "ankle", thigh, zh, kvals, self.ankle_lim.lo, self.ankle_lim.hi, ground, m0)
+            jb = self._joint_bounds
+            bk = jb(self.leg, "knee", thigh, zh, avals, self.knee_lim.lo, self.knee_lim.hi, ground, m0)
+            ba = jb(self.leg, "ankle", thigh, zh, kvals, self.ankle_lim.lo, self.ankle_lim.hi, ground, m0)
             nan = np.full(ts.size, np.nan)
             res.knee_bounds = JointPlanBounds(bk, None, nan, nan)
             res.ankle_bounds = JointPlanBounds(ba, None, nan, nan)
