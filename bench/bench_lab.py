@@ -41,7 +41,8 @@ CPU 0 and the rest (the rig's acquisition, recorder, dashboard, and this bench's
 ``taskset -a`` (every thread) as soon as they run; ``pinned`` in the output says which process went where.
 
 ``quick``: 20 s of walking; otherwise 10 minutes (the issue's figure); or ``SWINGSAFE_BENCH_LAB_S``
-seconds, or ``python -m bench.bench_lab --seconds S``.  ``SWINGSAFE_BENCH_LAB_SETS`` (comma-separated
+seconds, or ``python -m bench.bench_lab --seconds S``.  As a ``swingsafe bench`` stage the lab runs twice: with the
+compiled kernels and (``reference_*``, ≤ 60 s) with the numpy references (``ekf.kernel``/``planner.kernel``).  ``SWINGSAFE_BENCH_LAB_SETS`` (comma-separated
 ``k=v``) configures the lab of ``swingsafe bench``.
 """
 from __future__ import annotations
@@ -584,9 +585,19 @@ def default_seconds(quick: bool) -> float:
     return 20.0 if quick else 600.0
 
 
+REFERENCE_SETS = ["ekf.kernel=reference", "planner.kernel=reference"]
+
+
 def run(quick: bool) -> dict:
+    """The lab with the compiled kernels, then (issue 23: reference against compiled) with the numpy references
+    (``reference_*``, at most 60 s of walking)."""
     sets = [x.strip() for x in os.environ.get("SWINGSAFE_BENCH_LAB_SETS", "").split(",") if x.strip()]
-    return measure(default_seconds(quick), extra_sets=sets)
+    secs = default_seconds(quick)
+    out = measure(secs, extra_sets=sets)
+    ref = measure(min(secs, 60.0), extra_sets=sets + REFERENCE_SETS)
+    for k, v in ref.items():
+        out[f"reference_{k}"] = v
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
