@@ -229,7 +229,8 @@ class EstimationRunner:
             self._inp = np.zeros((n, K.NI))
             self._out = np.zeros((n, K.NO))
         inp = self._inp
-        kept = []
+        kept, rows = [], []
+        events = self.stance_source == "events"
         for f in frames:
             k = int(round(f.t * 1e6))
             if k <= self.last_key:
@@ -238,13 +239,21 @@ class EstimationRunner:
             self.last_key = k
             fz = f.force_n[2] if len(f.force_n) == 3 else math.nan
             stance_load = self.detector.update(fz)
-            stance = self.event_stance if self.stance_source == "events" else stance_load
-            frame_row(inp[len(kept)], f.t, f.gyro, f.accel, f.knee_deg * RAD, f.ankle_deg * RAD, f.range_m,
-                      bool(f.lidar_valid), stance, bool(f.saturated))
+            stance = self.event_stance if events else stance_load
+            g, a = f.gyro, f.accel
+            if len(g) == 3 and len(a) == 3:     # the frame's schema makes every field a number (else NaN: rejected)
+                rows.append((f.t, *g, *a, f.knee_deg * RAD, f.ankle_deg * RAD, f.range_m, 1.0,
+                             1.0 if f.lidar_valid else 0.0, 1.0 if stance else 0.0, 1.0 if f.saturated else 0.0))
+            else:
+                row = np.zeros(K.NI)
+                frame_row(row, f.t, g, a, f.knee_deg * RAD, f.ankle_deg * RAD, f.range_m, bool(f.lidar_valid), stance,
+                          bool(f.saturated))
+                rows.append(tuple(row.tolist()))
             kept.append(f)
         m = len(kept)
         if not m:
             return []
+        inp[:m] = rows
         steps0 = int(ekf.cnt[K.C_STEPS])
         t0 = time.perf_counter()
         out = ekf.step_frames(inp[:m], self._out[:m])

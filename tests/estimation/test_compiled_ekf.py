@@ -167,3 +167,32 @@ def test_piqp_projection_runs_the_reference_from_the_kernels_state():
         assert np.array_equal(_state(ec), _state(er))
     assert c.reference_steps == len(rows)
     assert c.counters == ref.counters and c.counters["projection_qp_calls"] > 0
+
+
+def test_the_services_batch_path_publishes_the_references_estimates():
+    """EstimationRunner.on_frames (one kernel call per sensor batch) against the reference stepped frame by frame."""
+    from schemas.messages import SensorFrame
+    from services.common.config import Config
+    from services.estimation.runner import EstimationRunner
+
+    w = make_walk(2, seed=8)
+    deg = 180 / math.pi
+    frames = [SensorFrame(t=float(w.t[i]), gyro=w.gyro[i].tolist(), accel=w.accel[i].tolist(),
+                          range_m=float(w.lidar[i]), lidar_valid=bool(i % 97), knee_deg=float(w.knee[i]) * deg,
+                          knee_vel_dps=1.0, ankle_deg=float(w.ankle[i]) * deg, ankle_vel_dps=2.0,
+                          force_n=[0.0, 0.0, float(w.fz[i])]) for i in range(w.t.size)]
+    ref = EstimationRunner(Config({"ekf.kernel": "reference"}))
+    got = EstimationRunner(Config())
+    for lo in range(0, len(frames), 10):
+        batch = frames[lo:lo + 10] + frames[lo:lo + 1]             # a repeated (stale) frame is dropped by both
+        want = [ref.on_frame(f) for f in batch]
+        have = got.on_frames(batch)
+        want = [m for m in want if m is not None]
+        assert len(have) == len(want)
+        for (m, diverged, steps), r in zip(have, want):
+            assert (m.t, m.phase, m.lidar_used, m.knee_vel_dps) == (r.t, r.phase, r.lidar_used, r.knee_vel_dps)
+            for k in ("q", "p", "v", "hip", "toe", "heel", "cov_diag"):
+                # a stream: the bound of the stream test (gain ~65 × steps × 1e-12), ~1e-7 here
+                _close(getattr(m, k), getattr(r, k), 100 * len(frames) * 1e-12, k)
+    assert got.stale_dropped == ref.stale_dropped > 0
+    assert got.ekf.counters == ref.ekf.counters
