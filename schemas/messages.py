@@ -11,15 +11,23 @@ from typing import Annotated, Any, Literal
 
 import msgspec
 
+from schemas import resolution as R
+
 S = msgspec.Meta  # short alias for field metadata
 
 
-def _f(desc: str, **kw) -> S:
-    return msgspec.Meta(description=desc, **kw)
+def _f(desc: str, res: str | None = None, **kw) -> S:
+    """A field's metadata; ``res`` names its quantity in :data:`schemas.resolution.TABLE`, whose
+    resolution the description then states (and :func:`resolution_fields` lists)."""
+    if res is None:
+        return msgspec.Meta(description=desc, **kw)
+    return msgspec.Meta(description=f"{desc}; {R.TABLE[res].text()}", extra={"resolution": res}, **kw)
 
 
-T = Annotated[float, _f("rig time, s")]
+T = Annotated[float, _f("rig time, s", "time")]
 Vec3 = Annotated[list[float], _f("position [x, y, z], m", min_length=3, max_length=3)]
+TruthVec3 = Annotated[list[float], _f("position [x, y, z], m", "truth_position", min_length=3, max_length=3)]
+EstVec3 = Annotated[list[float], _f("position [x, y, z], m", "est_position", min_length=3, max_length=3)]
 Controller = Literal["minjerk", "reactive", "none"]
 
 
@@ -31,31 +39,31 @@ class Msg(msgspec.Struct, kw_only=True, forbid_unknown_fields=False):
 class Imu(Msg):
     """sensors/imu, 1 kHz: thigh IMU in its own frame."""
     t: T
-    gyro: Annotated[list[float], _f("angular rate [x, y, z] in the IMU frame, rad/s", min_length=3, max_length=3)]
-    accel: Annotated[list[float], _f("specific force [x, y, z] in the IMU frame, m/s²", min_length=3, max_length=3)]
+    gyro: Annotated[list[float], _f("angular rate [x, y, z] in the IMU frame, rad/s", "gyro", min_length=3, max_length=3)]
+    accel: Annotated[list[float], _f("specific force [x, y, z] in the IMU frame, m/s²", "accel", min_length=3, max_length=3)]
     saturated: Annotated[bool, _f("any axis at its range limit")] = False
 
 
 class Lidar(Msg):
     """sensors/lidar, 1 kHz: 1-D LIDAR on the thigh."""
     t: T
-    range_m: Annotated[float, _f("measured beam length, m (0 when not valid)")]
+    range_m: Annotated[float, _f("measured beam length, m (0 when not valid)", "lidar_range")]
     valid: Annotated[bool, _f("false on dropout or out of range")]
 
 
 class Joints(Msg):
     """sensors/joints, 1 kHz: prosthesis encoders."""
     t: T
-    knee_deg: Annotated[float, _f("knee angle, deg, flexion positive")]
-    knee_vel_dps: Annotated[float, _f("knee velocity, deg/s")]
-    ankle_deg: Annotated[float, _f("ankle angle, deg, dorsiflexion positive")]
-    ankle_vel_dps: Annotated[float, _f("ankle velocity, deg/s")]
+    knee_deg: Annotated[float, _f("knee angle, deg, flexion positive", "encoder_angle")]
+    knee_vel_dps: Annotated[float, _f("knee velocity, deg/s", "encoder_velocity")]
+    ankle_deg: Annotated[float, _f("ankle angle, deg, dorsiflexion positive", "encoder_angle")]
+    ankle_vel_dps: Annotated[float, _f("ankle velocity, deg/s", "encoder_velocity")]
 
 
 class Load(Msg):
     """sensors/load, 1 kHz: prosthesis load cell (ground reaction force)."""
     t: T
-    force_n: Annotated[list[float], _f("force [x, y, z] on the foot from the ground, N", min_length=3, max_length=3)]
+    force_n: Annotated[list[float], _f("force [x, y, z] on the foot from the ground, N", "load", min_length=3, max_length=3)]
 
 
 class SensorFrame(Msg):
@@ -66,21 +74,21 @@ class SensorFrame(Msg):
     Joints and Load; :func:`schemas.batching.frame_parts` splits it into them.
     """
     t: T
-    gyro: Annotated[list[float], _f("angular rate [x, y, z] in the IMU frame, rad/s", min_length=3, max_length=3)]
-    accel: Annotated[list[float], _f("specific force [x, y, z] in the IMU frame, m/s²", min_length=3, max_length=3)]
-    range_m: Annotated[float, _f("measured LIDAR beam length, m (0 when not valid)")]
+    gyro: Annotated[list[float], _f("angular rate [x, y, z] in the IMU frame, rad/s", "gyro", min_length=3, max_length=3)]
+    accel: Annotated[list[float], _f("specific force [x, y, z] in the IMU frame, m/s²", "accel", min_length=3, max_length=3)]
+    range_m: Annotated[float, _f("measured LIDAR beam length, m (0 when not valid)", "lidar_range")]
     lidar_valid: Annotated[bool, _f("false on LIDAR dropout or out of range")]
-    knee_deg: Annotated[float, _f("knee angle, deg, flexion positive")]
-    knee_vel_dps: Annotated[float, _f("knee velocity, deg/s")]
-    ankle_deg: Annotated[float, _f("ankle angle, deg, dorsiflexion positive")]
-    ankle_vel_dps: Annotated[float, _f("ankle velocity, deg/s")]
-    force_n: Annotated[list[float], _f("force [x, y, z] on the foot from the ground, N", min_length=3, max_length=3)]
+    knee_deg: Annotated[float, _f("knee angle, deg, flexion positive", "encoder_angle")]
+    knee_vel_dps: Annotated[float, _f("knee velocity, deg/s", "encoder_velocity")]
+    ankle_deg: Annotated[float, _f("ankle angle, deg, dorsiflexion positive", "encoder_angle")]
+    ankle_vel_dps: Annotated[float, _f("ankle velocity, deg/s", "encoder_velocity")]
+    force_n: Annotated[list[float], _f("force [x, y, z] on the foot from the ground, N", "load", min_length=3, max_length=3)]
     saturated: Annotated[bool, _f("any IMU axis at its range limit")] = False
 
 
 class SensorBatch(Msg):
     """sensors/batch, 100 Hz: the frames since the last batch, oldest first (the recorder's full-rate sensors)."""
-    t: Annotated[float, _f("rig time of the newest frame, s")]
+    t: Annotated[float, _f("rig time of the newest frame, s", "time")]
     frames: Annotated[list[SensorFrame], _f("consecutive sensor frames, oldest first")]
 
 
@@ -102,22 +110,22 @@ class TruthLeg(Msg):
     phase: Annotated[Literal["stance", "swing"], _f("gait phase")]
     swing: Annotated[int, _f("current or last swing index")]
     controller: Controller
-    hip: Vec3
-    knee: Vec3
-    ankle: Vec3
-    heel: Vec3
-    toe: Vec3
-    thigh_angle_deg: Annotated[float, _f("global thigh angle, deg, flexion positive")]
-    hip_height_m: Annotated[float, _f("hip joint height above ground, m")]
-    knee_deg: Annotated[float, _f("true knee angle, deg")]
-    ankle_deg: Annotated[float, _f("true ankle angle, deg")]
-    grf_n: Annotated[list[float], _f("true ground reaction force on the foot, N", min_length=3, max_length=3)]
-    q: Annotated[list[float], _f("true thigh IMU orientation (w, x, y, z)", min_length=4, max_length=4)] = msgspec.field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0])
+    hip: TruthVec3
+    knee: TruthVec3
+    ankle: TruthVec3
+    heel: TruthVec3
+    toe: TruthVec3
+    thigh_angle_deg: Annotated[float, _f("global thigh angle, deg, flexion positive", "truth_angle")]
+    hip_height_m: Annotated[float, _f("hip joint height above ground, m", "truth_position")]
+    knee_deg: Annotated[float, _f("true knee angle, deg", "truth_angle")]
+    ankle_deg: Annotated[float, _f("true ankle angle, deg", "truth_angle")]
+    grf_n: Annotated[list[float], _f("true ground reaction force on the foot, N", "truth_force", min_length=3, max_length=3)]
+    q: Annotated[list[float], _f("true thigh IMU orientation (w, x, y, z)", "truth_quat", min_length=4, max_length=4)] = msgspec.field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0])
 
 
 class TruthBatch(Msg):
     """truth/batch, 100 Hz: the ground-truth samples since the last batch, oldest first."""
-    t: Annotated[float, _f("rig time of the newest sample, s")]
+    t: Annotated[float, _f("rig time of the newest sample, s", "time")]
     samples: Annotated[list[TruthLeg], _f("consecutive truth samples, oldest first")]
 
 
@@ -128,32 +136,33 @@ class TruthTrip(Msg):
     controller: Controller
     kind: Annotated[Literal["scuff", "toe_strike"], _f("scuff in swing, or landing on the toe")]
     point: Annotated[Literal["toe", "heel"], _f("the foot point that touched")]
-    impulse_ns: Annotated[float, _f("contact impulse, N·s")]
-    position: Annotated[list[float], _f("where it happened, world frame, m")] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    impulse_ns: Annotated[float, _f("contact impulse, N·s", "truth_impulse")]
+    position: Annotated[list[float], _f("where it happened, world frame, m", "truth_position")] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])
 
 
 # ---------------------------------------------------------------- estimate
 class EstimateLeg(Msg):
     """estimate/leg, 1 kHz: EKF pose in the estimator's step frame (toe of the last stance at the origin)."""
     t: T
-    q: Annotated[list[float], _f("IMU orientation (w, x, y, z)", min_length=4, max_length=4)]
-    p: Annotated[list[float], _f("IMU position, m", min_length=3, max_length=3)]
-    v: Annotated[list[float], _f("IMU velocity, m/s", min_length=3, max_length=3)]
-    hip: Vec3
-    knee: Vec3
-    ankle: Vec3
-    heel: Vec3
-    toe: Vec3
-    thigh_angle_deg: Annotated[float, _f("global thigh angle, deg, flexion positive")]
-    hip_height_m: Annotated[float, _f("hip height above ground, m")]
-    cov_diag: Annotated[list[float], _f("diagonal of the state covariance [q(4), p(3) m², v(3) (m/s)²]", min_length=10, max_length=10)]
+    q: Annotated[list[float], _f("IMU orientation (w, x, y, z)", "est_quat", min_length=4, max_length=4)]
+    p: Annotated[list[float], _f("IMU position, m", "est_position", min_length=3, max_length=3)]
+    v: Annotated[list[float], _f("IMU velocity, m/s", "est_velocity", min_length=3, max_length=3)]
+    hip: EstVec3
+    knee: EstVec3
+    ankle: EstVec3
+    heel: EstVec3
+    toe: EstVec3
+    thigh_angle_deg: Annotated[float, _f("global thigh angle, deg, flexion positive", "est_angle")]
+    hip_height_m: Annotated[float, _f("hip height above ground, m", "est_position")]
+    cov_diag: Annotated[list[float], _f("diagonal of the state covariance [q(4), p(3) m², v(3) (m/s)²]", "est_cov",
+                                        min_length=10, max_length=10)]
     phase: Annotated[Literal["stance", "swing"], _f("phase the estimator uses")] = "swing"
-    knee_deg: Annotated[float, _f("encoder knee angle used, deg")] = 0.0
-    ankle_deg: Annotated[float, _f("encoder ankle angle used, deg")] = 0.0
+    knee_deg: Annotated[float, _f("encoder knee angle used, deg", "est_angle")] = 0.0
+    ankle_deg: Annotated[float, _f("encoder ankle angle used, deg", "est_angle")] = 0.0
     lidar_used: Annotated[bool, _f("the LIDAR update was applied at this step")] = False
-    sensor_t: Annotated[float, _f("rig time of the newest sensor sample used, s")] = 0.0
-    knee_vel_dps: Annotated[float, _f("encoder knee velocity used, deg/s")] = 0.0
-    ankle_vel_dps: Annotated[float, _f("encoder ankle velocity used, deg/s")] = 0.0
+    sensor_t: Annotated[float, _f("rig time of the newest sensor sample used, s", "time")] = 0.0
+    knee_vel_dps: Annotated[float, _f("encoder knee velocity used, deg/s", "encoder_velocity")] = 0.0
+    ankle_vel_dps: Annotated[float, _f("encoder ankle velocity used, deg/s", "encoder_velocity")] = 0.0
 
 
 class EstimateBatch(Msg):
@@ -163,7 +172,7 @@ class EstimateBatch(Msg):
     on, so the planner and the predictor get a fresh pose at the rate they work at, and the
     recorder every sample at 1 kHz.
     """
-    t: Annotated[float, _f("rig time of the newest sample, s")]
+    t: Annotated[float, _f("rig time of the newest sample, s", "time")]
     samples: Annotated[list[EstimateLeg], _f("consecutive estimates, oldest first")]
 
 
@@ -171,30 +180,30 @@ class EstimateBatch(Msg):
 class PredictHip(Msg):
     """predict/hip, 100 Hz in swing: conditioned GP forecast over the rest of the swing."""
     t: T
-    swing_time: Annotated[float, _f("time since toe-off, s")]
-    horizon_s: Annotated[list[float], _f("forecast sample times, swing time, s")]
-    thigh_angle_deg: Annotated[list[float], _f("forecast mean thigh angle, deg")]
-    thigh_angle_std: Annotated[list[float], _f("forecast std of thigh angle, deg")]
-    hip_height_m: Annotated[list[float], _f("forecast mean hip height, m")]
-    hip_height_std: Annotated[list[float], _f("forecast std of hip height, m")]
+    swing_time: Annotated[float, _f("time since toe-off, s", "time")]
+    horizon_s: Annotated[list[float], _f("forecast sample times, swing time, s", "time")]
+    thigh_angle_deg: Annotated[list[float], _f("forecast mean thigh angle, deg", "est_angle")]
+    thigh_angle_std: Annotated[list[float], _f("forecast std of thigh angle, deg", "est_angle")]
+    hip_height_m: Annotated[list[float], _f("forecast mean hip height, m", "est_position")]
+    hip_height_std: Annotated[list[float], _f("forecast std of hip height, m", "est_position")]
     swing: Annotated[int, _f("swing index")] = 0
     n_conditioning: Annotated[int, _f("measured samples conditioned on (at most 10)")] = 0
-    cond_time_s: Annotated[list[float], _f("swing times of the conditioning samples, s")] = msgspec.field(default_factory=list)
-    cond_thigh_angle_deg: Annotated[list[float], _f("conditioning thigh angles, deg")] = msgspec.field(default_factory=list)
-    cond_hip_height_m: Annotated[list[float], _f("conditioning hip heights, m")] = msgspec.field(default_factory=list)
+    cond_time_s: Annotated[list[float], _f("swing times of the conditioning samples, s", "time")] = msgspec.field(default_factory=list)
+    cond_thigh_angle_deg: Annotated[list[float], _f("conditioning thigh angles, deg", "est_angle")] = msgspec.field(default_factory=list)
+    cond_hip_height_m: Annotated[list[float], _f("conditioning hip heights, m", "est_position")] = msgspec.field(default_factory=list)
     stale: Annotated[bool, _f("the pose feeding this forecast was late")] = False
     note: Annotated[str, _f("why the forecast is degraded, if it is")] = ""
-    sensor_t: Annotated[float, _f("rig time of the newest sensor sample behind it, s")] = 0.0
+    sensor_t: Annotated[float, _f("rig time of the newest sensor sample behind it, s", "time")] = 0.0
     hip_height_prior_m: Annotated[list[float], _f("unconditioned GP mean hip height at horizon_s, m "
-                                                  "(empty if not sent)")] = msgspec.field(default_factory=list)
+                                                  "(empty if not sent)", "est_position")] = msgspec.field(default_factory=list)
 
 
 # ---------------------------------------------------------------- planning
 class Spline(Msg):
     """A piecewise quintic in swing time: on [knots[i], knots[i+1]] with τ = (t − knots[i]) / (knots[i+1] − knots[i]),
     angle = Σ_k coeffs[i][k] τ^k, deg."""
-    knots_s: Annotated[list[float], _f("segment boundaries, swing time, s")]
-    coeffs: Annotated[list[list[float]], _f("per segment, 6 coefficients of τ^0..τ^5, deg")]
+    knots_s: Annotated[list[float], _f("segment boundaries, swing time, s", "time")]
+    coeffs: Annotated[list[list[float]], _f("per segment, 6 coefficients of τ^0..τ^5, deg", "plan_coeff")]
 
 
 PlanStatus = Literal["ok", "reused", "soft", "fallback_minjerk", "stale_pose", "minjerk"]
@@ -209,12 +218,12 @@ class PlanTrajectory(Msg):
                                      "fallback_minjerk / stale_pose (safety fallback), minjerk (baseline)")]
     knee: Spline
     ankle: Spline
-    solve_ms: Annotated[float, _f("planner cycle time, ms")]
-    swing_time: Annotated[float, _f("swing time at which this plan starts, s")] = 0.0
-    swing_duration_s: Annotated[float, _f("planned swing duration, s")] = 0.0
+    solve_ms: Annotated[float, _f("planner cycle time, ms", "duration_ms")]
+    swing_time: Annotated[float, _f("swing time at which this plan starts, s", "time")] = 0.0
+    swing_duration_s: Annotated[float, _f("planned swing duration, s", "time")] = 0.0
     qp_failures: Annotated[int, _f("cumulative QP failures")] = 0
     fallbacks: Annotated[int, _f("cumulative safety fallbacks")] = 0
-    sensor_t: Annotated[float, _f("rig time of the newest sensor sample behind it, s")] = 0.0
+    sensor_t: Annotated[float, _f("rig time of the newest sensor sample behind it, s", "time")] = 0.0
     mode: Annotated[str, _f("planner mode")] = ""
     forecast_age_s: Annotated[float, _f("rig time from the hip forecast's conditioning pose to this plan's tick, s: "
                                         "0 when it planned on its own tick's forecast, > 0 when the bounded wait for "
@@ -226,26 +235,26 @@ OptFloat = float | None  # JSON has no NaN: an absent bound is null on the wire
 
 class JointBounds(Msg):
     """Bounds and regions of one joint at the planner's sample times, deg; null where a bound is absent."""
-    toe_lower: list[OptFloat]
-    toe_upper: list[OptFloat]
-    heel_lower: list[OptFloat]
-    heel_upper: list[OptFloat]
-    region_lower: Annotated[list[list[OptFloat]], _f("per region, lower bound at each sample (null outside)")]
-    region_upper: Annotated[list[list[OptFloat]], _f("per region, upper bound at each sample (null outside)")]
+    toe_lower: Annotated[list[OptFloat], _f("toe clearance bound, lower, deg", "est_angle")]
+    toe_upper: Annotated[list[OptFloat], _f("toe clearance bound, upper, deg", "est_angle")]
+    heel_lower: Annotated[list[OptFloat], _f("heel clearance bound, lower, deg", "est_angle")]
+    heel_upper: Annotated[list[OptFloat], _f("heel clearance bound, upper, deg", "est_angle")]
+    region_lower: Annotated[list[list[OptFloat]], _f("per region, lower bound at each sample (null outside)", "est_angle")]
+    region_upper: Annotated[list[list[OptFloat]], _f("per region, upper bound at each sample (null outside)", "est_angle")]
     path: Annotated[list[int], _f("indices of the regions on the Dijkstra path")]
-    lower: Annotated[list[OptFloat], _f("bound applied in the QP, lower, deg")]
-    upper: Annotated[list[OptFloat], _f("bound applied in the QP, upper, deg")]
+    lower: Annotated[list[OptFloat], _f("bound applied in the QP, lower, deg", "est_angle")]
+    upper: Annotated[list[OptFloat], _f("bound applied in the QP, upper, deg", "est_angle")]
 
 
 class PlanBounds(Msg):
     """plan/bounds, 100 Hz in swing: what the planner saw, for the dashboard (Fig. 4)."""
     t: T
-    sample_s: Annotated[list[float], _f("sample times, swing time, s")]
+    sample_s: Annotated[list[float], _f("sample times, swing time, s", "time")]
     knee: JointBounds
     ankle: JointBounds
     swing: int = 0
-    minjerk_knee_deg: Annotated[list[float], _f("minimum-jerk reference at the samples, deg")] = msgspec.field(default_factory=list)
-    minjerk_ankle_deg: Annotated[list[float], _f("minimum-jerk reference at the samples, deg")] = msgspec.field(default_factory=list)
+    minjerk_knee_deg: Annotated[list[float], _f("minimum-jerk reference at the samples, deg", "est_angle")] = msgspec.field(default_factory=list)
+    minjerk_ankle_deg: Annotated[list[float], _f("minimum-jerk reference at the samples, deg", "est_angle")] = msgspec.field(default_factory=list)
 
 
 # ---------------------------------------------------------------- the leg's safety (OSL source)
@@ -345,3 +354,21 @@ class RecorderState(Msg):
 
 class RawJson(Msg):
     """A key outside the topic map, recorded as received: any JSON object."""
+
+
+def resolution_fields(types=None):
+    """``(Struct, field, quantity)`` for every field whose metadata names a resolution (``_f(..., res)``),
+    over this module's message types (or ``types``)."""
+    import typing
+
+    if types is None:
+        types = [v for v in globals().values() if isinstance(v, type) and issubclass(v, Msg) and v is not Msg]
+    out = []
+    for tp in types:
+        hints = typing.get_type_hints(tp, include_extras=True)
+        for name in tp.__struct_fields__:
+            for meta in getattr(hints[name], "__metadata__", ()):
+                q = (getattr(meta, "extra", None) or {}).get("resolution")
+                if q:
+                    out.append((tp, name, q))
+    return out

@@ -6,6 +6,7 @@ defaults in :mod:`services.acquisition.rig`; elicitation in
 :mod:`services.acquisition.trip_elicitation`.
 """
 from services.common.config import Param
+from schemas import resolution as RES
 
 A = "acquisition"
 
@@ -83,15 +84,23 @@ PARAMS = [
     Param("sensors.imu.accel_bias_init_m_s2", 0.02, "m/s²", "initial accelerometer bias (rms)", 0.0, 2.0, service=A),
     Param("sensors.imu.accel_bias_rw_m_s2_sqrt_s", 0.001, "m/s²/√s", "accelerometer bias random walk", 0.0, 1.0, service=A),
     Param("sensors.imu.accel_range_g", 8.0, "g", "accelerometer range (saturation)", 0.1, 32.0, service=A),
+    Param("sensors.imu.word_bits", RES.IMU_WORD_BITS, "bit", "IMU output word: gyro and accelerometer read whole "
+          "LSBs of 2·range/2^bits (16 bits over ±2000 °/s: 0.061 °/s; schemas/resolution.py)", 8, 32, service=A),
     Param("sensors.lidar.noise_m", 0.002, "m", "LIDAR range noise (rms)", 0.0, 0.1, service=A),
     Param("sensors.lidar.min_m", 0.05, "m", "LIDAR minimum range", 0.0, 1.0, service=A),
     Param("sensors.lidar.max_m", 6.0, "m", "LIDAR maximum range", 0.1, 20.0, service=A),
     Param("sensors.lidar.dropout", 0.002, "", "probability of a dropped LIDAR sample", 0.0, 1.0, service=A),
-    Param("sensors.encoder.knee_bits", 19, "bit", "knee encoder resolution (Renishaw RESOLUTE)", 8, 32, service=A),
-    Param("sensors.encoder.ankle_bits", 17, "bit", "ankle encoder resolution (Netzer DS-25)", 8, 32, service=A),
+    Param("sensors.lidar.step_m", RES.LIDAR_STEP_M, "m", "LIDAR output step: ranges are whole steps "
+          "(schemas/resolution.py)", 1e-5, 0.05, service=A),
+    Param("sensors.encoder.knee_bits", RES.ENCODER_BITS, "bit", "knee encoder counts a turn, as bits (AS5048B: 14, "
+          "0.022°; schemas/resolution.py)", 8, 32, service=A),
+    Param("sensors.encoder.ankle_bits", RES.ENCODER_BITS, "bit", "ankle encoder counts a turn, as bits (AS5048B: 14)",
+          8, 32, service=A),
     Param("sensors.encoder.velocity_cutoff_hz", 150.0, "Hz", "low-pass of the differentiated encoder velocity", 1.0, 500.0, service=A),
     Param("sensors.load.noise_n", 1.5, "N", "load cell noise per axis (rms)", 0.0, 50.0, service=A),
     Param("sensors.load.range_n", 3000.0, "N", "load cell range", 100.0, 20000.0, service=A),
+    Param("sensors.load.adc_bits", RES.LOAD_ADC_BITS, "bit", "load cell ADC: forces are whole LSBs of 2·range/2^bits "
+          "(16 bits over ±3000 N: 0.092 N; schemas/resolution.py)", 8, 32, service=A),
     Param("sensors.fault.nan_rate", 0.0, "", "fault injection: probability per sample and stream of a NaN", 0.0, 1.0, service=A),
 ]
 

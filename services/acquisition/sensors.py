@@ -14,10 +14,19 @@ Defaults are plausible for the paper's hardware (values per 1 kHz sample):
   beam (so it sees the ground, or the prosthesis' own foot if it swings into
   the beam), range 0.05–6 m, 2 mm rms noise, 0.2% random dropouts; invalid
   readings have ``valid = False`` and ``range_m = 0`` (JSON cannot carry NaN).
-* **Encoders**: knee Renishaw RESOLUTE absolute, 19 bit here (0.0007°), ankle
-  Netzer DS-25, 17 bit (0.0027°); velocity is the drive's first difference of
-  the quantised angle, low-passed at 150 Hz (first order).
+* **Encoders**: knee and ankle AS5048B magnetic absolute encoders, 14 bits a
+  turn (0.022°); velocity is the drive's first difference of the quantised
+  angle, low-passed at 150 Hz (first order).
 * **Load cell** (six-axis pylon load cell): 1.5 N rms per axis, ±3000 N range.
+
+**Resolution** (issue 25; ``schemas/resolution.py`` holds the table): every reading leaves the
+part at the part's own resolution, as hardware reports it — the IMU in whole LSBs of its
+16-bit word over ±range (``sensors.imu.word_bits``: 0.061 °/s, 2.4 mm/s²), the encoders in
+whole counts, the LIDAR in whole 1 mm steps (``sensors.lidar.step_m``), the load cell in whole
+LSBs of its 16-bit ADC over ±range (``sensors.load.adc_bits``: 0.092 N).  A count is then
+written in decimal with the fewest decimals that keep it within a quarter of a step
+(:func:`schemas.resolution.decimals_for`): short JSON, counts recoverable.  Saturation clips at
+±range (the word's end) and flags.
 
 Fault knobs (``sensors.fault.*`` and the ranges) exist so tests can provoke the
 failure paths: NaN injection on any stream, LIDAR dropout rate, IMU ranges
@@ -30,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from schemas.resolution import ENCODER_VELOCITY_DPS, decimals_for, decimals_of, word_step
 from services.common.knobs import Configurable, knob
 from services.common.leg_model import LegModel
 
@@ -37,6 +47,7 @@ G = 9.81
 BLOCK = 1024
 INVALID_RANGE = 0.0   # range_m of a reading with valid = False
 _R2D = 180.0 / math.pi
+_INF = math.inf
 
 
 @dataclass(frozen=True)
@@ -51,15 +62,18 @@ class SensorParams(Configurable):
     accel_bias_init_m_s2: float = knob("sensors.imu.accel_bias_init_m_s2")
     accel_bias_rw_m_s2_sqrt_s: float = knob("sensors.imu.accel_bias_rw_m_s2_sqrt_s")
     accel_range_g: float = knob("sensors.imu.accel_range_g")
+    imu_word_bits: int = knob("sensors.imu.word_bits")
     lidar_noise_m: float = knob("sensors.lidar.noise_m")
     lidar_min_m: float = knob("sensors.lidar.min_m")
     lidar_max_m: float = knob("sensors.lidar.max_m")
     lidar_dropout: float = knob("sensors.lidar.dropout")
+    lidar_step_m: float = knob("sensors.lidar.step_m")
     knee_encoder_bits: int = knob("sensors.encoder.knee_bits")
     ankle_encoder_bits: int = knob("sensors.encoder.ankle_bits")
     velocity_cutoff_hz: float = knob("sensors.encoder.velocity_cutoff_hz")
     load_noise_n: float = knob("sensors.load.noise_n")
     load_range_n: float = knob("sensors.load.range_n")
+    load_adc_bits: int = knob("sensors.load.adc_bits")
     nan_rate: float = knob("sensors.fault.nan_rate")   # fault: probability per sample and stream of a NaN reading
 
 
@@ -123,6 +137,20 @@ class SensorSuite:
         self.beam_thigh = model.beam_thigh.copy()
         self.q_knee = 2 * math.pi / (1 << p.knee_encoder_bits)
         self.q_ankle = 2 * math.pi / (1 << p.ankle_encoder_bits)
+        # the parts' steps (schemas/resolution.py) and the decimals each is written with
+        self.gyro_lsb = word_step(self._g_lim, p.imu_word_bits)                   # rad/s
+        self.accel_lsb = word_step(self._a_lim, p.imu_word_bits)                  # m/s²
+        self.load_lsb = word_step(p.load_range_n, p.load_adc_bits)                # N
+        self.lidar_step = p.lidar_step_m
+        self.d_gyro, self.d_accel = decimals_for(self.gyro_lsb), decimals_for(self.accel_lsb)
+        self.d_load, self.d_lidar = decimals_for(self.load_lsb), decimals_of(self.lidar_step)
+        self.q_knee_deg, self.q_ankle_deg = self.q_knee * _R2D, self.q_ankle * _R2D
+        self.d_knee, self.d_ankle = decimals_for(self.q_knee_deg), decimals_for(self.q_ankle_deg)
+        self.d_vel = decimals_of(ENCODER_VELOCITY_DPS)
+        # 10^decimals as whole numbers: k / 10^d is the double nearest the decimal (short JSON)
+        self.p_gyro, self.p_accel, self.p_load, self.p_lidar = (10 ** d for d in (self.d_gyro, self.d_accel,
+                                                                                   self.d_load, self.d_lidar))
+        self.p_knee, self.p_ankle, self.p_vel = 10 ** self.d_knee, 10 ** self.d_ankle, 10 ** self.d_vel
         self._prev = None
         self._vel = [0.0, 0.0]
         self._alpha = 1.0 - math.exp(-2 * math.pi * p.velocity_cutoff_hz * dt)
@@ -177,9 +205,19 @@ class SensorSuite:
         if sat:
             gyro = [min(max(v, -g_lim), g_lim) for v in gyro]
             accel = [min(max(v, -a_lim), a_lim) for v in accel]
+        # the output word: whole LSBs (±range is the word's end), written in decimal
+        # (round(k · lsb · 10^d) / 10^d: schemas.resolution.on_step, inlined for this 1 kHz path)
+        lg, la, pg, pa = self.gyro_lsb, self.accel_lsb, self.p_gyro, self.p_accel
+        gyro = [round(round(gyro[0] / lg) * lg * pg) / pg, round(round(gyro[1] / lg) * lg * pg) / pg,
+                round(round(gyro[2] / lg) * lg * pg) / pg]
+        accel = [round(round(accel[0] / la) * la * pa) / pa, round(round(accel[1] / la) * la * pa) / pa,
+                 round(round(accel[2] / la) * la * pa) / pa]
         lid0, beam = self.lidar_ray(rig.hip, rig.thigh)
         true_range = rig.ray_cast(lid0, beam, p.lidar_max_m)
+        ls = self.lidar_step
         rng_m = true_range + n_lidar * p.lidar_noise_m
+        if rng_m < _INF:       # a ray that hit nothing is out of range (invalid below), not a count
+            rng_m = round(round(rng_m / ls) * ls * self.p_lidar) / self.p_lidar   # whole steps
         valid = bool(p.lidar_min_m <= rng_m <= p.lidar_max_m and u[0] >= p.lidar_dropout)
         if not valid:
             # Not NaN: JSON has no NaN (msgspec writes null, which no longer decodes as a float),
@@ -187,8 +225,8 @@ class SensorSuite:
             rng_m = INVALID_RANGE
 
         qk, qa = self.q_knee, self.q_ankle
-        knee = round(rig.knee / qk) * qk
-        ankle = round(rig.ankle / qa) * qa
+        ck, ca = round(rig.knee / qk), round(rig.ankle / qa)      # whole counts
+        knee, ankle = ck * qk, ca * qa
         vel = self._vel
         if self._prev is None:
             self._prev = (knee, ankle)
@@ -201,11 +239,17 @@ class SensorSuite:
 
         L, ln, grf = p.load_range_n, p.load_noise_n, rig.grf
         f0, f1, f2 = float(grf[0]) + nf0 * ln, float(grf[1]) + nf1 * ln, float(grf[2]) + nf2 * ln
-        force_l = [min(max(f0, -L), L), min(max(f1, -L), L), min(max(f2, -L), L)]
+        lf, pf = self.load_lsb, self.p_load
+        force_l = [round(round(min(max(f0, -L), L) / lf) * lf * pf) / pf,
+                   round(round(min(max(f1, -L), L) / lf) * lf * pf) / pf,
+                   round(round(min(max(f2, -L), L) / lf) * lf * pf) / pf]
         gyro_l, accel_l = gyro, accel
         r2d = _R2D
-        knee_deg, ankle_deg = knee * r2d, ankle * r2d
-        kv, av = vel[0] * r2d, vel[1] * r2d
+        # whole counts in degrees, written in decimal; the drive reports its velocity to 0.01 °/s
+        pk, pa, pv = self.p_knee, self.p_ankle, self.p_vel
+        knee_deg = round(ck * self.q_knee_deg * pk) / pk
+        ankle_deg = round(ca * self.q_ankle_deg * pa) / pa
+        kv, av = round(vel[0] * r2d * pv) / pv, round(vel[1] * r2d * pv) / pv
         if p.nan_rate > 0.0:
             # Fault injection: each stream independently loses a sample to NaN.
             if u[1] < p.nan_rate:

@@ -56,6 +56,7 @@ def simulate(cfg, minutes: float, out: str | Path, progress: bool = True, on_ste
 
     ``on_step(nodes)`` is called after each step, once its messages are written (the bench times steps);
     ``on_second()`` once per simulated second (progress from worker processes)."""
+    from schemas import resolution
     from services.common import mcap_io
     from services.common.lockstep import run_batch
 
@@ -73,7 +74,8 @@ def simulate(cfg, minutes: float, out: str | Path, progress: bool = True, on_ste
     writer = mcap_io.McapWriter(out, metadata={"swingsafe.simulate": {
         "minutes": repr(minutes), "controller": cfg["rig.controller"], "seed": str(cfg["rig.seed"]),
         "trip_elicitation": str(bool(cfg["trip.enabled"])).lower(), "user_gait": cfg["gait.user_gait_csv"] or "default",
-        "nodes": ",".join(c.__name__ for c in classes), "missing_nodes": ",".join(missing)}})
+        "nodes": ",".join(c.__name__ for c in classes), "missing_nodes": ",".join(missing)},
+        "resolution": resolution.metadata()})
     bar = None
     if progress:
         from tqdm import tqdm

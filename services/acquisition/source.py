@@ -20,6 +20,7 @@ import numpy as np
 
 from schemas.batching import SENSOR_PARTS, FrameAssembler
 from schemas.messages import GaitEvent, SensorFrame, TruthLeg, TruthTrip
+from schemas.resolution import quantise_msg, res
 from services.acquisition.source_base import AcquisitionSource, Command, Tick  # noqa: F401 (API)
 from services.acquisition.gait_model import GaitModel, GaitParams
 from services.acquisition.rig import DT, RigParams, RigSimulator
@@ -31,6 +32,8 @@ from services.common.leg_model import LegParams, rot_to_quat
 from services.common.safety import CommandLimiter
 
 R2D = 180.0 / math.pi
+_P_TRUTH, _A_TRUTH, _F_TRUTH, _Q_TRUTH = (10 ** res(k).decimals for k in ("truth_position", "truth_angle",
+                                                                          "truth_force", "truth_quat"))
 
 
 def build_rig(cfg) -> RigSimulator:
@@ -81,15 +84,26 @@ class SimulatedRig(AcquisitionSource):
         qw, qy = math.cos(h), -math.sin(h)     # R_y(−θh): the thigh's pitch on the IMU's mounting
         a = self._q_TI
         q = [qw * a[0] - qy * a[2], qw * a[1] - qy * a[3], qw * a[2] + qy * a[0], qw * a[3] + qy * a[1]]
+        # truth at motion-capture precision (schemas/resolution.py: 0.1 mm, 0.01°, 0.1 N), rounded
+        # here as round(x · 10^d) / 10^d (resolution.rnd, inlined: 26 values a millisecond)
+        P, A, F, Q = _P_TRUTH, _A_TRUTH, _F_TRUTH, _Q_TRUTH
+        hip, kn, an, he, to, grf = pts["hip"], pts["knee"], pts["ankle"], pts["heel"], pts["toe"], sim.grf
         truth = TruthLeg(t=t, phase=sim.phase, swing=sim.swing_index, controller=sim.controller,
-                         hip=pts["hip"], knee=pts["knee"], ankle=pts["ankle"], heel=pts["heel"], toe=pts["toe"],
-                         thigh_angle_deg=sim.thigh * R2D, hip_height_m=pts["hip"][2], knee_deg=sim.knee * R2D,
-                         ankle_deg=sim.ankle * R2D, grf_n=sim.grf, q=q)
+                         hip=[round(hip[0] * P) / P, round(hip[1] * P) / P, round(hip[2] * P) / P],
+                         knee=[round(kn[0] * P) / P, round(kn[1] * P) / P, round(kn[2] * P) / P],
+                         ankle=[round(an[0] * P) / P, round(an[1] * P) / P, round(an[2] * P) / P],
+                         heel=[round(he[0] * P) / P, round(he[1] * P) / P, round(he[2] * P) / P],
+                         toe=[round(to[0] * P) / P, round(to[1] * P) / P, round(to[2] * P) / P],
+                         thigh_angle_deg=round(sim.thigh * R2D * A) / A, hip_height_m=round(hip[2] * P) / P,
+                         knee_deg=round(sim.knee * R2D * A) / A, ankle_deg=round(sim.ankle * R2D * A) / A,
+                         grf_n=[round(float(grf[0]) * F) / F, round(float(grf[1]) * F) / F, round(float(grf[2]) * F) / F],
+                         q=[round(q[0] * Q) / Q, round(q[1] * Q) / Q, round(q[2] * Q) / Q, round(q[3] * Q) / Q])
         events, trips = sim.drain()
         return Tick(t, [self.frame], [truth],
-                    [GaitEvent(t=e.t, kind=e.kind, swing=e.swing, controller=e.controller) for e in events],
-                    [TruthTrip(t=tr.t, swing=tr.swing, controller=tr.controller, kind=tr.kind, point=tr.point,
-                               impulse_ns=tr.impulse_ns, position=[float(x) for x in tr.position]) for tr in trips])
+                    [quantise_msg(GaitEvent(t=e.t, kind=e.kind, swing=e.swing, controller=e.controller)) for e in events],
+                    [quantise_msg(TruthTrip(t=tr.t, swing=tr.swing, controller=tr.controller, kind=tr.kind,
+                                            point=tr.point, impulse_ns=float(tr.impulse_ns),
+                                            position=[float(x) for x in tr.position])) for tr in trips])
 
     def stop(self) -> None:
         self.sim.close()

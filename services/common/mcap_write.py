@@ -17,12 +17,14 @@ from __future__ import annotations
 
 import math
 import os
+import struct
 import threading
 import time
 from pathlib import Path
 from typing import Any, Iterable
 
 import mcap.writer as _mcap_writer
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from schemas import foxglove as fg
@@ -73,6 +75,66 @@ if getattr(_mcap_writer, "zstandard", None) is not None and not isinstance(_mcap
 _ZSTD = _mcap_writer.zstandard if _mcap_writer.zstandard is not None else _ZstdAtLevel(None)  # level unused
 
 
+_MSG_HEAD = struct.Struct("<BQHIQQ")    # Message record: opcode 0x05, length, channel, sequence, log, publish
+_OP_MESSAGE = 0x05
+
+
+class _FastAdd:
+    """The library Writer's ``add_message`` for a chunked file, in one ``struct.pack``.
+
+    The library builds a ``Message`` object and writes it field by field (about two thirds of the
+    recorder's CPU at 400 messages a second); this writes the same bytes into the Writer's own
+    chunk builder, with the same statistics and message indexes, and lets the Writer close the
+    chunk as before.  ``tests/common/test_mcap_write.py`` checks that both give byte-identical
+    files.  If the library's internals are not the ones this was written against, :meth:`make`
+    returns None and the public ``add_message`` is used.
+    """
+
+    __slots__ = ("stats", "cb", "rw", "maybe_finalize", "chunk_size")
+
+    @classmethod
+    def make(cls, w: Writer, chunk_size: int) -> "_FastAdd | None":
+        try:
+            f = cls()
+            f.stats = w._Writer__statistics
+            f.cb = w._Writer__chunk_builder
+            f.maybe_finalize = w._Writer__maybe_finalize_chunk
+            f.rw = f.cb.record_writer
+            f.rw._buffer.tell()
+            _ = f.stats.channel_message_counts.default_factory      # a defaultdict(int), as written against
+            _ = (f.cb.message_indices, f.cb.num_messages, f.cb.message_start_time, f.cb.message_end_time,
+                 f.stats.message_count, f.stats.message_start_time, f.stats.message_end_time)
+        except AttributeError:
+            return None
+        f.chunk_size = chunk_size
+        return f
+
+    def add(self, cid: int, lt: int, data: bytes, pt: int, seq: int) -> None:
+        st = self.stats
+        if st.message_count == 0 or lt < st.message_start_time:
+            st.message_start_time = lt
+        if lt > st.message_end_time:
+            st.message_end_time = lt
+        st.channel_message_counts[cid] += 1
+        st.message_count += 1
+        cb = self.cb
+        if cb.num_messages == 0 or lt < cb.message_start_time:
+            cb.message_start_time = lt
+        if lt > cb.message_end_time:
+            cb.message_end_time = lt
+        buf = self.rw._buffer          # the builder swaps its buffer at each chunk's end
+        off = buf.tell()
+        mi = cb.message_indices.get(cid)
+        if mi is None:
+            mi = cb.message_indices[cid] = MessageIndex(channel_id=cid, records=[])
+        mi.records.append((lt, off))
+        cb.num_messages += 1
+        buf.write(_MSG_HEAD.pack(_OP_MESSAGE, 22 + len(data), cid, seq, lt, pt))
+        buf.write(data)
+        if buf.tell() > self.chunk_size:
+            self.maybe_finalize()
+
+
 def topic_type(key_expr: str) -> type | None:
     """The Struct a key expression carries in the topic map, or None outside it."""
     try:
@@ -114,7 +176,7 @@ class McapWriter:
     def __init__(self, path: str | os.PathLike, *, metadata: dict[str, dict[str, str]] | None = None,
                  chunk_size: int = 1 << 20, compression: str | None = "zstd",
                  flush_interval_s: float | None = None, profile: str = PROFILE, foxglove: bool = True,
-                 zstd_level: int = 1):
+                 zstd_level: int = 1, fast: bool = True):
         if compression not in COMPRESSION:
             raise ValueError(f"compression {compression!r}: expected zstd, lz4 or None")
         if not 1 <= int(zstd_level) <= 22:
@@ -125,6 +187,8 @@ class McapWriter:
         self._fh = open(self.path, "wb")
         self._w = Writer(self._fh, chunk_size=self.chunk_size, compression=COMPRESSION[compression])
         self._w.start(profile=profile, library=f"swingsafe mcap_write (mcap {_version()})")
+        fa = _FastAdd.make(self._w, self.chunk_size) if fast else None
+        self._add_message = fa.add if fa is not None else self._w.add_message
         self._fh.flush()    # the header is on disk at once: even an empty crashed file is MCAP
         self._lock = threading.Lock()
         self._closed = False
@@ -158,7 +222,7 @@ class McapWriter:
         seq = self._seq[key_expr]
         self._seq[key_expr] = seq + 1
         _ZSTD.level = self.zstd_level
-        self._w.add_message(cid, lt, data, pt, seq & 0xFFFFFFFF)
+        self._add_message(cid, lt, data, pt, seq & 0xFFFFFFFF)
         self._n += 1
         if self._views is not None:
             for k, view in self._views.see(key_expr, msg, lt):
@@ -169,7 +233,7 @@ class McapWriter:
         cid = self._channels.get(key_expr) or self._channel(key_expr)
         seq = self._seq[key_expr]
         self._seq[key_expr] = seq + 1
-        self._w.add_message(cid, lt, _ENCODE(view), lt, seq & 0xFFFFFFFF)
+        self._add_message(cid, lt, _ENCODE(view), lt, seq & 0xFFFFFFFF)
         self._n += 1
 
     def write(self, key_expr: str, msg: Any, log_time_ns: int, publish_time_ns: int | None = None) -> None:
@@ -315,6 +379,32 @@ def _decode(tp: type, data) -> Any:
         return None
 
 
+_HEAD = b'{"t":'
+
+
+def _head_t(data) -> float | None:
+    """A payload's ``t`` without parsing the rest: the publishers' JSON starts with it (msgspec
+    writes fields in order).  Any other layout is decoded."""
+    if data[:5] == _HEAD:
+        j = data.find(b",", 5)
+        if j > 5:
+            try:
+                return float(data[5:j])
+            except ValueError:
+                pass
+    head = _decode(_TOnly, data)
+    return None if head is None else head.t
+
+
+def _newest(data, tp):
+    """A batch payload's newest sample decoded alone (its list's last item, which starts with
+    ``{"t":``), or None when the payload is not laid out so: the caller then decodes it whole."""
+    if data[-2:] != b"]}":
+        return None
+    i = data.rfind(_HEAD)
+    return _decode(tp, data[i:-2]) if i > 0 else None
+
+
 def _p(v) -> fg.Point3:
     # a view, not the data: 0.1 mm is finer than anything the 3-D panel can show
     return fg.Point3(x=round(v[0], 4), y=round(v[1], 4), z=round(v[2], 4))
@@ -366,12 +456,16 @@ class FoxgloveViews:
             return []
         if name == "sensors/batch":
             due_j = self._next_j.get(rig, -_INF)
-            if isinstance(msg, _BYTES):     # t first, then only the encoder fields: cheaper than the batch
-                head = _decode(_TOnly, msg)
-                if head is None or head.t is None or head.t + 1e-6 < due_j:
+            if isinstance(msg, _BYTES):     # t first, then only the newest frame's encoder fields
+                t = _head_t(msg)
+                if t is None or t + 1e-6 < due_j:
                     return []
-                msg = _decode(_JBatch, msg)
-            j = msg.frames[-1] if msg is not None and msg.frames else None
+                j = _newest(msg, _J)
+                if j is None:
+                    b = _decode(_JBatch, msg)
+                    j = b.frames[-1] if b is not None and b.frames else None
+            else:
+                j = msg.frames[-1] if msg.frames else None
             if j is None or j.t + 1e-6 < due_j:
                 return []
             self._next_j[rig] = j.t + self.joints_period_s
@@ -390,12 +484,17 @@ class FoxgloveViews:
             elif rig in self._truth:
                 return []
             due = self._next.get(rig, -_INF)
+            batch = name.endswith("/batch")
             if isinstance(msg, _BYTES):
-                head = _decode(_TOnly, msg)       # t alone first: most samples are not due (cheap)
-                if head is None or head.t is None or head.t + 1e-6 < due:
+                t = _head_t(msg)       # t alone first: most samples are not due (cheap)
+                if t is None or t + 1e-6 < due:
                     return []
-                msg = _decode(_LEG_TYPES[name], msg)
-            leg = msg.samples[-1] if name.endswith("/batch") and msg is not None and msg.samples else msg
+                leg = _newest(msg, _LEG_TYPES[name[:-6] + "/leg"]) if batch else None
+                if leg is None:
+                    msg = _decode(_LEG_TYPES[name], msg)
+                    leg = msg.samples[-1] if batch and msg is not None and msg.samples else msg
+            else:
+                leg = msg.samples[-1] if batch and msg.samples else msg
             if leg is None or not math.isfinite(leg.t) or leg.t + 1e-6 < due:    # 1 µs: float sums of 1 ms
                 return []
             self._next[rig] = leg.t + self.period_s

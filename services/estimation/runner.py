@@ -38,6 +38,7 @@ from typing import Mapping
 import numpy as np
 
 from schemas.messages import EstimateLeg, GaitEvent, Imu, Joints, Lidar, Load, SensorFrame
+from schemas.resolution import quantise_msg, res, rnd_sig_array
 from services.common.leg_model import LegModel
 from services.estimation import kernel_layout as K
 from services.estimation.compiled import frame_row, make_ekf
@@ -47,16 +48,47 @@ RAD = math.pi / 180.0
 DEG = 180.0 / math.pi
 
 
-def to_message(e: Estimate, sensor_t: float, knee_vel_dps: float = 0.0, ankle_vel_dps: float = 0.0) -> EstimateLeg:
-    """The ``estimate/leg`` message of one step (degrees, lists); the encoder velocities pass through."""
+def to_message_plain(e: Estimate, sensor_t: float, knee_vel_dps: float = 0.0,
+                     ankle_vel_dps: float = 0.0) -> EstimateLeg:
+    """The reference form of :func:`to_message`: the message at full precision, then every field put
+    on its grid by the table (``schemas.resolution.quantise_msg``)."""
     p = e.points
-    return EstimateLeg(
+    return quantise_msg(EstimateLeg(
         t=sensor_t, q=e.q.tolist(), p=e.p.tolist(), v=e.v.tolist(),
         hip=[*p["hip"]], knee=[*p["knee"]], ankle=[*p["ankle"]], heel=[*p["heel"]], toe=[*p["toe"]],
         thigh_angle_deg=e.thigh_angle * DEG, hip_height_m=e.hip_height, cov_diag=e.cov_diag.tolist(),
         phase="stance" if e.stance else "swing", knee_deg=e.knee * DEG, ankle_deg=e.ankle * DEG,
         lidar_used=e.lidar_used, sensor_t=sensor_t, knee_vel_dps=float(knee_vel_dps),
-        ankle_vel_dps=float(ankle_vel_dps))
+        ankle_vel_dps=float(ankle_vel_dps)))
+
+
+# One vector of every rounded value but the covariance, and its 10^decimals (schemas/resolution.py):
+# q (est_quat), p (est_position), v (est_velocity), the five points (est_position), thigh angle and
+# encoder angles (est_angle), hip height (est_position), encoder rates (encoder_velocity), the times.
+_D = {k: 10.0 ** res(k).decimals for k in ("est_quat", "est_position", "est_velocity", "est_angle",
+                                           "encoder_velocity", "time")}
+_SCALE = np.array([_D["est_quat"]] * 4 + [_D["est_position"]] * 3 + [_D["est_velocity"]] * 3
+                  + [_D["est_position"]] * 15 + [_D["est_angle"], _D["est_position"], _D["est_angle"],
+                                                 _D["est_angle"], _D["encoder_velocity"], _D["encoder_velocity"],
+                                                 _D["time"]])
+_SIG = res("est_cov").sig
+_rint, _array = np.rint, np.array
+
+
+def to_message(e: Estimate, sensor_t: float, knee_vel_dps: float = 0.0, ankle_vel_dps: float = 0.0) -> EstimateLeg:
+    """The ``estimate/leg`` message of one step (degrees, lists, at the table's resolution); the encoder
+    velocities pass through.  Rounds in one vector (``rint(a · 10^d) / 10^d``): the same doubles as
+    :func:`to_message_plain`, at a fraction of its cost on this 1 kHz path."""
+    p = e.points
+    a = e.q.tolist() + e.p.tolist() + e.v.tolist()
+    a += (*p["hip"], *p["knee"], *p["ankle"], *p["heel"], *p["toe"], e.thigh_angle * DEG, e.hip_height,
+          e.knee * DEG, e.ankle * DEG, knee_vel_dps, ankle_vel_dps, sensor_t)
+    v = (_rint(_array(a) * _SCALE) / _SCALE).tolist()
+    return EstimateLeg(
+        t=v[31], q=v[0:4], p=v[4:7], v=v[7:10], hip=v[10:13], knee=v[13:16], ankle=v[16:19], heel=v[19:22],
+        toe=v[22:25], thigh_angle_deg=v[25], hip_height_m=v[26], cov_diag=rnd_sig_array(e.cov_diag, _SIG),
+        phase="stance" if e.stance else "swing", knee_deg=v[27], ankle_deg=v[28],
+        lidar_used=e.lidar_used, sensor_t=v[31], knee_vel_dps=v[29], ankle_vel_dps=v[30])
 
 
 def _leg_message(o: list, f: SensorFrame) -> EstimateLeg:

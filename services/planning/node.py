@@ -17,6 +17,7 @@ from collections import deque
 import numpy as np
 
 from schemas.messages import EstimateBatch, GaitEvent, Joints, PlanTrajectory, SensorBatch, TruthBatch
+from schemas.resolution import quantise_msg
 from services.common.runtime import Node
 from services.planning.session import Outgoing, PlanningSession
 
@@ -112,7 +113,7 @@ class PlanningNode(Node):
         if out.result is not None and self.cfg["planner.publish_bounds"]:
             b = out.result.bounds_msg(out.t, s.swing)
             if b is not None:
-                self.bounds_pub.put(b)
+                self.bounds_pub.put(quantise_msg(b))
         if out.state == "fallback":
             self.set_state("fallback", out.why)
         elif self.state != "ok" and out.status in ("ok", "soft", "reused"):
@@ -122,9 +123,10 @@ class PlanningNode(Node):
         s = self.session
         self.published += 1
         j = s.joints_msg
-        self.pub.put(PlanTrajectory(
+        # at the table's resolution (schemas/resolution.py): coefficients 1e-4°, times 1 µs
+        self.pub.put(quantise_msg(PlanTrajectory(
             t=o.t, swing=s.swing, controller=s.controller, status=o.status, knee=o.knee.to_msg(),
             ankle=o.ankle.to_msg(), solve_ms=float(o.solve_ms), swing_time=o.swing_time,
             swing_duration_s=float(s.duration), qp_failures=int(s.planner.qp_failures), fallbacks=int(s.fallbacks),
             sensor_t=j.t if j is not None else o.t,
-            mode=s.planner.p.mode if s.controller == "reactive" else "minjerk", forecast_age_s=o.forecast_age_s))
+            mode=s.planner.p.mode if s.controller == "reactive" else "minjerk", forecast_age_s=o.forecast_age_s)))

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from schemas.messages import PredictHip
+from schemas.resolution import quantise_msg
 from services.common.knobs import Configurable, knob
 from services.prediction.hip_predictor import MAX_CONDITIONING, Forecast, HipPredictor
 
@@ -72,14 +73,15 @@ class Output:
         """The ``predict/hip`` message (degrees, lists)."""
         f = self.forecast
         note = "; ".join(x for x in (self.note, extra_note) if x)
-        return PredictHip(
+        # at the table's resolution (schemas/resolution.py): 0.01 mm, 0.001°, 1 µs
+        return quantise_msg(PredictHip(
             t=self.t, swing_time=self.swing_time, horizon_s=f.t_s.tolist(),
             thigh_angle_deg=(f.thigh_mean * DEG).tolist(), thigh_angle_std=(f.thigh_std * DEG).tolist(),
             hip_height_m=f.height_mean.tolist(), hip_height_std=f.height_std.tolist(), swing=self.swing,
             n_conditioning=f.n_conditioning, cond_time_s=self.cond_t_s.tolist(),
             cond_thigh_angle_deg=(self.cond_thigh_rad * DEG).tolist(), cond_hip_height_m=self.cond_height_m.tolist(),
             stale=self.stale, note=note, sensor_t=self.sensor_t,
-            hip_height_prior_m=f.height_prior.tolist() if f.height_prior is not None else [])
+            hip_height_prior_m=f.height_prior.tolist() if f.height_prior is not None else []))
 
 
 class ForecastScheduler:

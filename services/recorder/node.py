@@ -35,7 +35,7 @@ from pathlib import Path
 
 import msgspec
 
-from schemas import topics
+from schemas import resolution, topics
 from schemas.messages import ParamSet
 from services.common.mcap_io import McapWriter
 from services.common.runtime import Node
@@ -80,7 +80,7 @@ def session_metadata(cfg, rig: str, session: str, notes: str, log_time: str, ext
             "format": "swingsafe recording v1 (recordings/README.md)"}
     sess.update({k: str(v) for k, v in (extra or {}).items()})
     conf = {k: json.dumps(v) for k, v in cfg.as_dict().items()} if hasattr(cfg, "as_dict") else {}
-    return {"session": sess, "config": conf}
+    return {"session": sess, "config": conf, "resolution": resolution.metadata()}
 
 
 class RecorderNode(Node):

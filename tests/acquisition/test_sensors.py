@@ -5,6 +5,8 @@ import math
 from types import SimpleNamespace
 
 import numpy as np
+
+from schemas.resolution import decimals_for, on_step, word_step
 import pytest
 
 from services.acquisition.calibrate_trips import MinJerkDriver
@@ -78,10 +80,14 @@ def test_dropouts_saturation_quantisation_and_nan_faults():
     assert np.mean([math.isnan(r.range_m) for r in rs if r.lidar_valid]) == pytest.approx(0.05, abs=0.012)
     assert np.mean([r.saturated for r in rs]) > 0.3
     g = np.array([r.gyro for r in rs if not math.isnan(r.gyro[0])])
-    assert np.abs(g).max() <= math.radians(1.0) + 1e-12
+    # clipped at the word's end, ±range, then written in decimal: at most half a last digit beyond it
+    lsb = word_step(math.radians(1.0), 16)
+    assert np.abs(g).max() <= math.radians(1.0) + 0.5 * 10.0 ** -decimals_for(lsb)
+    assert np.allclose(g / lsb, np.round(g / lsb), atol=0.25)        # whole LSBs
     knee = np.array([r.knee_deg for r in rs if not math.isnan(r.knee_deg)])
     q = 360.0 / 1024
-    assert np.allclose(knee / q, np.round(knee / q), atol=1e-6)
+    # whole counts, written with the decimals that keep a count within a quarter of a step
+    assert np.allclose(knee / q, np.round(knee / q), atol=0.25)
     assert np.mean([math.isnan(r.knee_deg) for r in rs]) == pytest.approx(0.05, abs=0.01)
 
 
@@ -180,6 +186,11 @@ def test_sample_is_exactly_the_reference_geometry_without_noise():
     s = SensorSuite(LegModel(), p, rng=np.random.default_rng(3))
     r = s.sample(rig)
     w, f = s.true_imu(rig.thigh, rig.thigh_vel, rig.thigh_acc, rig.hip_acc)
-    assert r.gyro == w and r.accel == f
+    # ... then read out as the parts' words: whole LSBs, written in decimal (schemas/resolution.py)
+    assert r.gyro == [on_step(x, s.gyro_lsb, s.d_gyro) for x in w] and r.accel == [on_step(x, s.accel_lsb, s.d_accel) for x in f]
+    # half an LSB of quantisation, and at most a quarter of one more from writing it in decimal
+    assert max(abs(a - b) for a, b in zip(r.gyro, w)) <= 0.75 * s.gyro_lsb
+    assert max(abs(a - b) for a, b in zip(r.accel, f)) <= 0.75 * s.accel_lsb
     assert rig.rays == [s.lidar_ray(rig.hip, rig.thigh)]
-    assert r.force_n == [10.0, 0.0, 700.0] and r.range_m == 0.8 and r.lidar_valid
+    assert r.force_n == [on_step(x, s.load_lsb, s.d_load) for x in (10.0, 0.0, 700.0)]
+    assert r.range_m == 0.8 and r.lidar_valid
