@@ -55,6 +55,16 @@ class Controls:
                                             n._replay_t if rp else 0.0, disabled=rp is None)
             live = gui.add_button("Back to live")
             c["rp_msg"] = gui.add_markdown("")
+        with gui.add_folder("Sessions", order=55, expand_by_default=True):
+            c["ss_html"] = gui.add_html(n.sessions.table_html(False))
+            c["ss_file"] = gui.add_dropdown("session", n.sessions.files(), visible=False,
+                                            hint="a recording of the folder (clinician)")
+            c["ss_report"] = gui.add_button("Make report", visible=False,
+                                            hint="analyze's HTML report, made in the background (clinician)")
+            c["ss_replay"] = gui.add_button("Replay", visible=False, hint="open it in the replay (clinician)")
+            c["ss_msg"] = gui.add_markdown("")
+        c["ss_report"].on_click(lambda e: q(("ss_report", cid, c["ss_file"].value)))
+        c["ss_replay"].on_click(lambda e: q(("ss_replay", cid, c["ss_file"].value)))
         refresh.on_click(lambda e: q(("rp_refresh", cid, None)))
         open_.on_click(lambda e: q(("rp_open", cid, c["rp_file"].value)))
         c["rp_slider"].on_update(lambda e: e.client and q(("rp_seek", cid, e.target.value)))
@@ -119,6 +129,26 @@ class Controls:
                                address=n.addresses.get(cid, ""), old=n.rig, new=arg, reason="rig switched")
                 n.switch_rig(arg)
                 self.everyone("rig", value=arg)
+        elif op in ("ss_report", "ss_replay"):
+            if not clinician:
+                self.refuse(cid, "session_report" if op == "ss_report" else "session_replay",
+                            "the clinician role is needed for a session's report or replay")
+                if c is not None:
+                    c["ss_msg"].content = "refused — the clinician role is needed"
+                return
+            rec = n.sessions.resolve(str(arg))
+            if rec is None:
+                if c is not None:
+                    c["ss_msg"].content = f"not a recording of {html.escape(str(n.rec_dir))}: {html.escape(str(arg))}"
+                return
+            if op == "ss_report":
+                msg = n.sessions.request_report(rec, cid)
+                n._next["sessions"] = 0.0
+            else:
+                self.open_replay(str(arg))
+                msg = f"replay: {html.escape(str(arg))}"
+            if c is not None:
+                c["ss_msg"].content = html.escape(msg)
         elif op == "rp_refresh" and c is not None:
             c["rp_file"].options = self.recordings() or ["(none)"]
         elif op == "rp_open":

@@ -46,6 +46,7 @@ from web.panels import Panels
 from web.recording import RecorderState, Replay
 from web.render import header_html, status_html
 from web.scene import LegScene
+from web.sessions import Sessions
 from web.state import LabView
 from web.tuning import Tuning
 
@@ -98,7 +99,7 @@ class DashboardNode(Inbound, Node):
         self._replay_t = 0.0
         self._levels: dict[str, tuple[str, float]] = {}   # service → (health level, wall time it began)
         self._pubs: dict[str, object] = {}
-        self._next = {"panel": 0.0, "status": 0.0, "query": 0.0}
+        self._next = {"panel": 0.0, "status": 0.0, "query": 0.0, "sessions": 0.0}
         self.est_rate = 0.0
         self._rate_n, self._rate_t = 0, time.monotonic()
         self._scene_gap = 0.5 / float(cfg["dashboard.scene_hz"])
@@ -106,8 +107,11 @@ class DashboardNode(Inbound, Node):
         self._kept_t: dict[str, float] = {}
         self._scene_at = -math.inf
 
+        self.sessions = Sessions(self)
+        self._was_recording = False
         self.guard = HandshakeGuard(cfg["dashboard.allowed_hosts"], cfg["dashboard.allowed_origins"],
                                     cfg["dashboard.trusted_proxies"], cfg["dashboard.host"], self.audit)
+        self.guard.route = self.sessions.route
         with self.guard.installed():
             self.server = viser.ViserServer(host=cfg["dashboard.host"], port=int(cfg["dashboard.port"]),
                                             label="SwingSafe", verbose=False)
@@ -188,11 +192,17 @@ class DashboardNode(Inbound, Node):
                 arg["rec_msg"].content = self.controls._rec_text
         elif op == "gone":
             clients.pop(cid, None)
+            self.sessions.forget(cid)
             self.roles.forget(cid)            # the session ends; failed attempts are kept (lockout.json)
             self.tuning.forget(cid)
             self.addresses.pop(cid, None)
         elif op in ("login", "logout", "revoke"):
             self.login.handle(op, cid, arg, clients.get(cid), self.addresses.get(cid, ""))
+            self._next["sessions"] = 0.0         # links appear or go at once
+        elif op == "ss_served":
+            what, rel = arg
+            self.audit.record(f"session_{what}", reason=f"served {rel}", actor=self.roles.name_of(cid),
+                              role=self.roles.role_of(cid), address=self.addresses.get(cid, ""))
         else:
             self.controls.handle(op, cid, arg)
 
@@ -228,6 +238,7 @@ class DashboardNode(Inbound, Node):
         self.tuning.process()
         now = time.monotonic()
         shown = self.replay_view if self.replay_view is not None else self.view
+        self._sessions_tick(now)
         if not self.server.get_clients():
             # nobody watching: keep the view current (above) but draw nothing; a page that connects
             # gets the newest scene at the next tick (the scene and panels redraw on a version change)
@@ -254,6 +265,19 @@ class DashboardNode(Inbound, Node):
             self.server.flush()      # send this window now rather than after viser's 1/60 s windowing pause
         self._query_missing(now)
 
+    def _sessions_tick(self, now: float) -> None:
+        """Report jobs, and the Sessions list: read again when due, when a recording ended or a report
+        finished; each browser's copy sent when it changed (web/sessions.py)."""
+        if now < self._next["sessions"]:
+            return
+        self._next["sessions"] = now + 0.5
+        recording = bool(self.rec_state is not None and self.rec_state.recording)
+        ended = self.sessions.poll() or (self._was_recording and not recording)
+        self._was_recording = recording
+        self.sessions.refresh(force=ended)
+        if self.controls.clients:
+            self.sessions.show(self.controls.clients, self.roles.is_clinician)
+
     def _query_missing(self, now: float) -> None:
         """Ask again, every 2 s, for the parameters of services whose values are not known yet."""
         if now >= self._next["query"]:
@@ -278,9 +302,13 @@ class DashboardNode(Inbound, Node):
                 "param_requests": float(self.tuning.sent), "refused_not_clinician": float(self.tuning.refused_locally),
                 "origin_guard": float(self.guard.active), "handshakes_refused": float(self.guard.refused),
                 "audit_failures": float(self.audit.failures),
+                "sessions_listed": float(len(self.sessions.rows)), "sessions_list_ms": self.sessions.list_ms,
+                "sessions_served": float(self.sessions.served),
                 "queue": float(self.q.qsize())}
 
     def close(self) -> None:
+        if getattr(self, "sessions", None) is not None:
+            self.sessions.close()
         self._unsubscribe()
         for p in self._pubs.values():
             try:

@@ -67,6 +67,7 @@ class HandshakeGuard:
             except ValueError:
                 log.warning("dashboard.trusted_proxies: %r is not an address or network; ignored", p)
         self.audit = audit
+        self.route = None            # (connection, request) -> Response | None: the dashboard's own pages
         self.active = False          # set when viser's serve() went through us
         self.refused = 0
         self._audited: dict[str, float] = {}
@@ -113,6 +114,10 @@ class HandshakeGuard:
                 self.refused += 1
                 self._audit_refusal(self.peer(connection, request.headers), why, origin or "")
                 return connection.respond(http.HTTPStatus.FORBIDDEN, "forbidden: " + why + "\n")
+            if self.route is not None:       # the dashboard's own pages (web/sessions.py), after the check
+                r = self.route(connection, request)
+                if r is not None:
+                    return r
             return inner(connection, request) if inner is not None else None
         return process_request
 

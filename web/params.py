@@ -21,6 +21,12 @@ PARAMS = [
     Param("dashboard.rigs", "sim0,sim1", "", "comma-separated rigs the rig selector offers", service=_S),
     Param("dashboard.recordings_dir", "recordings", "", "folder of recordings the replay browser opens "
           "(nothing outside it is opened)", service=_S),
+    Param("dashboard.sessions_refresh_s", 5.0, "s", "the Sessions panel reads the recordings' summaries again this "
+          "often (and when a recording ends)", 0.5, 600.0, service=_S),
+    Param("dashboard.sessions_max", 500, "", "newest recordings the Sessions panel lists", 1, 100000, service=_S),
+    Param("dashboard.report_reestimate_max_s", 120.0, "s", "a Sessions report re-runs the EKF without the LIDAR "
+          "(the no-LIDAR RMSE, as much CPU as the session lasted) only for sessions up to this long", 0.0,
+          86400.0, service=_S),
     Param("dashboard.max_login_failures", 5, "", "wrong passcodes in a row before a browser is locked out "
           "for dashboard.lockout_s", 1, 100, service=_S),
     Param("dashboard.lockout_s", 30.0, "s", "lockout after too many wrong passcodes or passwords (per account "

@@ -273,6 +273,19 @@ def read_metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:
     return out
 
 
+def read_summary_metadata(path: str | os.PathLike) -> dict[str, dict[str, str]] | None:
+    """The metadata records of a finalised recording, read through its summary's metadata index (the
+    messages are never read); None when the file has no summary (cut short: :func:`recover`)."""
+    with _open(Path(path)) as fh:
+        summary, _complete = _summary(fh)
+        if summary is None:
+            return None
+        try:
+            return {md.name: dict(md.metadata) for md in make_reader(fh).iter_metadata()}
+        except _READ_ERRORS:
+            return None
+
+
 @dataclass
 class FileInfo:
     path: str

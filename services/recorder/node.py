@@ -39,12 +39,22 @@ from schemas import resolution, topics
 from schemas.messages import ParamSet
 from services.common.mcap_io import McapWriter
 from services.common.runtime import Node
+from services.recorder import sessions
 
 _SAFE = re.compile(r"[^A-Za-z0-9_.-]+")
 
 
 class _T(msgspec.Struct):
     t: float | None = None
+
+
+class _Ev(msgspec.Struct):      # what the session summary counts of gait/events and truth/trips
+    kind: str = ""
+    swing: int = -1
+    controller: str = ""
+
+
+_EV = msgspec.json.Decoder(_Ev)
 
 
 _T_DECODER = msgspec.json.Decoder(_T)
@@ -105,6 +115,7 @@ class RecorderNode(Node):
         self._state_pub = self.publisher("recorder/state")
         self._last = ("", True, "")
         self.started_wall = 0.0
+        self.tally = sessions.Tally()
         self.subscribe_raw(self.pattern, self.on_sample)
         if c["recorder.autostart"] or c["recorder.out"]:
             self.start(c["recorder.session"], c["recorder.notes"], c["recorder.out"] or None)
@@ -132,6 +143,12 @@ class RecorderNode(Node):
         w = self.writer
         if w is None:
             return
+        if key.endswith("/gait/events") or key.endswith("/truth/trips"):
+            try:      # rare messages: the summary's swings and trips per controller
+                ev = _EV.decode(payload)
+                self.tally.see(key.rsplit("/", 2)[-2] + "/" + key.rsplit("/", 1)[-1], ev.kind, ev.swing, ev.controller)
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                pass
         if self.cfg["recorder.log_time"] == "rig":
             try:
                 t = _T_DECODER.decode(payload).t
@@ -159,7 +176,20 @@ class RecorderNode(Node):
                 w.close()
             except Exception:  # noqa: BLE001 - the disk is full; the file may stay unfinished (recoverable)
                 pass
+            self._write_summary(w, cut=why)
         self._announce(ok=False, reason=self.error, request_id="")
+
+    def _summary(self, w, cut: str = "") -> dict:
+        return self.tally.summary(session=self.session_name, notes=self.notes,
+                                  rig="*" if self.all_rigs else self.rig, started_wall=self.started_wall,
+                                  stopped_wall=time.time(), messages=w.messages, cut=cut)
+
+    def _write_summary(self, w, cut: str = "") -> None:
+        """The sidecar the Sessions panel lists from (never the recording itself); best effort."""
+        try:
+            sessions.write_sidecar(self.path, self._summary(w, cut))
+        except OSError as e:
+            self.log.warning("%s: no session summary written: %s", self.path, e)
 
     # ------------------------------------------------------------ control
     def on_control(self, payload: bytes) -> None:
@@ -243,6 +273,7 @@ class RecorderNode(Node):
         self.error = ""
         self.written = 0
         self.started_wall = time.time()
+        self.tally = sessions.Tally()
         self.set_state("ok", "")
         self.log.info("recording %s to %s", self.pattern, p)
         self._announce(ok=True, request_id=request_id)
@@ -260,10 +291,14 @@ class RecorderNode(Node):
                 "received": json.dumps(self.recv, sort_keys=True),
                 "publisher_counters": json.dumps(self.last_pub, sort_keys=True),
                 "lost_disk": str(self.lost_disk)})
+            w.add_metadata("session_summary", {k: v if isinstance(v, str) else json.dumps(v)
+                                               for k, v in self._summary(w).items()})
             w.close()
         except OSError as e:
+            self.writer = w
             self._disk_error(e)
             return self.path
+        self._write_summary(w)
         self.log.info("recording finished: %s (%d messages)", self.path, w.messages)
         self._announce(ok=True, request_id=request_id)
         return self.path

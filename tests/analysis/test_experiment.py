@@ -69,6 +69,22 @@ def test_summary_is_the_analysis_of_the_trials(short_run):
     assert doc["estimation"]["heel_toe_rmse_mm_no_lidar"] > 0
 
 
+def test_goals_hold_with_quantised_sensors(short_run):
+    """Issue 25: the sensors read at their parts' resolution (16-bit IMU word, 14-bit encoders, 1 mm
+    LIDAR, 16-bit load ADC) and estimates and plans are recorded at theirs; the seeded experiment
+    still meets its goals.  The EKF's: heel/toe error in swing with the LIDAR below the paper's
+    18.6 mm and below the same trials estimated without it.  Efficacy: the reactive planner trips
+    no more often than minimum jerk on the same elicited swings.  (A 3.6 s trial has few swings;
+    the full figures are `swingsafe experiment`'s, bench/bench_sessions.py.)"""
+    _, doc = short_run
+    est = doc["estimation"]
+    assert est["heel_toe_rmse_mm"] is not None and est["heel_toe_rmse_mm"] < 18.6
+    assert est["heel_toe_rmse_mm"] < est["heel_toe_rmse_mm_no_lidar"]
+    mj, re = doc["minjerk"], doc["reactive"]
+    assert mj["swings"] >= 1 and re["swings"] >= 1
+    assert re["trips"] / re["swings"] <= mj["trips"] / mj["swings"]
+
+
 def test_stage_times_in_the_summary(short_run):
     _, doc = short_run
     e = doc["experiment"]

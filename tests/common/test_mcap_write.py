@@ -172,3 +172,21 @@ def test_copying_a_recording_does_not_double_its_views(tmp_path):
             w.write(f"swingsafe/{rig}/{name}" if rig else name, data, lt)
     va = [(n, x) for _, n, x, _ in mcap_io.read_messages(a, topics=["viz/*"])]
     assert va == [(n, x) for _, n, x, _ in mcap_io.read_messages(b, topics=["viz/*"])] and va
+
+
+@pytest.mark.parametrize("chunk_size", [4096, 1 << 20])
+def test_fast_add_writes_the_library_writers_bytes(tmp_path, chunk_size):
+    """The one-pack add (issue 25) beside the library's add_message: byte-identical files, views,
+    flushes, chunk boundaries and all."""
+    items = [(k, encode(v) if not isinstance(v, bytes) else v) for k, v in _items(1.5)]
+    files = []
+    for fast in (False, True):
+        p = tmp_path / f"fast_{fast}.mcap"
+        with mcap_io.McapWriter(p, chunk_size=chunk_size, fast=fast, metadata={"session": {"rig": "sim0"}}) as w:
+            for i, (k, data) in enumerate(items):
+                w.write(k, data, 1_000_000 * (i + 1))
+                if i % 97 == 0:
+                    w.flush()
+        files.append(p.read_bytes())
+    assert files[0] == files[1]
+    assert mcap_io.info(tmp_path / "fast_True.mcap").messages > len(items)       # views included

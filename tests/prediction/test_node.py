@@ -5,6 +5,8 @@ import math
 
 import msgspec
 import numpy as np
+
+from schemas.resolution import res
 import pytest
 
 from schemas.messages import EstimateBatch, GaitEvent, PredictHip, TruthBatch
@@ -90,7 +92,10 @@ def test_publishes_at_100hz_with_planner_horizon(model_path):
     assert last.cond_time_s[-1] == pytest.approx(last.swing_time)
     np.testing.assert_allclose(np.diff(last.cond_time_s), 0.01, atol=1.5e-3)
     st, a, _ = SWING
-    np.testing.assert_allclose(last.cond_thigh_angle_deg, np.degrees(np.interp(last.cond_time_s, st, a)), atol=1e-9)
+    # published at the table's resolution (schemas/resolution.py): half a step of the angle, plus the
+    # angle's change over half a step of the (rounded) time at a thigh rate below 400 °/s
+    tol = 0.5 * res("est_angle").step + 0.5 * res("time").step * 400.0
+    np.testing.assert_allclose(last.cond_thigh_angle_deg, np.degrees(np.interp(last.cond_time_s, st, a)), atol=tol)
     for m in fc:
         arrs = [m.thigh_angle_deg, m.thigh_angle_std, m.hip_height_m, m.hip_height_std]
         assert all(len(x) == len(m.horizon_s) and np.all(np.isfinite(x)) for x in arrs)
