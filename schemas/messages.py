@@ -350,6 +350,8 @@ class RecorderState(Msg):
     last_ok: bool = True
     last_reason: str = ""
     wall_time: Annotated[float, _f("wall clock, s since epoch")] = 0.0
+    free_gb: Annotated[float, _f("free space of the recordings folder, GB (10^9 bytes); -1 if unknown")] = -1.0
+    warning: Annotated[str, _f("free space below recorder.min_free_gb / 0.8 (empty otherwise)")] = ""
 
 
 class RawJson(Msg):

@@ -42,6 +42,8 @@ class RecorderState(msgspec.Struct, kw_only=True, forbid_unknown_fields=False):
     last_ok: bool = True
     last_reason: str = ""
     wall_time: float = 0.0
+    free_gb: float = -1.0
+    warning: str = ""
 
 
 def control_key(rig: str) -> str:

@@ -50,6 +50,8 @@ def recorder_text(rs: RecorderState) -> str:
         txt = f"not recording; last saved {esc(rs.path)}" if rs.path else "not recording"
     if not rs.last_ok and rs.last_reason:
         txt += f" · last command refused: {esc(rs.last_reason)}"
+    if rs.warning:
+        txt += f" · ⚠ {esc(rs.warning)}"
     return txt
 
 

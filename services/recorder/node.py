@@ -27,6 +27,7 @@ import json
 import math
 import os
 import re
+import shutil
 import socket
 import subprocess
 import time
@@ -116,6 +117,8 @@ class RecorderNode(Node):
         self._last = ("", True, "")
         self.started_wall = 0.0
         self.tally = sessions.Tally()
+        self.free_gb = -1.0
+        self.warning = ""
         self.subscribe_raw(self.pattern, self.on_sample)
         if c["recorder.autostart"] or c["recorder.out"]:
             self.start(c["recorder.session"], c["recorder.notes"], c["recorder.out"] or None)
@@ -250,9 +253,45 @@ class RecorderNode(Node):
             i += 1
         return p
 
+    # ------------------------------------------------------------ disk
+    def _free(self, folder: Path) -> float:
+        """Free space of ``folder`` (or its nearest existing parent), GB; -1 if it cannot be read."""
+        d = folder
+        while not d.exists() and d != d.parent:
+            d = d.parent
+        try:
+            return shutil.disk_usage(d).free / 1e9
+        except OSError:
+            return -1.0
+
+    def check_disk(self, folder: Path | None = None) -> str:
+        """Free space against ``recorder.min_free_gb``: sets :attr:`warning`; returns why a recording
+        must not start or go on ('' when it may)."""
+        folder = folder or (Path(self.path).parent if self.writer is not None and self.path
+                            else Path(self.cfg["recorder.dir"]))
+        self.free_gb = free = self._free(folder)
+        need = float(self.cfg["recorder.min_free_gb"])
+        if free < 0 or need <= 0:
+            self.warning = ""
+            return ""
+        if free < need:
+            self.warning = f"{free:.3f} GB free in {folder}, below recorder.min_free_gb = {need:g} GB"
+            return self.warning
+        self.warning = (f"only {free:.3f} GB free in {folder} (recorder.min_free_gb = {need:g} GB; "
+                        f"warning below {need / 0.8:g} GB)" if free < need / 0.8 else "")
+        return ""
+
     def start(self, session: str = "", notes: str = "", path: str | None = None, request_id: str = "") -> bool:
         c = self.cfg
         p = Path(path) if path else self._new_path(session)
+        why = self.check_disk(p.parent)
+        if why:
+            self.path = str(p)
+            self.error = f"not recording: {why}"
+            self.set_state("error", self.error)
+            self.log.warning("%s", self.error)
+            self._announce(ok=False, reason=self.error, request_id=request_id)
+            return False
         self.session_name, self.notes = session, notes
         meta = session_metadata(c, "*" if self.all_rigs else self.rig, session, notes, c["recorder.log_time"])
         hb = 1.0 / c["runtime.heartbeat_hz"] if "runtime.heartbeat_hz" in c else 0.5
@@ -321,7 +360,8 @@ class RecorderNode(Node):
                                  "messages": self.writer.messages if self.writer is not None else self.written,
                                  "bytes": size, "started_wall": self.started_wall, "error": self.error,
                                  "last_request": rid, "last_ok": lok, "last_reason": lreason,
-                                 "wall_time": time.time()})
+                                 "wall_time": time.time(), "free_gb": round(self.free_gb, 4),
+                                 "warning": self.warning})
         except Exception:  # noqa: BLE001 - a state message is best effort
             pass
 
@@ -333,9 +373,17 @@ class RecorderNode(Node):
                 w.flush_if_due()
             except OSError as e:
                 self._disk_error(e)
+        why = self.check_disk()
+        if why and self.writer is not None:      # stop and finalise while there is room for the summary
+            self.stop()
+            self.error = f"{self.path}: recording stopped and finalised: {why}"
+            self.set_state("error", self.error)
+            self.log.warning("%s", self.error)
+            self._announce(ok=False, reason=self.error, request_id="")
         self._announce()
         out = {f"recv.{k}": float(v) for k, v in self.recv.items()}
-        out.update(written=float(self.written), lost_disk=float(self.lost_disk),
+        out.update(written=float(self.written), lost_disk=float(self.lost_disk), free_gb=self.free_gb,
+                   disk_warning=1.0 if self.warning else 0.0,
                    recording=1.0 if self.writer is not None else 0.0, control_rejected=float(self.control_rejected))
         if self.writer is not None:
             try:

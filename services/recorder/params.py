@@ -22,6 +22,10 @@ PARAMS = [
           "FrameTransforms at 50 Hz, gait events and trips as foxglove.Log", service=_S),
     Param("recorder.log_time", "wall", "", "MCAP log time: receive wall time (live) or the message's rig time t",
           choices=("wall", "rig"), service=_S),
+    Param("recorder.min_free_gb", 1.0, "GB", "free space (10^9 bytes) the recordings folder must keep: a recording "
+          "does not start with less, and one in progress is stopped and finalised when the free space falls "
+          "below it; the recorder warns (recorder/state.warning, the dashboard) from min_free_gb / 0.8 down, "
+          "i.e. once this minimum is 80% of the free space", 0.0, 100000.0, tunable=True, service=_S),
     Param("recorder.session", "", "", "session name for a recording started at start-up", service=_S),
     Param("recorder.notes", "", "", "notes stored in the session metadata of a recording started at start-up",
           service=_S),
