@@ -92,7 +92,8 @@ def to_message(e: Estimate, sensor_t: float, knee_vel_dps: float = 0.0, ankle_ve
 
 
 def _leg_message(o: list, f: SensorFrame) -> EstimateLeg:
-    """:func:`to_message` of one row of the compiled kernel's output (as a list) for frame ``f``."""
+    """:func:`to_message` of one row of the compiled kernel's output (as a list) for frame ``f``, at full
+    precision (the reference of :func:`_leg_messages`)."""
     def pt(k):
         return o[K.O_PTS + 3 * k:K.O_PTS + 3 * k + 3]
     return EstimateLeg(
@@ -101,6 +102,43 @@ def _leg_message(o: list, f: SensorFrame) -> EstimateLeg:
         phase="stance" if o[K.O_STANCE] else "swing", knee_deg=o[K.O_KNEE] * DEG, ankle_deg=o[K.O_ANKLE] * DEG,
         lidar_used=bool(o[K.O_LIDAR_USED]), sensor_t=f.t, knee_vel_dps=float(f.knee_vel_dps),
         ankle_vel_dps=float(f.ankle_vel_dps))
+
+
+def _row_scale() -> np.ndarray:
+    """10^decimals per column of the kernel's output row (1 where a column is not rounded here)."""
+    sc = np.ones(K.NO)
+    sc[0:4] = _D["est_quat"]
+    sc[4:7] = _D["est_position"]
+    sc[7:10] = _D["est_velocity"]
+    sc[K.O_PTS:K.O_PTS + 15] = _D["est_position"]
+    sc[[K.O_THIGH, K.O_KNEE, K.O_ANKLE]] = _D["est_angle"]
+    sc[K.O_HIP_H] = _D["est_position"]
+    return sc
+
+
+_ROW_SCALE = _row_scale()
+
+
+def _leg_messages(out: np.ndarray, frames) -> list[EstimateLeg]:
+    """The messages of a batch of kernel output rows at the table's resolution (schemas/resolution.py),
+    rounded as one array: the same messages as :func:`_leg_message` put through ``quantise_msg``."""
+    a = out.copy()
+    a[:, [K.O_THIGH, K.O_KNEE, K.O_ANKLE]] *= DEG
+    rounded = (np.rint(a * _ROW_SCALE) / _ROW_SCALE).tolist()
+    cov = out[:, K.O_COV:K.O_COV + K.N]
+    pv = _D["encoder_velocity"]
+    msgs = []
+    for o, c, f in zip(rounded, cov, frames):
+        def pt(k):
+            return o[K.O_PTS + 3 * k:K.O_PTS + 3 * k + 3]
+        t = round(f.t * _D["time"]) / _D["time"]
+        msgs.append(EstimateLeg(
+            t=t, q=o[0:4], p=o[4:7], v=o[7:10], hip=pt(4), knee=pt(0), ankle=pt(1), heel=pt(2), toe=pt(3),
+            thigh_angle_deg=o[K.O_THIGH], hip_height_m=o[K.O_HIP_H], cov_diag=rnd_sig_array(c, _SIG),
+            phase="stance" if o[K.O_STANCE] else "swing", knee_deg=o[K.O_KNEE], ankle_deg=o[K.O_ANKLE],
+            lidar_used=bool(o[K.O_LIDAR_USED]), sensor_t=t, knee_vel_dps=round(float(f.knee_vel_dps) * pv) / pv,
+            ankle_vel_dps=round(float(f.ankle_vel_dps) * pv) / pv))
+    return msgs
 
 
 class _Set:
@@ -292,11 +330,9 @@ class EstimationRunner:
         us = (time.perf_counter() - t0) * 1e6
         self.batch_us.append(us)
         self.step_us.extend([us / m] * m)
-        rows = out.tolist()
-        res = []
-        for i, (f, o) in enumerate(zip(kept, rows)):
-            res.append((_leg_message(o, f), bool(o[K.O_DIVERGED]), steps0 + i + 1))
-        return res
+        msgs = _leg_messages(out, kept)
+        diverged = out[:, K.O_DIVERGED].tolist()
+        return [(msg, bool(d), steps0 + i + 1) for i, (msg, d) in enumerate(zip(msgs, diverged))]
 
     def _step(self, s: _Set) -> EstimateLeg:
         """An assembled v1 sample set: what is missing is counted and stood in for."""

@@ -108,6 +108,23 @@ def test_fast_estimate_message_is_the_reference():
         assert R.off_grid(a) == []
 
 
+def test_fast_batch_estimate_messages_are_the_reference():
+    """The compiled path's messages (one array rounding per batch) equal the plain ones, quantised."""
+    from services.estimation import kernel_layout as K
+    from services.estimation.runner import _leg_message, _leg_messages
+
+    rng = np.random.default_rng(5)
+    out = rng.normal(0, 1, (10, K.NO))
+    out[:, K.O_COV:K.O_COV + K.N] = rng.lognormal(-12, 3, (10, K.N))
+    out[:, [K.O_STANCE, K.O_LIDAR_USED, K.O_DIVERGED]] = rng.random((10, 3)) < 0.5
+    frames = [m.SensorFrame(t=round(0.001 * (i + 1), 3), gyro=[0, 0, 0], accel=[0, 0, 9.81], range_m=0.5,
+                            lidar_valid=True, knee_deg=1.0, knee_vel_dps=float(rng.normal(0, 300)), ankle_deg=0.0,
+                            ankle_vel_dps=float(rng.normal(0, 300)), force_n=[0, 0, 0]) for i in range(10)]
+    fast = _leg_messages(out, frames)
+    plain = [R.quantise_msg(_leg_message(o, f)) for o, f in zip(out.tolist(), frames)]
+    assert fast == plain and all(R.off_grid(x) == [] for x in fast)
+
+
 def test_schemas_state_each_fields_resolution():
     fields = m.resolution_fields()
     assert len(fields) > 60
