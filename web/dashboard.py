@@ -108,6 +108,7 @@ class DashboardNode(Inbound, Node):
         self._scene_at = -math.inf
 
         self.sessions = Sessions(self)
+        self.sessions.refresh(force=True)          # the first page already lists the folder
         self._was_recording = False
         self.guard = HandshakeGuard(cfg["dashboard.allowed_hosts"], cfg["dashboard.allowed_origins"],
                                     cfg["dashboard.trusted_proxies"], cfg["dashboard.host"], self.audit)

@@ -178,6 +178,8 @@ class Sessions:
             opts = tuple(self.files())
             if clin and tuple(c["ss_file"].options) != opts:
                 c["ss_file"].options = opts
+            if clin and c["ss_file"].value not in opts:     # the newest, until the clinician picks one
+                c["ss_file"].value = opts[0]
 
     # ------------------------------------------------------------------ report jobs (node thread)
     def request_report(self, rec: Path, cid: int) -> str:

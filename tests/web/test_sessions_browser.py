@@ -83,7 +83,7 @@ def test_sessions_panel_viewer_then_clinician(sessions_lab, artifacts):
             if state == "ready":
                 break
             time.sleep(0.2)
-        assert "ready" in seen and seen & {"running", "queued"}, seen
+        assert "ready" in seen and seen & {"running", "queued"}, (seen, page.inner_text("body")[-600:])
         rep = wait_js(page, LINK, 30, "ss-report")
         r = page.request.get(sessions_lab["url"] + rep)
         assert r.status == 200 and "SwingSafe session report" in r.text() and "wednesday.mcap" in r.text()
