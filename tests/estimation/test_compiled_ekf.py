@@ -16,6 +16,8 @@
 import math
 
 import numpy as np
+
+from schemas.resolution import res
 import pytest
 
 from services.estimation import kernel_layout as K
@@ -169,6 +171,10 @@ def test_piqp_projection_runs_the_reference_from_the_kernels_state():
     assert c.counters == ref.counters and c.counters["projection_qp_calls"] > 0
 
 
+GRID = {"q": "est_quat", "p": "est_position", "v": "est_velocity", "hip": "est_position", "toe": "est_position",
+        "heel": "est_position"}
+
+
 def test_the_services_batch_path_publishes_the_references_estimates():
     """EstimationRunner.on_frames (one kernel call per sensor batch) against the reference stepped frame by frame."""
     from schemas.messages import SensorFrame
@@ -192,7 +198,12 @@ def test_the_services_batch_path_publishes_the_references_estimates():
         for (m, diverged, steps), r in zip(have, want):
             assert (m.t, m.phase, m.lidar_used, m.knee_vel_dps) == (r.t, r.phase, r.lidar_used, r.knee_vel_dps)
             for k in ("q", "p", "v", "hip", "toe", "heel", "cov_diag"):
-                # a stream: the bound of the stream test (gain ~65 × steps × 1e-12), ~1e-7 here
-                _close(getattr(m, k), getattr(r, k), 100 * len(frames) * 1e-12, k)
+                # a stream: the bound of the stream test (gain ~65 × steps × 1e-12), ~1e-7 here; plus one step
+                # of the grid both are published on (issue 25, schemas/resolution.py): two values that close
+                # may round to neighbouring grid points
+                b = np.abs(np.asarray(getattr(r, k), float))
+                step = (10.0 ** (1 - res("est_cov").sig) * float(b.max()) if k == "cov_diag"
+                        else res(GRID[k]).step)
+                _close(getattr(m, k), getattr(r, k), 100 * len(frames) * 1e-12 + step, k)
     assert got.stale_dropped == ref.stale_dropped > 0
     assert got.ekf.counters == ref.ekf.counters
