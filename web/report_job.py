@@ -6,9 +6,9 @@ so a live lab keeps its cores; it writes its stage and fraction done to ``PROGRE
 (``{"stage", "frac", "done", "error"}``, replaced atomically) for the dashboard to show.  The report
 is written to a temporary name and renamed, so a half-written report is never served.
 
-The EKF re-run without the LIDAR (the no-LIDAR RMSE) costs about as much CPU as the session lasted;
-for a session longer than ``--reestimate-max-s`` it is left out (the report says so), so a 10-minute
-session's report is ready in seconds; ``swingsafe analyze --report`` computes it.
+The estimation block (the recording read again and the EKF re-run with and without the LIDAR) costs
+about as much CPU as the session lasted; for a session longer than ``--reestimate-max-s`` it is left
+out (the report says so); ``swingsafe analyze --report`` computes it.
 """
 from __future__ import annotations
 
@@ -45,9 +45,11 @@ def make_report(rec: Path, out: Path, progress: Path, reestimate_max_s: float = 
         estimation = True
         note = ""
         if reestimate_max_s >= 0 and span > reestimate_max_s:
+            # the estimation block re-reads the recording and re-runs the EKF: as long as the session again
             cfg.set("analysis.reestimate", False)
-            note = (f"the EKF re-run without the LIDAR is left out for sessions over {reestimate_max_s:g} s "
-                    f"(this one: {span:.0f} s); `swingsafe analyze --report` computes it")
+            estimation = False
+            note = (f"the estimation RMSE (the EKF re-run with and without the LIDAR) is left out for sessions "
+                    f"over {reestimate_max_s:g} s (this one: {span:.0f} s); `swingsafe analyze --report` computes it")
         _progress(progress, stage="metrics" + ("" if note else " and the EKF re-run without the LIDAR"),
                   frac=0.45, done=False, error="")
         keep: dict = {}
