@@ -38,6 +38,15 @@ class Controls:
                                     hint="which rig to watch (clinician only)")
         c["rig"].on_update(lambda e: e.client and q(("rig", cid, e.target.value)))
         c.update(login.build(gui, cid))
+        # An Open Source Leg's emergency stop (osl.estop, owned by its acquisition service): the same
+        # signed, clinician-only, audited path as every parameter, one click away.
+        with gui.add_folder("Leg emergency stop", order=0.45, expand_by_default=True):
+            estop = gui.add_button("EMERGENCY STOP (leg)", color="red",
+                                   hint="both joints of the Open Source Leg to the safe impedance (clinician)")
+            release = gui.add_button("Release e-stop (the leg homes again)")
+            c["estop_msg"] = gui.add_markdown("")
+        estop.on_click(lambda e: q(("estop", cid, True)))
+        release.on_click(lambda e: q(("estop", cid, False)))
         with gui.add_folder("Recording", order=40, expand_by_default=False):
             sess = gui.add_text("session name", "session")
             notes = gui.add_text("notes", "", multiline=True)
@@ -117,6 +126,20 @@ class Controls:
             n._publisher(control_key(n.rig)).put(msgspec.json.encode(req))
             if c is not None:
                 c["rec_msg"].content = f"{cmd} sent to the recorder…"
+        elif op == "estop":
+            what = "estop" if arg else "estop_release"
+            if not clinician or n.secret is None:
+                why = "the clinician role is needed to stop the leg" if not clinician else "this dashboard has no lab secret"
+                self.refuse(cid, what, why)
+                if c is not None:
+                    c["estop_msg"].content = f"refused — {why}"
+                return
+            out = n.tuning.request(cid, "osl.estop", bool(arg))
+            n.audit.record(what, ok=out in ("sent", "unchanged"), reason=f"osl.estop = {bool(arg)}: {out}",
+                           actor=n.roles.name_of(cid), role=n.roles.role_of(cid), address=n.addresses.get(cid, ""),
+                           key="osl.estop", new=bool(arg))
+            if c is not None:
+                c["estop_msg"].content = f"osl.estop = {bool(arg)}: {out}"
         elif op == "rig":
             if not clinician:
                 if c is not None:

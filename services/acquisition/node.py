@@ -89,7 +89,7 @@ class AcquisitionNode(Node):
         self.subscribe("plan/trajectory", self.on_plan)
         self.subscribe("estimate/batch", lambda m: self.osl.on_estimate(m.t))
         for s in LAB_HEARTBEATS:
-            self.subscribe(f"status/{s}", lambda _m: self.osl.lab_heard())
+            self.subscribe(f"status/{s}", lambda _m, s=s: self.osl.lab_heard(s))
         if self.cfg["osl.estop"]:
             self.osl.estop("dashboard: osl.estop")
         if threading.current_thread() is threading.main_thread():
@@ -169,7 +169,9 @@ class AcquisitionNode(Node):
             self.published["safety/leg"] += 1
         o.safety_events.clear()
         mode, a = o.safety.mode, self.arbiter
-        if mode in ("passive", "hold", "estop"):
+        if o.waiting_for:
+            state, why = "degraded", f"offline feed waiting for {', '.join(sorted(o.waiting_for))}"
+        elif mode in ("passive", "hold", "estop"):
             state, why = "fallback", f"{mode}: {o.safety.fault}"
         elif mode == "homing":
             state, why = "degraded", "homing"

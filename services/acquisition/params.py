@@ -111,6 +111,10 @@ PARAMS += [
     Param("osl.offline", False, "", "build every SDK device with offline=True (no hardware; the offline lab test)", service=A),
     Param("osl.offline_feed", "", "", "offline: an .npz of device readings per tick (services/acquisition/osl/feed.py) fed "
           "to the offline devices; empty = the SDK's offline constants (a leg at rest)", service=A),
+    Param("osl.offline_feed_wait", "", "", "offline: the feed starts once these lab services (comma-separated) have "
+          "been heard, so that the lab sees the recording from its first sample; empty = at once", service=A),
+    Param("osl.offline_command_log", "", "", "offline: write what the SDK actuators received, and each tick's wall "
+          "time, to this .npz when the source stops (the offline lab test checks units, limits and timing)", service=A),
     Param("osl.dephy_firmware", "7.2.0", "", "Dephy actuator firmware version (DephyActuator firmware_version)", service=A),
     Param("osl.knee_port", "/dev/ttyACM0", "", "knee actuator serial port", service=A),
     Param("osl.ankle_port", "/dev/ttyACM1", "", "ankle actuator serial port", service=A),

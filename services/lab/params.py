@@ -27,6 +27,12 @@ PARAMS = [
     Param("lab.rt_priority", 0, "", "SCHED_FIFO priority of the control processes, every thread (0 = off; "
           "needs CAP_SYS_NICE). Keeps the loop within milliseconds under heavy load; the lab then takes "
           "what it needs of the CPU before anything else: for a machine that runs the lab only", 0, 99),
+    Param("lab.router_listen", "", "", "the embedded router's listen endpoint when another computer joins (e.g. "
+          "tcp/0.0.0.0:7447 for an Open Source Leg on the clinic network); empty = tcp/127.0.0.1:lab.router_port"),
+    Param("lab.join", "", "", "join another lab's router instead of starting one (the leg's computer: "
+          "tcp/CLINIC-PC:7447); up then starts only lab.services there"),
+    Param("lab.acquisition_python", "", "", "python of the acquisition child (an Open Source Leg's environment, "
+          ".venv-osl/bin/python); empty = this one"),
     Param("lab.gp_model", "", "", "GP model for the prediction service; empty = recordings/.lab/gp-default "
           "(trained on first start when the commands exist)"),
 ]

@@ -65,7 +65,20 @@ class LabPlan:
         else:
             self.passcode, self.passcode_created = read_or_make(self.state / "passcode", _new_passcode)
         self.gp_model, self.gp_train = self._gp_model()
-        if self.security == "lab":
+        self.join = str(cfg["lab.join"]).strip()
+        self.acquisition_python = str(cfg["lab.acquisition_python"]).strip()
+        if self.acquisition_python and not Path(self.acquisition_python).exists():
+            raise UserError(f"lab.acquisition_python: {self.acquisition_python!r} does not exist "
+                            f"(the leg's environment: `make venv-osl` builds .venv-osl)")
+        self.router_listen = str(cfg["lab.router_listen"]).strip()
+        if self.join:
+            if self.security == "lab":
+                raise UserError("lab.join: joining a router with --security lab needs that lab's client "
+                                "configuration as bus.config_file; use --security none and bus.config_file")
+            # the other lab's router: no router here, every child its client (the user's bus.config_file kept)
+            self.secrets_dir = None
+            self.endpoint = self.join
+        elif self.security == "lab":
             from services.lab.provision import provision
 
             self.secrets_dir = self.state / "secrets"
@@ -101,6 +114,8 @@ class LabPlan:
         return "127.0.0.1" if host in ("0.0.0.0", "") else "::1" if host == "::" else host
 
     def bus_overrides(self, name: str) -> dict:
+        if self.join:
+            return {"bus.mode": "client", "bus.connect": self.join}
         if self.security == "lab":
             return {"bus.mode": "client", "bus.connect": "",
                     "bus.config_file": str(self.secrets_dir / f"zenoh-lab-client-{name}.json5")}
@@ -151,7 +166,10 @@ class LabPlan:
         for k in (SECRET_ENV, SECRET_FILE_ENV, SERVICE_KEY_ENV, SERVICE_KEY_FILE_ENV):
             e.pop(k, None)
         e[STATE_ENV] = str(self.state)
-        if service == "dashboard":
+        if self.join and service is not None and os.environ.get(SERVICE_KEY_FILE_ENV):
+            # joining another lab: its key for this service, copied from there (this up's secret is not that lab's)
+            e[SERVICE_KEY_FILE_ENV] = os.environ[SERVICE_KEY_FILE_ENV]
+        elif service == "dashboard":
             e[SECRET_ENV] = self.lab_secret
         elif service is not None:
             e[SERVICE_KEY_ENV] = service_key(self.lab_secret.encode(), service).hex()
@@ -173,15 +191,16 @@ class LabPlan:
         if self.security == "lab":
             router += ["--config", str(self.secrets_dir / "zenoh-lab-router.json5")]
         else:
-            router += ["--listen", self.endpoint]
-        out = [spec("router", router, stop_stage=1)]
+            router += ["--listen", self.router_listen or self.endpoint]
+        out = [] if self.join else [spec("router", router, stop_stage=1)]
         if self.gp_train:
             out.append(spec("gp-train", [sys.executable, "-m", "services.lab.train_default",
                                          "--out", str(self.gp_model),
                                          "--config", str(self.child_config("gp-train"))], restart=False))
         for child, service, rig in self.children():
             # the first start trains the GP model before the control loop runs, with the CPU to itself
-            out.append(spec(child, [sys.executable, "-m", "services.cli", "service", service,
+            py = self.acquisition_python if service == "acquisition" and self.acquisition_python else sys.executable
+            out.append(spec(child, [py, "-m", "services.cli", "service", service,
                                     "--config", str(self.child_config(child, rig))], service=service,
                             deferred=self.gp_train and service in PER_RIG))
         return out

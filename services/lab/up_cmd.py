@@ -38,6 +38,9 @@ def add_arguments(p) -> None:
     p.add_argument("--services", default=None, help="comma-separated services to start (default lab.services)")
     p.add_argument("--security", choices=("none", "lab"), default=None, help="embedded router security "
                    "(default lab.security)")
+    p.add_argument("--source", choices=("sim", "replay", "osl"), default=None,
+                   help="acquisition source (sets acquisition.source); osl with lab.join set: only the acquisition, "
+                        "on the leg's computer, joining the clinic PC's router (deploy/REAL_LEG.md)")
     p.add_argument("--max-s", type=float, default=None, help=argparse.SUPPRESS)  # tests: stop after N s
 
 
@@ -55,7 +58,7 @@ def _lock(cfg):
 
 
 def _check_ports(plan: LabPlan) -> None:
-    if not port_free(plan.router_port):
+    if not plan.join and not port_free(plan.router_port):
         raise UserError(in_use("lab.router_port", plan.router_port, "choose another with --set lab.router_port=N"))
     if "dashboard" in plan.services and not port_free(plan.port):
         raise UserError(in_use("--port", plan.port, "choose another with --port N"))
@@ -65,7 +68,12 @@ def _run_locked(args, cfg, lock, stop_now, stop_at):
     from services.lab.supervision import LabStatus, stop, supervise
     from services.lab.supervisor import Supervisor
 
-    plan = LabPlan(cfg, args.port, args.services, args.security)
+    services = args.services
+    if getattr(args, "source", None):
+        cfg.set("acquisition.source", args.source)
+        if args.source == "osl" and cfg["lab.join"] and services is None:
+            services = "acquisition"            # the leg's computer: its acquisition only, the lab elsewhere
+    plan = LabPlan(cfg, args.port, services, args.security)
     _check_ports(plan)
     lock.update(state=str(plan.state), endpoint=plan.endpoint, security=plan.security, services=plan.services,
                 rigs=plan.rigs, log_dir=str(plan.log_dir), bus=plan.bus_overrides("lab"),
@@ -78,7 +86,7 @@ def _run_locked(args, cfg, lock, stop_now, stop_at):
     try:
         sup.start()
         lock.update(children=sup.pids())          # before readiness: who waits for it may read them
-        if not wait_port(plan.router_port, 10.0, stop_now.is_set) and not stop_now.is_set():
+        if not plan.join and not wait_port(plan.router_port, 10.0, stop_now.is_set) and not stop_now.is_set():
             raise UserError(f"the embedded router did not start; see {plan.log_dir / 'router.log'}")
         if not stop_now.is_set():
             status.open()

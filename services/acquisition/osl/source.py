@@ -16,6 +16,7 @@ the mode began.  Each mode change goes out as a ``safety/leg`` message (:attr:`s
 from __future__ import annotations
 
 import math
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -86,15 +87,19 @@ class OSLSource(AcquisitionSource):
         self.home_from: tuple[float, float] | None = None
         self.hold_pose: tuple[float, float] | None = None
         self.safety_events: list[LegSafetyEvent] = []        # drained by the node
-        self.sent: deque[SentJointCommand] = deque(maxlen=100_000)
+        self.sent: deque[SentJointCommand] = deque(maxlen=100_000 if cfg["osl.offline"] else 1000)
         self.counts = {"torque_clamped": 0, "imu_nan": 0, "encoder_nan": 0, "lidar_invalid": 0,
                        "estimate_fallbacks": 0}
-        self._fault_started: dict[str, float] = {}
+        self.command_log = str(cfg["osl.offline_command_log"]) if cfg["osl.offline"] else ""
+        self.waiting_for = {x.strip() for x in str(cfg["osl.offline_feed_wait"]).split(",") if x.strip()} \
+            if self.feed is not None else set()
+        self.wall: list[float] = []
         self._started = False
 
     # ------------------------------------------------------------ lab inputs (the node calls these)
-    def lab_heard(self) -> None:
+    def lab_heard(self, service: str = "") -> None:
         self.last_lab_t = self.t
+        self.waiting_for.discard(service)
 
     def on_estimate(self, t: float) -> None:
         self.last_lab_t = self.t
@@ -129,8 +134,31 @@ class OSLSource(AcquisitionSource):
         if self._started:
             self._started = False
             self.devices.stop()
+            if self.command_log:
+                self.write_command_log(self.command_log)
+
+    MODES = ("homing", "walking", "passive", "hold", "estop")
+
+    def write_command_log(self, path: str) -> None:
+        """What the SDK actuators received (offline), per joint, next to what this source meant to send."""
+        import numpy as np
+
+        out = {"wall_s": np.array(self.wall), "t": np.array([c.t for c in self.sent]),
+               "mode": np.array([self.MODES.index(c.mode) for c in self.sent]),
+               "knee_deg": np.array([c.knee_deg for c in self.sent]), "ankle_deg": np.array([c.ankle_deg for c in self.sent]),
+               "modes": np.array(self.MODES)}
+        for j in ("knee", "ankle"):
+            sent = self.devices.actuators[j].sent
+            out[f"{j}_output_rad"] = np.array([c.args[0] for c in sent if c.method == "set_output_position"])
+            out[f"{j}_k"] = np.array([c.kwargs["k"] for c in sent if c.method == "set_output_impedance"])
+            out[f"{j}_b"] = np.array([c.kwargs["b"] for c in sent if c.method == "set_output_impedance"])
+            out[f"{j}_sdk_mode"] = np.array([c.mode for c in sent if c.method == "set_output_position"])
+            out[f"{j}_sign"] = np.array(getattr(self.units, j).sign)
+        np.savez_compressed(path, **out)
 
     def read(self) -> Tick | None:
+        if self.waiting_for:
+            return Tick(self.t)            # offline: the feed has not started (no tick, no time)
         if self.feed is not None:
             r = self.feed.next()
             if r is None:
@@ -138,6 +166,8 @@ class OSLSource(AcquisitionSource):
             self.devices.feed(r)
         self.step_index += 1
         t = self.t = self.step_index * DT
+        if self.command_log:
+            self.wall.append(time.monotonic())
         r = self.devices.read()
         u = self.units
         knee_mot = joint_from_motor_deg(r.knee_motor_rad, u.knee)

@@ -329,3 +329,39 @@ def test_bad_configuration_is_one_clear_error(feed, tmp_path):
 
     with pytest.raises(ConfigError, match="osl.loadcell_matrix"):
         source(feed, osl__loadcell_matrix=[1.0] * 35)
+
+
+def test_the_acquisition_node_with_the_osl_source(feed):
+    """The service shell: frames in batches, the leg's events, safety/leg on each change, the lab's
+    messages feeding the watchdog, osl.estop from the dashboard's parameter path."""
+    from schemas.messages import EstimateBatch, Status
+    from services.acquisition.node import AcquisitionNode
+    from services.common.lockstep import LocalBus
+
+    got = []
+    bus = LocalBus(on_message=lambda k, m: got.append((k.split("/", 2)[2], m)))
+    cfg = leg_cfg(Config(), feed)
+    node = AcquisitionNode(bus, cfg)
+    node.setup()
+    est = bus.publisher("estimate/batch")
+    hb = bus.publisher("status/planning")
+    for i in range(600):
+        node.tick()
+        if i % 10 == 9:
+            est.put(EstimateBatch(t=node.osl.t, samples=[]))
+            hb.put(Status(service="planning", t=node.osl.t, wall_time=0.0, rate_hz=100.0, lateness_ms=0.0, drops=0))
+        bus.drain()
+    names = [n for n, _ in got]
+    assert names.count("sensors/batch") >= 59
+    assert [m.state for n, m in got if n == "safety/leg"] == ["walking"]
+    assert node.state == "ok" or node.state == "fallback"
+    node.cfg.set("osl.estop", True)
+    node.on_params({"osl.estop": True})
+    node.tick()
+    bus.drain()
+    ev = [m for n, m in got if n == "safety/leg"][-1]
+    assert (ev.state, ev.fault) == ("estop", "dashboard: osl.estop")
+    assert node.state == "fallback" and "estop" in node.state_why
+    c = node.counters()
+    assert c["safety.estops"] == 1 and c["published.safety/leg"] == 2
+    node.close()
