@@ -70,6 +70,13 @@ class LabPlan:
         if self.acquisition_python and not Path(self.acquisition_python).exists():
             raise UserError(f"lab.acquisition_python: {self.acquisition_python!r} does not exist "
                             f"(the leg's environment: `make venv-osl` builds .venv-osl)")
+        if ("acquisition" in self.services and "acquisition.source" in cfg._reg and cfg["acquisition.source"] == "osl"
+                and not self.acquisition_python):
+            import importlib.util
+
+            if importlib.util.find_spec("opensourceleg") is None:
+                raise UserError("acquisition.source = osl needs the leg's environment: run up from .venv-osl, or set "
+                                "lab.acquisition_python=.venv-osl/bin/python (`make venv-osl` builds it)")
         self.router_listen = str(cfg["lab.router_listen"]).strip()
         if self.join:
             if self.security == "lab":

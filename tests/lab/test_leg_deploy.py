@@ -69,3 +69,13 @@ def test_the_acquisition_child_runs_in_the_legs_python_and_the_router_listens_wh
     assert by["router"][-2:] == ["--listen", "tcp/0.0.0.0:7999"]
     with pytest.raises(UserError, match="make venv-osl"):
         _plan(tmp_path, lab__acquisition_python=str(tmp_path / "nope"))
+
+
+def test_an_osl_lab_without_the_legs_environment_is_one_clear_error(tmp_path, capsys):
+    import importlib.util
+
+    if importlib.util.find_spec("opensourceleg") is None:          # the main environment: no SDK here
+        with pytest.raises(UserError, match="lab.acquisition_python"):
+            _plan(tmp_path, acquisition__source="osl")
+    assert cli.main(["calibrate", "--source", "osl", "--out", str(tmp_path / "x.toml"), "--seconds", "1"]) == 2
+    assert "leg's environment" in capsys.readouterr().err and not (tmp_path / "x.toml").exists()
