@@ -257,3 +257,46 @@ def test_feed_round_trip(tmp_path):
         Feed(tmp_path / "bad.npz")
     with pytest.raises(UserError, match="does not exist"):
         Feed(tmp_path / "none.npz")
+
+
+# ------------------------------------------------------------------ motion capture as truth (tune-ekf)
+def test_mocap_import_gives_tune_ekf_its_truth(tmp_path, capsys):
+    from schemas import topics
+    from services.cli import main
+    from services.common import mcap_io
+    from services.common.mcap_write import McapWriter
+    from services.estimation.offline import INPUT_TOPICS, extract_samples
+
+    # the sample walk without its truth (a real leg's recording), and its truth as a 200 Hz marker file
+    bare = tmp_path / "leg.mcap"
+    truth = []
+    with McapWriter(bare) as w:
+        for r, n, m, lt in mcap_io.read_messages([SAMPLE], samples=False):
+            if n.startswith("truth/"):
+                continue
+            w.write(topics.key(r, n) if r else n, m, lt)
+    for _r, n, m, _lt in mcap_io.read_messages([SAMPLE], topics=["truth/leg"]):
+        truth.append(m)
+    cap = truth[::5]
+    rows = ["t,hip_x,hip_z,knee_x,knee_z,ankle_x,ankle_z,heel_x,heel_z,toe_x,toe_z"]
+    rows += [",".join(f"{v:.6f}" for v in [m.t] + [c for p in ("hip", "knee", "ankle", "heel", "toe")
+                                               for c in (getattr(m, p)[0], getattr(m, p)[2])]) for m in cap]
+    (tmp_path / "markers.csv").write_text("\n".join(rows) + "\n")
+    out = tmp_path / "leg+mocap.mcap"
+    assert main(["mocap", str(bare), str(tmp_path / "markers.csv"), "--out", str(out)]) == 0
+    got = {round(m.t, 6): m for _r, n, m, _lt in mcap_io.read_messages([out], topics=["truth/leg"])}
+    ref = {round(m.t, 6): m for m in truth if cap[0].t <= m.t <= cap[-1].t}
+    assert set(got) == set(ref)
+    # 200 Hz linear interpolation of the foot: an |a| dt²/8 error, dt = 5 ms: 0.1 mm at swing's ~30 m/s²,
+    # ~1.5 mm at a landing's ~500 m/s² (the foot stopped within ~10 ms)
+    err = np.array([got[k].toe[i] - ref[k].toe[i] for k in ref for i in (0, 2)])
+    assert np.max(np.abs(err)) < 3e-3 and np.sqrt(np.mean(err ** 2)) < 3e-4
+    assert max(abs(got[k].thigh_angle_deg - ref[k].thigh_angle_deg) for k in ref) < 0.5
+    mism = sum(got[k].phase != ref[k].phase for k in ref)
+    assert mism < 0.01 * len(ref)               # the phase from the recording's events
+    s_got, s_ref = (extract_samples(list(mcap_io.read_messages(p, topics=INPUT_TOPICS))) for p in (out, SAMPLE))
+    assert s_got["has_truth"] and abs(int(s_got["swing"].sum()) - int(s_ref["swing"].sum())) < 0.02 * s_ref["swing"].sum()
+    assert main(["mocap", str(out), str(tmp_path / "markers.csv"), "--out", str(tmp_path / "x.mcap")]) == 2
+    (tmp_path / "bad.csv").write_text("t,x\n1,2\n")
+    assert main(["mocap", str(bare), str(tmp_path / "bad.csv"), "--out", str(tmp_path / "y.mcap")]) == 2
+    assert "header must be" in capsys.readouterr().err
