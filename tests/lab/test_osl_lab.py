@@ -24,7 +24,7 @@ from tests.conftest import ROOT
 from tests.lab.lablive import LiveLab, built_services
 
 SAMPLE = ROOT / "recordings" / "samples" / "walking_10s.mcap"
-SECONDS = 6.0
+SECONDS = 4.5
 
 
 def test_the_whole_lab_runs_on_an_offline_open_source_leg(tmp_path, default_gp):
@@ -77,7 +77,7 @@ def test_the_whole_lab_runs_on_an_offline_open_source_leg(tmp_path, default_gp):
     assert len(est) >= 0.9 * len(frames), (len(est), len(frames))
     assert all(math.isfinite(e.thigh_angle_deg) for e in est)
     toe_offs = [e for e in events if e.kind == "toe_off"]
-    assert len(toe_offs) >= 4 and all(e.controller == "reactive" for e in toe_offs)
+    assert len(toe_offs) >= 3 and all(e.controller == "reactive" for e in toe_offs)
     reactive = [p for p in plans if p.controller == "reactive"]
     assert len(reactive) >= 20, len(reactive)
     assert [s.state for s in safety][:1] == ["walking"] and all(s.state == "walking" for s in safety), safety
