@@ -365,3 +365,29 @@ def test_the_acquisition_node_with_the_osl_source(feed):
     c = node.counters()
     assert c["safety.estops"] == 1 and c["published.safety/leg"] == 2
     node.close()
+
+
+def test_sigusr1_on_the_legs_computer_is_an_emergency_stop(feed):
+    import os
+    import signal
+
+    from services.acquisition.node import AcquisitionNode
+    from services.common.lockstep import LocalBus
+
+    got = []
+    bus = LocalBus(on_message=lambda k, m: got.append((k.split("/", 2)[2], m)))
+    old = signal.getsignal(signal.SIGUSR1)
+    try:
+        node = AcquisitionNode(bus, leg_cfg(Config(), feed))
+        node.setup()
+        for _ in range(50):
+            node.tick()
+        t0 = node.osl.t
+        os.kill(os.getpid(), signal.SIGUSR1)        # `systemctl kill -s USR1 swingsafe-leg`
+        node.tick()
+        bus.drain()
+        ev = [m for n, m in got if n == "safety/leg"][-1]
+        assert (ev.state, ev.fault) == ("estop", "leg computer: SIGUSR1") and ev.safe_t - t0 <= SAFE_S
+        node.close()
+    finally:
+        signal.signal(signal.SIGUSR1, old)
