@@ -280,4 +280,10 @@ def make_ekf(model: LegModel, params: EKFParams, kernel: str = "compiled"):
         return LegEKF(model, params)
     if kernel != "compiled":
         raise ValueError(f"ekf.kernel {kernel!r}: expected 'compiled' or 'reference'")
-    return CompiledLegEKF(model, params)
+    try:
+        return CompiledLegEKF(model, params)
+    except ImportError as e:           # an environment without numba (e.g. the leg's .venv-osl): say so, go on
+        import logging
+
+        logging.getLogger("swingsafe.estimation").warning("compiled EKF unavailable (%s): using the reference", e)
+        return LegEKF(model, params)

@@ -193,13 +193,17 @@ class SwingPlanner:
         self.soft_count = 0
         self.cycles = 0
         self._pool = SolverPool()        # piqp solvers reused across cycles, one per QP shape
+        self._joint_bounds = joint_bounds
         if self.p.kernel == "compiled":
-            from services.common.jit import warm
+            try:
+                from services.common.jit import warm
 
-            warm()                       # compiled at install; loaded here, never in a cycle
-            self._joint_bounds = joint_bounds_compiled
-        else:
-            self._joint_bounds = joint_bounds
+                warm()                   # compiled at install; loaded here, never in a cycle
+                self._joint_bounds = joint_bounds_compiled
+            except ImportError as e:     # an environment without numba: say so, plan with the reference
+                import logging
+
+                logging.getLogger("swingsafe.planning").warning("compiled IK bounds unavailable (%s): reference", e)
         self.reset()
 
     @classmethod

@@ -34,3 +34,27 @@ def test_a_new_process_loads_the_compiled_ekf_and_does_not_compile_it():
     hits, misses = map(int, r.stdout.split())
     assert hits == 1 and misses == 0
     assert "compiling" not in r.stderr
+
+
+def test_without_numba_the_references_run_and_say_so(monkeypatch, caplog):
+    import builtins
+    import logging
+
+    from services.estimation.compiled import make_ekf
+    from services.estimation.ekf import LegEKF
+    from services.planning.ik_bounds import joint_bounds
+    from services.planning.planner import SwingPlanner
+
+    real = builtins.__import__
+
+    def no_jit(name, *a, **k):
+        if name == "services.common.jit":
+            raise ImportError("No module named 'numba'")
+        return real(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", no_jit)
+    with caplog.at_level(logging.WARNING):
+        ekf = make_ekf(None, None)
+        sp = SwingPlanner()
+    assert type(ekf) is LegEKF and sp._joint_bounds is joint_bounds
+    assert sum("unavailable" in r.getMessage() for r in caplog.records) == 2
