@@ -272,11 +272,12 @@ def test_mocap_import_gives_tune_ekf_its_truth(tmp_path, capsys):
     truth = []
     with McapWriter(bare) as w:
         for r, n, m, lt in mcap_io.read_messages([SAMPLE], samples=False):
-            if n.startswith("truth/"):
+            if n.startswith("truth/") or getattr(m, "t", 0.0) > 3.0:       # 3 s of it: two strides
                 continue
             w.write(topics.key(r, n) if r else n, m, lt)
     for _r, n, m, _lt in mcap_io.read_messages([SAMPLE], topics=["truth/leg"]):
-        truth.append(m)
+        if m.t <= 3.0:
+            truth.append(m)
     cap = truth[::5]
     rows = ["t,hip_x,hip_z,knee_x,knee_z,ankle_x,ankle_z,heel_x,heel_z,toe_x,toe_z"]
     rows += [",".join(f"{v:.6f}" for v in [m.t] + [c for p in ("hip", "knee", "ankle", "heel", "toe")
@@ -294,8 +295,9 @@ def test_mocap_import_gives_tune_ekf_its_truth(tmp_path, capsys):
     assert max(abs(got[k].thigh_angle_deg - ref[k].thigh_angle_deg) for k in ref) < 0.5
     mism = sum(got[k].phase != ref[k].phase for k in ref)
     assert mism < 0.01 * len(ref)               # the phase from the recording's events
-    s_got, s_ref = (extract_samples(list(mcap_io.read_messages(p, topics=INPUT_TOPICS))) for p in (out, SAMPLE))
-    assert s_got["has_truth"] and abs(int(s_got["swing"].sum()) - int(s_ref["swing"].sum())) < 0.02 * s_ref["swing"].sum()
+    s_got = extract_samples(list(mcap_io.read_messages(out, topics=INPUT_TOPICS)))
+    n_swing = sum(m.phase == "swing" for m in ref.values())
+    assert s_got["has_truth"] and abs(int(s_got["swing"].sum()) - n_swing) < 0.02 * n_swing
     assert main(["mocap", str(out), str(tmp_path / "markers.csv"), "--out", str(tmp_path / "x.mcap")]) == 2
     (tmp_path / "bad.csv").write_text("t,x\n1,2\n")
     assert main(["mocap", str(bare), str(tmp_path / "bad.csv"), "--out", str(tmp_path / "y.mcap")]) == 2
