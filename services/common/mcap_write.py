@@ -77,6 +77,16 @@ _ZSTD = _mcap_writer.zstandard if _mcap_writer.zstandard is not None else _ZstdA
 
 _MSG_HEAD = struct.Struct("<BQHIQQ")    # Message record: opcode 0x05, length, channel, sequence, log, publish
 _OP_MESSAGE = 0x05
+_OP_MESSAGE_INDEX = 0x07
+
+
+class _FastIndex(MessageIndex):
+    """The library's MessageIndex, written in one pack (its ``write`` is two calls per message)."""
+
+    def write(self, stream) -> None:
+        n = len(self.records)
+        stream.write(struct.pack(f"<BQHI{2 * n}Q", _OP_MESSAGE_INDEX, 6 + 16 * n, self.channel_id, 16 * n,
+                                 *[x for r in self.records for x in r]))
 
 
 class _FastAdd:
@@ -126,7 +136,7 @@ class _FastAdd:
         off = buf.tell()
         mi = cb.message_indices.get(cid)
         if mi is None:
-            mi = cb.message_indices[cid] = MessageIndex(channel_id=cid, records=[])
+            mi = cb.message_indices[cid] = _FastIndex(channel_id=cid, records=[])
         mi.records.append((lt, off))
         cb.num_messages += 1
         buf.write(_MSG_HEAD.pack(_OP_MESSAGE, 22 + len(data), cid, seq, lt, pt))
@@ -405,9 +415,13 @@ def _newest(data, tp):
     return _decode(tp, data[i:-2]) if i > 0 else None
 
 
+def _r4(x: float) -> float:
+    # a view, not the data: 0.1 mm is finer than anything the 3-D panel can show (schemas.resolution.rnd)
+    return round(x * 10000) / 10000 if x - x == 0.0 else x
+
+
 def _p(v) -> fg.Point3:
-    # a view, not the data: 0.1 mm is finer than anything the 3-D panel can show
-    return fg.Point3(x=round(v[0], 4), y=round(v[1], 4), z=round(v[2], 4))
+    return fg.Point3(x=_r4(v[0]), y=_r4(v[1]), z=_r4(v[2]))
 
 
 _BONE = fg.Color(r=0.85, g=0.85, b=0.9, a=1.0)
@@ -552,11 +566,11 @@ def _spline_at(sp, s: float) -> float | None:
     h = k[i + 1] - k[i]
     tau = (s - k[i]) / h if h > 0 else 0.0
     c = sp.coeffs[i]
-    return round(((((c[5] * tau + c[4]) * tau + c[3]) * tau + c[2]) * tau + c[1]) * tau + c[0], 4)
+    return _r4(((((c[5] * tau + c[4]) * tau + c[3]) * tau + c[2]) * tau + c[1]) * tau + c[0])
 
 
 def _xyz(v) -> dict:
-    return {"x": round(v[0], 4), "y": round(v[1], 4), "z": round(v[2], 4)}
+    return {"x": _r4(v[0]), "y": _r4(v[1]), "z": _r4(v[2])}
 
 
 _VIZ_KEYS: dict[tuple[str, str], str] = {}
