@@ -72,21 +72,23 @@ def test_sessions_panel_viewer_then_clinician(sessions_lab, artifacts):
         dl = page.request.get(sessions_lab["url"] + href)
         assert dl.status == 200 and dl.body() == p.read_bytes()
 
-        # one click: the report is made in the background, with its progress in the row
+        # one click: the report of the session in the dropdown is made in the background, its progress in its row
         page.get_by_role("button", name="Make report").click()
-        seen = set()
+        seen: dict[str, set] = {}
         deadline = time.monotonic() + 300
-        while time.monotonic() < deadline:
-            rows = page.evaluate(ROWS)
-            state = rows[0][1]
-            seen.add(state)
-            if state == "ready":
-                break
+        done = None
+        while time.monotonic() < deadline and done is None:
+            for f, state, _text in page.evaluate(ROWS):
+                seen.setdefault(f, set()).add(state)
+                if state == "ready" and seen[f] & {"running", "queued"}:
+                    done = f
             time.sleep(0.2)
-        assert "ready" in seen and seen & {"running", "queued"}, (seen, page.inner_text("body")[-600:])
-        rep = wait_js(page, LINK, 30, "ss-report")
+        assert done is not None, (seen, page.inner_text("body")[-600:])
+        rep = page.evaluate("(f) => { const r = [...document.querySelectorAll('#ss-sessions tr[data-file]')]"
+                            ".find(x => x.dataset.file === f); const a = r && r.querySelector('a.ss-report');"
+                            " return a && a.getAttribute('href'); }", done)
         r = page.request.get(sessions_lab["url"] + rep)
-        assert r.status == 200 and "SwingSafe session report" in r.text() and "wednesday.mcap" in r.text()
+        assert r.status == 200 and "SwingSafe session report" in r.text() and done in r.text()
         page.screenshot(path=str(artifacts / "dashboard_sessions.png"), timeout=180000)
 
         page.get_by_role("button", name="Lock").click()             # the role ends: so do its links
