@@ -57,7 +57,7 @@ def make_report(rec: Path, out: Path, progress: Path, reestimate_max_s: float = 
         if note:
             doc.setdefault("estimation", {})["note"] = note
         _progress(progress, stage="figures", frac=0.7, done=False, error="")
-        ctx = plots.Context(sessions, metrics.swing_records(sessions, cfg), cfg, keep.get("no_lidar", {}),
+        ctx = plots.Context(sessions, keep["swings"], cfg, keep.get("no_lidar", {}),
                             keep.get("with_lidar", {}))
         drawn = plots.draw_all(ctx, None)
         doc["figures"] = {d.name: ("ok" if d.png else "skipped") + (f": {d.note}" if d.note else "") for d in drawn}

@@ -74,7 +74,8 @@ def analyze_files(paths, cfg, *, plots_dir=None, report=None, rig=None, estimati
         from services.analysis import plots
         from services.analysis import report as rep
 
-        ctx = plots.Context(sessions, metrics.swing_records(sessions, cfg), cfg, keep.get("no_lidar", {}),
+        swings = keep["swings"] if "swings" in keep else metrics.swing_records(sessions, cfg)
+        ctx = plots.Context(sessions, swings, cfg, keep.get("no_lidar", {}),
                             keep.get("with_lidar", {}))
         with bars.working("figures", enabled=progress):
             drawn = plots.draw_all(ctx, plots_dir)

@@ -377,8 +377,11 @@ def offline_estimation(offline, sessions: list[Session], cfg: Mapping[str, Any],
 def analyze(sessions: list[Session], cfg: Mapping[str, Any], *, estimation: bool = True,
             keep: dict | None = None) -> dict[str, Any]:
     """The ``analyze --json`` document: per controller blocks, trip_reduction, estimation, planner.
-    ``keep`` collects by-products for the figures (the no-LIDAR re-estimate)."""
+    ``keep`` collects by-products for the figures (the no-LIDAR re-estimate, and ``swings``: the swing
+    records, whose counterfactual replays are most of the figures' cost if made again)."""
     swings = swing_records(sessions, cfg)
+    if keep is not None:
+        keep["swings"] = swings
     blocks = {c: controller_block(swings, c) for c in CONTROLLERS}
     truth = any(s.has_truth or s.trips for s in sessions)
     doc: dict[str, Any] = dict(blocks)
