@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
 import numpy as np
@@ -71,6 +72,71 @@ def run_minjerk(cfg, minutes: float) -> dict:
             "landing_knee_p90_deg": float(np.percentile(landing_knee, 90)) if landing_knee else nan,
             "landing_knee_median_deg": float(np.median(landing_knee)) if landing_knee else nan,
             "peak_knee_median_deg": float(np.median(peak_knee)) if peak_knee else nan}
+
+
+TARGET_RATE = (0.40, 0.50)     # the paper's baseline tripped on ≈ 4 in 10 elicited swings (109 in 10 × 1 min)
+_DEPTH_KEYS = ("trip.depth_mean_m", "trip.depth_sd_m", "trip.depth_max_m")
+
+
+def calibrate_depth(cfg, minutes: float = 1.0, target: tuple[float, float] = TARGET_RATE, seed: int | None = None,
+                    iterations: int = 7, lo: float = 0.25, hi: float = 4.0, say=None) -> dict:
+    """The elicitation depth at which this user's baseline trips on ``target`` of the elicited swings (issue 22).
+
+    The configured drop distribution (``trip.depth_*``) is scaled by one factor ``k`` (mean, standard deviation
+    and largest drop together); with the rig's seed fixed every swing draws the same drop for every ``k``, only
+    deeper or shallower, so the trip rate rises with ``k`` and a bisection on log k finds the target.  Each
+    evaluation is a ``minutes`` walk of the rig with the configured (tuned) minimum-jerk baseline and
+    elicitation.  Returns {"scale", "depth_mean_m", "depth_sd_m", "depth_max_m", "baseline_trip_rate", "swings",
+    "in_target", "evaluations": [...], "note"}; the caller sets the depth keys (:func:`apply_depth`).
+    """
+    base = {k: float(cfg[k]) for k in _DEPTH_KEYS}
+    evals: list[dict] = []
+
+    def rate(k: float) -> dict:
+        c = cfg.copy()
+        c.update({"trip.enabled": True, "rig.controller": "minjerk", **({"rig.seed": seed} if seed is not None else {}),
+                  "trip.depth_mean_m": base["trip.depth_mean_m"] * k, "trip.depth_sd_m": base["trip.depth_sd_m"] * k,
+                  "trip.depth_max_m": min(base["trip.depth_max_m"] * k, 0.2)})
+        r = run_minjerk(c, minutes)
+        e = {"scale": round(k, 4), "depth_mean_m": round(base["trip.depth_mean_m"] * k, 4), "swings": r["swings"],
+             "tripped_swings": r["tripped_swings"], "trip_rate": round(r["trip_rate"], 4)}
+        evals.append(e)
+        if say is not None:
+            say(f"    depth {1000 * e['depth_mean_m']:.1f} mm: baseline tripped {e['tripped_swings']}/{e['swings']}")
+        return e
+
+    mid = 0.5 * (target[0] + target[1])
+    a, b = math.log(lo), math.log(hi)
+    best = rate(1.0)
+    x = 0.0
+    for _ in range(iterations):
+        if target[0] <= best["trip_rate"] <= target[1]:
+            break
+        e = evals[-1]
+        if e["trip_rate"] < target[0]:
+            a = x
+        else:
+            b = x
+        x = 0.5 * (a + b)
+        e = rate(math.exp(x))
+        if abs(e["trip_rate"] - mid) < abs(best["trip_rate"] - mid):
+            best = e
+    k = best["scale"]
+    ok = target[0] <= best["trip_rate"] <= target[1]
+    note = "" if ok else (
+        f"the baseline's trip rate could not be brought into {100 * target[0]:.0f}–{100 * target[1]:.0f}% "
+        f"(closest {100 * best['trip_rate']:.0f}% at {1000 * best['depth_mean_m']:.1f} mm mean depth, scale "
+        f"{k:g} of {lo:g}–{hi:g})")
+    return {"scale": k, "depth_mean_m": base["trip.depth_mean_m"] * k, "depth_sd_m": base["trip.depth_sd_m"] * k,
+            "depth_max_m": min(base["trip.depth_max_m"] * k, 0.2), "baseline_trip_rate": best["trip_rate"],
+            "swings": best["swings"], "in_target": ok, "target": list(target), "minutes": minutes,
+            "evaluations": evals, "note": note}
+
+
+def apply_depth(cfg, cal: dict) -> None:
+    """Set the calibrated depth distribution in ``cfg``."""
+    cfg.update({"trip.depth_mean_m": round(cal["depth_mean_m"], 5), "trip.depth_sd_m": round(cal["depth_sd_m"], 5),
+                "trip.depth_max_m": round(cal["depth_max_m"], 5)})
 
 
 def main(argv=None) -> int:

@@ -46,6 +46,15 @@ PARAMS = [
           0.05, 10.0, service=_S),
     Param("analysis.experiment.workers", 2, "", "trials simulated in parallel processes (each trial has its own "
           "seed, so the recordings do not depend on this)", 1, 16, service=_S),
+    Param("analysis.experiment.min_clean_swings", 40, "", "experiment stage 1: the GP needs at least this many "
+          "untripped training swings; with fewer the walk is lengthened (issue 22)", 0, 10000, service=_S),
+    Param("analysis.experiment.training_max_factor", 2.0, "", "the training walk is lengthened to at most this "
+          "multiple of training_min; a shortfall after that is reported with its reason", 1.0, 10.0, service=_S),
+    Param("analysis.experiment.calibrate_depth", "auto", "", "choose the elicitation depth per user so the (tuned) "
+          "baseline trips on 40-50% of elicited swings (issue 22): auto = when a user-gait CSV is given",
+          choices=("auto", "on", "off"), service=_S),
+    Param("analysis.experiment.calibrate_min", 1.0, "min", "rig minutes per depth tried by the calibration",
+          0.1, 10.0, service=_S),
     Param("analysis.experiment.normal_min", 0.0, "min", "optional normal-walking (no elicitation) session "
           "with the random controller, for Fig. 5's normal column (0 = skip)", 0.0, 10.0, service=_S),
 ]

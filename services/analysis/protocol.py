@@ -2,9 +2,14 @@
 
 Batch mode, deterministic for a seed:
 
-1. a minimum-jerk training walk (``analysis.experiment.training_min``, default 3 min, no elicitation);
-2. the hip predictor is trained on it (``train-gp``);
-3. ``analysis.experiment.trials`` (10) trials of ``analysis.experiment.trial_min`` (1 min) with trip
+1. a minimum-jerk training walk (``analysis.experiment.training_min``, default 3 min, no elicitation), with
+   the baseline tuned to the user (``gait_fit``); lengthened (up to ``training_max_factor`` ×) while fewer
+   than ``min_clean_swings`` of its swings are untripped, and a shortfall reported with its reason (issue 22);
+2. the hip predictor is trained on it (``train-gp``; tripped swings left out);
+3. with a user-gait CSV (``analysis.experiment.calibrate_depth``): the elicitation depth chosen for this user
+   so that the baseline trips on 40–50 % of elicited swings
+   (:func:`services.acquisition.calibrate_trips.calibrate_depth`); summary ``elicitation``; then
+   ``analysis.experiment.trials`` (10) trials of ``analysis.experiment.trial_min`` (1 min) with trip
    elicitation on every swing and the controller drawn at random per swing (``ab``);
 4. analysis of the trial recordings → ``DIR/summary.json`` (the ``analyze --json`` keys plus a
    ``paper`` block with the paper's figures beside ours), ``DIR/report.html``, ``DIR/figures/``.
@@ -155,6 +160,54 @@ def paper_block(doc: dict[str, Any]) -> dict[str, Any]:
     return {**PAPER, "comparison": [{"quantity": q, "paper": p, "swingsafe": s} for q, p, s in rows]}
 
 
+def _lengthen_training(base, c, summary: dict, first: Path, simulate, progress: bool, say, seed: int) -> dict:
+    """Issue 22, item 5: enough clean (untripped) swings for the GP, or a reason why not -- never silently."""
+    need = int(base["analysis.experiment.min_clean_swings"])
+    step = float(base["analysis.experiment.training_min"])
+    most = step * float(base["analysis.experiment.training_max_factor"])
+    recs, walked = [first], step
+    swings, tripped = summary.get("swings"), summary.get("tripped_swings")
+    if swings is None or tripped is None:      # a stand-in simulate that does not count swings
+        return {"recordings": [str(first)], "minutes": walked, "lengthened": False, "note": "swings not counted"}
+    while swings - tripped < need and walked < most - 1e-9:
+        more = min(step, most - walked)
+        p = first.with_name(f"training_{len(recs) + 1:02d}.mcap")
+        say(f"    only {swings - tripped} clean training swings (the GP needs {need}): walking {more:g} min more")
+        cc = c.copy()
+        cc.set("rig.seed", seed * 1000 + 900 + len(recs))
+        r = simulate(cc, more, p, progress)
+        recs.append(p)
+        walked += more
+        swings, tripped = swings + r.get("swings", 0), tripped + r.get("tripped_swings", 0)
+    note = ""
+    if swings - tripped < need:
+        why = (f"the baseline tripped on {tripped} of {swings} swings without elicitation" if tripped > 0.02 * max(swings, 1)
+               else f"{walked:g} min give {swings} swings at this cadence")
+        note = (f"only {swings - tripped} clean training swings after {walked:g} min (the limit: "
+                f"{base['analysis.experiment.training_max_factor']:g} × training_min); the GP wants {need}: {why}")
+        say(f"    warning: {note}")
+    return {"recordings": [str(p) for p in recs], "minutes": walked, "swings": swings, "tripped_swings": tripped,
+            "clean_swings": swings - tripped, "min_clean_swings": need, "lengthened": len(recs) > 1, "note": note}
+
+
+def _calibrate_elicitation(base, user_gait, seed: int, say) -> dict:
+    """Issue 22, item 3: the depth at which this user's baseline trips on 40–50 % of elicited swings; set in ``base``."""
+    mode = base["analysis.experiment.calibrate_depth"]
+    depth = {"depth_mean_m": float(base["trip.depth_mean_m"]), "depth_sd_m": float(base["trip.depth_sd_m"])}
+    if not (mode == "on" or (mode == "auto" and user_gait)):
+        return {"calibrated": False, **depth, "note": f"calibrate_depth={mode}: the configured depth"}
+    from services.acquisition.calibrate_trips import apply_depth, calibrate_depth
+
+    say(f"    calibrating the elicitation depth for this user: target 40–50% of elicited baseline swings tripped")
+    cal = calibrate_depth(base, float(base["analysis.experiment.calibrate_min"]), seed=seed * 1000 + 500,
+                          say=say)
+    apply_depth(base, cal)
+    say(f"    elicitation depth {1000 * cal['depth_mean_m']:.1f} ± {1000 * cal['depth_sd_m']:.1f} mm: the baseline "
+        f"tripped on {100 * cal['baseline_trip_rate']:.0f}% of {cal['swings']} elicited swings"
+        + (f" (warning: {cal['note']})" if cal["note"] else ""))
+    return {"calibrated": True, **cal}
+
+
 def experiment(cfg, out_dir: str | Path, *, seed: int = 0, user_gait: str | None = None, progress: bool = True,
                say: Callable[[str], None] = _say, simulate: Callable | None = None,
                train_gp: Callable | None = None) -> dict[str, Any]:
@@ -189,14 +242,22 @@ def experiment(cfg, out_dir: str | Path, *, seed: int = 0, user_gait: str | None
     training = out / "training.mcap"
     say(f"[1/{stages}] training walk: {base['analysis.experiment.training_min']:g} min, minimum jerk (seed {seed})")
     runs["training"] = simulate(c, float(base["analysis.experiment.training_min"]), training, progress)
+    walk = _lengthen_training(base, c, runs["training"], training, simulate, progress, say, seed)
+    runs["training_walk"] = walk
     timing["training"] = clock() - t
 
     # 2. the GP for this user
     t = clock()
     model = out / "gp_model.json"
-    say(f"[2/{stages}] training the hip predictor on {training.name}")
-    runs["gp"] = train_gp(c, [training], model)
+    recs = [Path(p) for p in walk["recordings"]]
+    say(f"[2/{stages}] training the hip predictor on {', '.join(p.name for p in recs)}")
+    runs["gp"] = train_gp(c, recs, model)
     timing["train_gp"] = clock() - t
+
+    # 3a. the elicitation depth for this user (issue 22)
+    t = clock()
+    elicitation = _calibrate_elicitation(base, user_gait, seed, say)
+    timing["calibrate_depth"] = clock() - t
 
     # 3. trip-elicitation trials, controller at random per swing
     t = clock()
@@ -300,6 +361,8 @@ def experiment(cfg, out_dir: str | Path, *, seed: int = 0, user_gait: str | None
     sub["figures_s"] = time.perf_counter() - w0
     doc["figures"] = {d.name: ("ok" if d.png else "skipped") + (f": {d.note}" if d.note else "") for d in drawn}
     doc["paper"] = paper_block(doc)
+    elicitation["trials_baseline_trip_rate"] = (doc.get("minjerk") or {}).get("trip_rate")
+    doc["elicitation"] = elicitation
     timing["analysis"] = clock() - t
     timing["total"] = clock() - t_all
     extra_figs = [normal] if normal is not None else []
@@ -307,7 +370,7 @@ def experiment(cfg, out_dir: str | Path, *, seed: int = 0, user_gait: str | None
         "seed": seed, "user_gait": str(user_gait) if user_gait else "default",
         "training_min": base["analysis.experiment.training_min"], "trials": n_trials,
         "trial_min": base["analysis.experiment.trial_min"],
-        "recordings": [str(p.name) for p in [training, *trials, *extra_figs]], "gp_model": model.name,
+        "recordings": [str(p.name) for p in [*recs, *trials, *extra_figs]], "gp_model": model.name,
         "runs": runs, "workers": workers,
         # wall and CPU seconds per stage (CPU: this process and its finished worker processes)
         "timing_s": {f"{k}_s": round(v[0], 2) for k, v in timing.items()},

@@ -251,3 +251,22 @@ def test_training_swings_exclude_trips():
     assert [s.swing for s in kept] == [0, 2] and n == 1
     with pytest.raises(UserError, match="tripped"):
         training_swings([sw(0, True), sw(1, True), sw(2, False)])
+
+
+def test_elicitation_depth_is_calibrated_to_the_user():
+    """Issue 22, item 3: the depth at which this user's tuned baseline trips on 40–50 % of elicited swings; a
+    user with little clearance gets shallower drops than the 30 mm the default user was calibrated with."""
+    from services.acquisition.calibrate_trips import apply_depth, calibrate_depth
+
+    cfg = _cfg(DATA / "late-low-mid.csv")
+    cal = calibrate_depth(cfg, 0.15, seed=11, iterations=4)
+    ev = cal["evaluations"]
+    assert ev[0]["depth_mean_m"] == pytest.approx(0.03) and ev[0]["trip_rate"] > 0.5
+    assert cal["in_target"] == (0.4 <= cal["baseline_trip_rate"] <= 0.5)
+    assert cal["in_target"] or cal["note"]                 # never a silent miss
+    assert cal["depth_mean_m"] < 0.03
+    # the rate rises with the depth (the same swings, the same drops, scaled)
+    by_depth = sorted((e["depth_mean_m"], e["trip_rate"]) for e in ev)
+    assert all(r1 <= r2 + 0.15 for (_, r1), (_, r2) in zip(by_depth, by_depth[1:]))
+    apply_depth(cfg, cal)
+    assert cfg["trip.depth_mean_m"] == pytest.approx(cal["depth_mean_m"], abs=1e-5)
