@@ -55,6 +55,8 @@ PARAMS = [
           choices=("auto", "on", "off"), service=_S),
     Param("analysis.experiment.calibrate_min", 1.0, "min", "rig minutes per depth tried by the calibration",
           0.1, 10.0, service=_S),
+    Param("analysis.experiment.ladder_swings", 60, "", "the trip ladder (services/analysis/ladder.py) over the first "
+          "this many elicited swings of the trials (0 = none; about 0.4 s of CPU per swing)", 0, 100000, service=_S),
     Param("analysis.experiment.normal_min", 0.0, "min", "optional normal-walking (no elicitation) session "
           "with the random controller, for Fig. 5's normal column (0 = skip)", 0.0, 10.0, service=_S),
 ]

@@ -359,6 +359,21 @@ def experiment(cfg, out_dir: str | Path, *, seed: int = 0, user_gait: str | None
                         keep.get("with_lidar", {}))
     drawn = plots.draw_all(ctx, out / "figures")
     sub["figures_s"] = time.perf_counter() - w0
+    n_ladder = int(base["analysis.experiment.ladder_swings"])
+    if n_ladder > 0:
+        # issue 22: where trips are lost (each layer replaced by the truth in turn)
+        from services.analysis import ladder as lad
+
+        w0 = time.perf_counter()
+        say(f"    trip ladder over up to {n_ladder} elicited swings")
+        lt = lad.ladder(sessions[:n_trials], base, str(model), max_swings=n_ladder)
+        (out / "ladder.json").write_text(json.dumps(lt, indent=1, default=str) + "\n")
+        lt.pop("rows", None)
+        doc["ladder"] = lt
+        doc["avoidable_trip_rate"] = lt.get("avoidable_trip_rate")
+        doc["reactive_avoided_of_avoidable"] = lt.get("reactive_avoided_of_avoidable")
+        drawn.append(lad.figure(lt, out / "figures"))
+        sub["ladder_s"] = time.perf_counter() - w0
     doc["figures"] = {d.name: ("ok" if d.png else "skipped") + (f": {d.note}" if d.note else "") for d in drawn}
     doc["paper"] = paper_block(doc)
     elicitation["trials_baseline_trip_rate"] = (doc.get("minjerk") or {}).get("trip_rate")

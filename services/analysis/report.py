@@ -46,7 +46,12 @@ def render(doc: dict[str, Any], figures: list[Drawn], title: str = "SwingSafe se
                ("planner cycle p50 (ms)", _get(doc, "planner.cycle_ms_p50")),
                ("planner cycle p99 (ms)", _get(doc, "planner.cycle_ms_p99")),
                ("QP failures", _get(doc, "planner.qp_failures")), ("fallbacks", _get(doc, "planner.fallbacks")),
-               ("trip source", doc.get("trip_source"))]
+               ("trip source", doc.get("trip_source")),
+               ("elicitation depth, mean (m; calibrated to the user: issue 22)", _get(doc, "elicitation.depth_mean_m")),
+               ("baseline trip rate at that depth (calibration walk)", _get(doc, "elicitation.baseline_trip_rate")),
+               ("avoidable trip rate (trip ladder)", doc.get("avoidable_trip_rate")),
+               ("reactive: avoided of the avoidable trips", doc.get("reactive_avoided_of_avoidable")),
+               ("trip ladder: largest loss", _get(doc, "ladder.largest_loss.between"))]
     overall_html = "".join(f"<tr><td>{html.escape(k)}</td><td colspan=2>{_fmt(v)}</td></tr>" for k, v in overall)
     paper = doc.get("paper")
     paper_html = ""
