@@ -79,7 +79,7 @@ _DEPTH_KEYS = ("trip.depth_mean_m", "trip.depth_sd_m", "trip.depth_max_m")
 
 
 def calibrate_depth(cfg, minutes: float = 1.0, target: tuple[float, float] = TARGET_RATE, seed: int | None = None,
-                    iterations: int = 7, lo: float = 0.25, hi: float = 4.0, say=None) -> dict:
+                    iterations: int = 7, lo: float = 0.1, hi: float = 4.0, say=None) -> dict:
     """The elicitation depth at which this user's baseline trips on ``target`` of the elicited swings (issue 22).
 
     The configured drop distribution (``trip.depth_*``) is scaled by one factor ``k`` (mean, standard deviation
