@@ -11,7 +11,9 @@ from services.cli import main
 from services.common.config import Config
 
 SHORT = ["--set", "analysis.experiment.training_min=0.2", "--set", "analysis.experiment.trials=2",
-         "--set", "analysis.experiment.trial_min=0.06", "--set", "analysis.experiment.workers=2", "--set", "gp.maxiter=15", "--set", "gp.n_inducing=8"]
+         "--set", "analysis.experiment.trial_min=0.06", "--set", "analysis.experiment.workers=2", "--set", "gp.maxiter=15", "--set", "gp.n_inducing=8",
+         # a 12 s walk cannot give the GP its 40 clean swings: no lengthening here (tests/analysis/test_protocol_user.py)
+         "--set", "analysis.experiment.min_clean_swings=0"]
 
 
 @pytest.fixture(scope="module")
