@@ -257,7 +257,8 @@ def experiment(cfg, out_dir: str | Path, *, seed: int = 0, user_gait: str | None
     # 3a. the elicitation depth for this user (issue 22)
     t = clock()
     elicitation = _calibrate_elicitation(base, user_gait, seed, say)
-    timing["calibrate_depth"] = clock() - t
+    if elicitation["calibrated"]:
+        timing["calibrate_depth"] = clock() - t
 
     # 3. trip-elicitation trials, controller at random per swing
     t = clock()
