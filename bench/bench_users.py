@@ -103,7 +103,8 @@ def run_gait(name: str, csv: Path, out: Path, args, say, held_out: bool = False)
         "planner_statuses": (doc.get("planner") or {}).get("statuses"),
         "avoidable_trip_rate": doc.get("avoidable_trip_rate"),
         "reactive_avoided_of_avoidable": doc.get("reactive_avoided_of_avoidable"),
-        "ladder": {"rungs": lad.get("rungs"), "largest_loss": lad.get("largest_loss"), "swings": lad.get("swings")},
+        "ladder": {"rungs": lad.get("rungs"), "largest_loss": lad.get("largest_loss"), "swings": lad.get("swings"),
+                   "reactive_rungs": lad.get("reactive_rungs"), "reactive_largest_loss": lad.get("reactive_largest_loss")},
         "protocol_s": round(time.perf_counter() - t0, 1)})
     row["misses"] = misses(row)
     say(f"  trials: minjerk {row['minjerk_trip_rate']}, reactive {row['reactive_trip_rate']}, reduction "
@@ -143,14 +144,15 @@ def table(rows: list[dict]) -> str:
     head = ("| gait | held out | baseline trips, no elicitation (≤ 2%) | landing knee ° (2 ± 2) | clearance mm tuned / "
             "untuned | elicitation depth mm (baseline rate) | trips min-jerk → reactive | reduction (≥ 90%) | "
             "avoidable trip rate | avoided of avoidable (≥ 95%) | EKF mm (≤ 10) | peak knee ° mj / re (≤ 10 apart) "
-            "| ladder: min-jerk ref / EKF+GP / truth+GP / oracle / best | largest loss | misses |")
+            "| ladder: min-jerk ref / EKF+GP / truth+GP / oracle / best | largest loss (reactive swings: ran → plan → …) "
+            "| misses |")
     lines = [head, "|" + "---|" * 15]
     for r in rows:
         b = r["baseline"]
         pk = r.get("peak_knee_deg") or {}
         el = r.get("elicitation") or {}
         lad = (r.get("ladder") or {}).get("rungs") or {}
-        ll = (r.get("ladder") or {}).get("largest_loss") or {}
+        ll = (r.get("ladder") or {}).get("reactive_largest_loss") or (r.get("ladder") or {}).get("largest_loss") or {}
         rung = " / ".join(_f(lad.get(k), "{:.0f}%", 100) for k in
                           ("minjerk_reference", "ekf_gp", "truth_pose_gp", "oracle", "best_possible"))
         lines.append(

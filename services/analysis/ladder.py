@@ -12,7 +12,9 @@ grid, its plan followed perfectly, with one layer after another replaced by the 
    (``planner.limits.*``) keeps the toe and heel above the ground: at each instant the best reachable
    knee/ankle pair from the toe-off state (an upper bound: a swing that fails it cannot be saved).
 
-Each replay is judged as the analysis' counterfactual is (:func:`services.analysis.metrics.replay_contact`:
+Over the reactive swings the ladder starts one step higher, at what ran (the truth detector) and the plans
+that ran followed perfectly (``recorded_plan``): the step between them is the drive's (the leg not following
+the plan).  Each replay is judged as the analysis' counterfactual is (:func:`services.analysis.metrics.replay_contact`:
 the swing's true thigh angle and hip height, ``analysis.cf_*``), so the rungs are comparable with each other
 and with ``counterfactual_trip_rate``.  The rung where the trip rate falls most is the layer that loses the
 most trips.  Summary keys (:func:`ladder`): ``avoidable_trip_rate`` (the share of elicited swings on which
@@ -28,7 +30,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from schemas.messages import PredictHip
-from services.analysis.metrics import find_swings, minjerk_reference_angles, planned_duration, replay_contact
+from services.analysis.metrics import (desired_joint_angles, find_swings, minjerk_reference_angles, planned_duration,
+                                       replay_contact)
 from services.analysis.session import Session
 from services.common.leg_model import LegModel, LegParams
 
@@ -228,6 +231,11 @@ def ladder(sessions: list[Session], cfg: Mapping[str, Any], model_path: str | No
                     refa = (p.knee.eval(tt - w.t0), p.ankle.eval(tt - w.t0))
                 row["minjerk_cf"] = replay_contact(model, tt, th, hh, *refa, w.t0 + cfg["analysis.cf_end_frac"] * d,
                                                    cfg["analysis.cf_tolerance_m"])[0]
+                own = [p for p in s.plans if p.swing == w.index and p.controller == w.controller and w.t0 - 0.05 <= p.t <= w.t1]
+                if own:    # the plans that ran, followed perfectly: what the drive's tracking cost is measured against
+                    row["recorded_plan"] = replay_contact(model, tt, th, hh, *desired_joint_angles(own, tt, w.t0),
+                                                          w.t0 + cfg["analysis.cf_end_frac"] * d,
+                                                          cfg["analysis.cf_tolerance_m"])[0]
             for r in RUNGS:
                 if r == "truth_pose_gp" and gp is None:
                     continue
@@ -255,6 +263,18 @@ def summarize(rows: list[dict]) -> dict[str, Any]:
                     "ran_reactive": _rate([r for r in rows if r["controller"] == "reactive"], "trip"),
                     **{r: _rate(rows, r) for r in RUNGS},
                     "best_possible": (1.0 - _rate(rows, "avoidable")) if _rate(rows, "avoidable") is not None else None}
+    # the same rungs over the reactive swings alone, from what ran (the truth detector) down: the first step is
+    # the drive (the leg did not follow the plan), the next ones the replays
+    rs = [r for r in rows if r["controller"] == "reactive"]
+    if rs:
+        doc["reactive_rungs"] = {"ran": _rate(rs, "trip"), "recorded_plan": _rate(rs, "recorded_plan"),
+                                 **{r: _rate(rs, r) for r in RUNGS},
+                                 "best_possible": (1.0 - _rate(rs, "avoidable")) if _rate(rs, "avoidable") is not None else None}
+        seq = [(k, v) for k, v in doc["reactive_rungs"].items() if v is not None]
+        st = [(a[0] + " → " + b[0], a[1] - b[1]) for a, b in zip(seq, seq[1:])]
+        if st:
+            top = max(st, key=lambda x: x[1])
+            doc["reactive_largest_loss"] = {"between": top[0], "trip_rate": top[1]}
     av = [r for r in rows if r.get("minjerk_cf") and r.get("avoidable")]
     doc["avoidable_trip_rate"] = len(av) / n
     doc["unavoidable_trip_rate"] = sum(1 for r in rows if r.get("minjerk_cf") and r.get("avoidable") is False) / n

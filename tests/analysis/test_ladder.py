@@ -27,6 +27,7 @@ def test_ladder_over_the_sample_trial(sample):
     assert doc["swings"] == len(rows) == 3
     for r in rows:
         assert isinstance(r["avoidable"], bool) and r["ekf_gp"] in (True, False) and r["oracle"] in (True, False)
+        assert r["recorded_plan"] in (True, False)
     rates = doc["rungs"]
     for k in ("minjerk_reference", "ekf_gp", "oracle", "best_possible"):
         assert 0.0 <= rates[k] <= 1.0
@@ -66,3 +67,9 @@ def test_summary_names_the_largest_loss():
     assert doc["largest_loss"]["between"] == "truth_pose_gp → oracle"
     assert doc["largest_loss"]["trip_rate"] == pytest.approx(0.4)
     assert doc["avoidable_trip_rate"] == 1.0 and doc["reactive_avoided_of_avoidable"] == pytest.approx(0.9)
+    # over the reactive swings: what ran, then the plans that ran followed perfectly (the drive's share)
+    for r in rows:
+        r["trip"], r["recorded_plan"] = True, False
+    doc = ladder.summarize(rows)
+    assert doc["reactive_largest_loss"]["between"] == "ran → recorded_plan"
+    assert doc["reactive_largest_loss"]["trip_rate"] == pytest.approx(1.0)
