@@ -270,3 +270,14 @@ def test_elicitation_depth_is_calibrated_to_the_user():
     assert all(r1 <= r2 + 0.15 for (_, r1), (_, r2) in zip(by_depth, by_depth[1:]))
     apply_depth(cfg, cal)
     assert cfg["trip.depth_mean_m"] == pytest.approx(cal["depth_mean_m"], abs=1e-5)
+
+
+def test_gait_check_prints_the_tuned_profile_and_both_clearances():
+    from services.acquisition.gait_cmd import check, format_report
+
+    r = check(Config({}), DATA / "late-low-mid.csv", seconds=0)
+    txt = format_report(r)
+    assert r["tuned"] and "tuned baseline profile" in txt and "knee " in r["profile"]
+    assert "untuned (thesis profile, same fit): -" in txt            # the thesis' profile touches the ground here
+    assert r["clearance"]["clearance_m"] > 0 > r["clearance_untuned"]["clearance_m"]
+    assert r["walks_cleanly"]
